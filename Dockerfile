@@ -1,0 +1,24 @@
+# mapswarm: the server with its default models, MNIST and the dashboard.
+#   docker build -t mapswarm .
+#   docker run -p 8080:8080 -v mapswarm-data:/data mapswarm
+FROM rust:1.95-bookworm AS builder
+WORKDIR /src
+COPY Cargo.toml Cargo.lock ./
+COPY server server
+COPY web web
+COPY assets assets
+RUN cargo build --release --locked --bin mapswarm
+
+FROM debian:bookworm-slim
+RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates curl && rm -rf /var/lib/apt/lists/* \
+    && useradd --system --create-home --uid 10001 mapswarm \
+    && mkdir -p /data && chown mapswarm /data
+COPY --from=builder /src/target/release/mapswarm /usr/local/bin/mapswarm
+COPY --from=builder /src/assets /opt/mapswarm/assets
+ENV MAPSWARM_ASSETS=/opt/mapswarm/assets
+USER mapswarm
+WORKDIR /home/mapswarm
+VOLUME ["/data"]
+EXPOSE 8080
+HEALTHCHECK --interval=30s --timeout=5s --start-period=20s CMD curl -fsS http://127.0.0.1:8080/api/health || exit 1
+CMD ["mapswarm", "serve", "--bind", "0.0.0.0:8080", "--data", "/data"]

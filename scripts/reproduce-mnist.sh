@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Rebuilds the shipped MNIST models and their reports from scratch, exactly as committed.
+# About 1 h 20 min on a 2-core machine (the two team models train in parallel, one core each).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo build --release
+B=${CARGO_TARGET_DIR:-target}/release/mapswarm
+M=assets/models
+$B train --dataset mnist --robots 5 --delta 4 --horizon 12 --obs 4 --epochs 5 --phase1 2 --batch 64 --lr 3e-3 --seed 0 --out $M/mnist-star4 &
+$B train --dataset mnist --robots 5 --delta 4 --horizon 12 --obs 4 --fusion complete --epochs 5 --phase1 2 --batch 64 --lr 3e-3 --seed 0 --out $M/mnist-complete5 &
+wait
+$B train --dataset mnist --central --epochs 3 --batch 64 --lr 1e-3 --seed 0 --out $M/mnist-central
+# Goal policy choice, on the training split's held-out validation maps (never the test split):
+for p in greedy sample; do
+  $B eval --model $M/mnist-star4 --dataset mnist --split train --offset 55000 --samples 5000 \
+     --robots 1,5,10 --horizon 12 --seeds 1 --policy $p --out docs/reports/validation-policy-$p.json
+done
+# The paper's experiments on the test split.
+$B eval --model $M/mnist-star4 --dataset mnist --split test --robots 1,5,10 --horizon 12 --seeds 5 \
+   --central $M/mnist-central --out $M/mnist-star4/report.json
+$B eval --model $M/mnist-star4 --compare $M/mnist-complete5 --experiment scale --dataset mnist --split test \
+   --robots 5,10,20,40,80 --horizon 12 --seeds 1 --out docs/reports/mnist-scale.json
+$B eval --model $M/mnist-star4 --experiment removal --dataset mnist --split test --robots 20 --horizon 10 \
+   --removed 0,2,4,6,8,10,12,14,16,18 --seeds 1 --samples 2000 --out docs/reports/mnist-removal.json
+$B eval --model $M/mnist-star4 --experiment horizon --dataset mnist --split test --robots 1,2,5,10,20 --horizon 30 \
+   --target 97 --seeds 1 --samples 2000 --out docs/reports/mnist-horizon.json

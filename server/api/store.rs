@@ -1,0 +1,184 @@
+//! Persistence: one SQLite file (`mapswarm.db`) in the data folder holds jobs (missions and
+//! evaluations: request, status, result or report), uploaded maps and settings; recordings
+//! (`recordings/<id>.rrd`), step logs (`steps/<id>.jsonl`) and uploads (`maps/<id>.png`)
+//! are files beside it. Opening the store marks jobs that were queued or running when the
+//! last process died as `failed: interrupted`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use rusqlite::{Connection, OptionalExtension, params};
+use serde::Serialize;
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct JobRow {
+    pub id: String,
+    pub kind: String,
+    pub status: String,
+    pub request: serde_json::Value,
+    pub result: Option<serde_json::Value>,
+    pub error: Option<String>,
+    pub progress: f64,
+    pub steps: i64,
+    pub created: f64,
+    pub updated: f64,
+}
+
+pub struct Store {
+    conn: Mutex<Connection>,
+    pub dir: PathBuf,
+}
+
+pub fn now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
+}
+
+fn row_to_job(r: &rusqlite::Row) -> rusqlite::Result<JobRow> {
+    let request: String = r.get(3)?;
+    let result: Option<String> = r.get(4)?;
+    Ok(JobRow {
+        id: r.get(0)?,
+        kind: r.get(1)?,
+        status: r.get(2)?,
+        request: serde_json::from_str(&request).unwrap_or(serde_json::Value::Null),
+        result: result.and_then(|s| serde_json::from_str(&s).ok()),
+        error: r.get(5)?,
+        progress: r.get(6)?,
+        steps: r.get(7)?,
+        created: r.get(8)?,
+        updated: r.get(9)?,
+    })
+}
+
+const COLUMNS: &str = "id, kind, status, request, result, error, progress, steps, created, updated";
+
+impl Store {
+    pub fn open(dir: &Path) -> anyhow::Result<Self> {
+        for sub in ["recordings", "steps", "maps"] {
+            std::fs::create_dir_all(dir.join(sub))?;
+        }
+        let conn = Connection::open(dir.join("mapswarm.db"))?;
+        conn.execute_batch(
+            "PRAGMA journal_mode=WAL;
+             PRAGMA busy_timeout=5000;
+             CREATE TABLE IF NOT EXISTS jobs (
+                id TEXT PRIMARY KEY, kind TEXT NOT NULL, status TEXT NOT NULL,
+                request TEXT NOT NULL, result TEXT, error TEXT,
+                progress REAL NOT NULL DEFAULT 0, steps INTEGER NOT NULL DEFAULT 0,
+                created REAL NOT NULL, updated REAL NOT NULL);
+             CREATE INDEX IF NOT EXISTS jobs_kind_created ON jobs(kind, created);
+             CREATE TABLE IF NOT EXISTS maps (
+                id TEXT PRIMARY KEY, width INTEGER NOT NULL, height INTEGER NOT NULL,
+                bytes INTEGER NOT NULL, created REAL NOT NULL);
+             CREATE TABLE IF NOT EXISTS settings (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+             INSERT OR IGNORE INTO settings(key, value) VALUES ('schema', '1');",
+        )?;
+        conn.execute(
+            "UPDATE jobs SET status='failed', error='interrupted', updated=?1 WHERE status IN ('queued', 'running')",
+            params![now()],
+        )?;
+        Ok(Self {
+            conn: Mutex::new(conn),
+            dir: dir.to_path_buf(),
+        })
+    }
+
+    fn conn(&self) -> std::sync::MutexGuard<'_, Connection> {
+        self.conn.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    pub fn insert_job(&self, id: &str, kind: &str, request: &serde_json::Value) -> rusqlite::Result<()> {
+        let t = now();
+        self.conn().execute(
+            "INSERT INTO jobs(id, kind, status, request, created, updated) VALUES (?1, ?2, 'queued', ?3, ?4, ?4)",
+            params![id, kind, request.to_string(), t],
+        )?;
+        Ok(())
+    }
+
+    pub fn delete_job(&self, id: &str) -> rusqlite::Result<()> {
+        self.conn().execute("DELETE FROM jobs WHERE id = ?1", params![id])?;
+        Ok(())
+    }
+
+    pub fn set_status(&self, id: &str, status: &str) -> rusqlite::Result<()> {
+        self.conn()
+            .execute("UPDATE jobs SET status=?2, updated=?3 WHERE id=?1", params![id, status, now()])?;
+        Ok(())
+    }
+
+    pub fn finish(
+        &self,
+        id: &str,
+        status: &str,
+        result: Option<&serde_json::Value>,
+        error: Option<&str>,
+        steps: i64,
+    ) -> rusqlite::Result<()> {
+        self.conn().execute(
+            "UPDATE jobs SET status=?2, result=?3, error=?4, steps=?5, progress=CASE WHEN ?2='done' THEN 1 ELSE progress END, updated=?6 WHERE id=?1",
+            params![id, status, result.map(|r| r.to_string()), error, steps, now()],
+        )?;
+        Ok(())
+    }
+
+    pub fn set_progress(&self, id: &str, progress: f64, steps: i64) -> rusqlite::Result<()> {
+        self.conn().execute(
+            "UPDATE jobs SET progress=?2, steps=?3, updated=?4 WHERE id=?1",
+            params![id, progress, steps, now()],
+        )?;
+        Ok(())
+    }
+
+    pub fn job(&self, id: &str) -> rusqlite::Result<Option<JobRow>> {
+        self.conn()
+            .query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), params![id], row_to_job)
+            .optional()
+    }
+
+    pub fn jobs(&self, kind: &str, limit: usize) -> rusqlite::Result<Vec<JobRow>> {
+        let conn = self.conn();
+        let mut stmt = conn.prepare(&format!(
+            "SELECT {COLUMNS} FROM jobs WHERE kind = ?1 ORDER BY created DESC LIMIT ?2"
+        ))?;
+        let rows = stmt.query_map(params![kind, limit as i64], row_to_job)?;
+        rows.collect()
+    }
+
+    /// Marks every unfinished job as failed: interrupted (shutdown).
+    pub fn interrupt_unfinished(&self) -> rusqlite::Result<usize> {
+        self.conn().execute(
+            "UPDATE jobs SET status='failed', error='interrupted', updated=?1 WHERE status IN ('queued', 'running')",
+            params![now()],
+        )
+    }
+
+    pub fn insert_map(&self, id: &str, width: usize, height: usize, bytes: usize) -> rusqlite::Result<()> {
+        self.conn().execute(
+            "INSERT INTO maps(id, width, height, bytes, created) VALUES (?1, ?2, ?3, ?4, ?5)",
+            params![id, width as i64, height as i64, bytes as i64, now()],
+        )?;
+        Ok(())
+    }
+
+    pub fn map_exists(&self, id: &str) -> rusqlite::Result<bool> {
+        Ok(self
+            .conn()
+            .query_row("SELECT 1 FROM maps WHERE id = ?1", params![id], |_| Ok(()))
+            .optional()?
+            .is_some())
+    }
+
+    pub fn recording_path(&self, id: &str) -> PathBuf {
+        self.dir.join("recordings").join(format!("{id}.rrd"))
+    }
+    pub fn steps_path(&self, id: &str) -> PathBuf {
+        self.dir.join("steps").join(format!("{id}.jsonl"))
+    }
+    pub fn map_path(&self, id: &str) -> PathBuf {
+        self.dir.join("maps").join(format!("{id}.png"))
+    }
+}

@@ -1,0 +1,291 @@
+//! `mapswarm bench`: the figures of docs/PERFORMANCE.md, measured in this process on the
+//! default MNIST model — evaluation throughput (robot-steps/s) at N = 1, 10, 80; the full
+//! MNIST test evaluation at N = 10, T = 12; one server-style mission N = 80, T = 15; training
+//! steps/s (N = 5, B = 64, T = 12); peak RSS of each; and a matmul microbenchmark giving
+//! the backend's attainable FLOP/s, beside the model's FLOPs per robot-step.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Context;
+use burn::prelude::*;
+use serde::Serialize;
+
+use crate::brain::{BrainConfig, LoadedModel, load_model};
+use crate::mission::{Comm, MissionMap, MissionSettings, Policy, run_batch, run_one};
+use crate::train::{TrainOptions, adam, team_accuracy, train_step};
+use crate::world::{Dataset, DatasetSpec, MapImage, MnistDataset, Split};
+
+/// Resets the kernel's peak-RSS mark for this process (Linux ≥ 4.0).
+fn reset_peak() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// Peak resident set size since the last reset, MB.
+pub fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map(|kb| kb / 1024.0)
+        .unwrap_or(0.0)
+}
+
+/// Multiply-accumulates ×2 of one robot-step: (without neighbours, per neighbour).
+pub fn model_flops(cfg: &BrainConfig) -> (f64, f64) {
+    let p = (cfg.view * cfg.view * cfg.channels) as f64;
+    let (a, b, h, hu) = (
+        cfg.visual_features as f64,
+        cfg.goal_features as f64,
+        cfg.hidden as f64,
+        cfg.goal_hidden as f64,
+    );
+    let cells = (cfg.goal_grid[0] * cfg.goal_grid[1]) as f64;
+    let classes = cfg.classes as f64;
+    let conv = if cfg.view > 6 {
+        // two stride-2 3×3 convs: C→16 at view/2, 16→32 at view/4, in V and in G1
+        let s1 = (cfg.view as f64 / 2.0).powi(2);
+        let s2 = (cfg.view as f64 / 4.0).powi(2);
+        2.0 * (s1 * 16.0 * cfg.channels as f64 * 9.0 + s2 * 32.0 * 16.0 * 9.0)
+    } else {
+        0.0
+    };
+    let flat = if cfg.view > 6 { 32.0 * (cfg.view as f64 / 4.0).powi(2) } else { p };
+    let v = flat * 128.0 + 128.0 * a;
+    let g1 = (flat + 2.0) * 128.0 + 128.0 * b;
+    let f = (a + b) * 4.0 * h + h * 4.0 * h;
+    let c = (h - hu) * 128.0 + 128.0 * classes;
+    let g2 = hu * 64.0 + 64.0 * cells;
+    let base = 2.0 * (conv + v + g1 + f + c + g2);
+    let per_neighbour = 2.0 * (h * 4.0 * h * 2.0) + 2.0 * h * h / 1.0; // H_k's two projections, H̄_k amortised
+    (base, per_neighbour)
+}
+
+#[derive(Serialize, Default)]
+pub struct BenchReport {
+    pub machine: String,
+    pub model: String,
+    pub eval_robot_steps_per_s: std::collections::BTreeMap<String, f64>,
+    pub eval_rows_per_batch: std::collections::BTreeMap<String, usize>,
+    pub eval_full_test_n10_t12_s: f64,
+    pub eval_full_test_n10_t12_accuracy: f64,
+    pub mission_n80_t15_ms: f64,
+    pub train_steps_per_s: f64,
+    pub matmul_gflops: f64,
+    pub matmul_gflops_model_shape: f64,
+    pub model_flops_per_robot_step: f64,
+    pub model_flops_per_neighbour: f64,
+    /// Mean star degree seen at N = 80 (to read the N = 80 figure against FLOPs).
+    pub mean_degree_n80: f64,
+    pub eval_n80_gflops: f64,
+    pub eval_n80_fraction_of_matmul: f64,
+    pub peak_rss_mb: std::collections::BTreeMap<String, f64>,
+    pub threads: usize,
+}
+
+fn matmul_gflops(n: usize, k: usize, m: usize, device: &Device) -> f64 {
+    let a = Tensor::<2>::random([n, k], burn::tensor::Distribution::Normal(0.0, 1.0), device);
+    let b = Tensor::<2>::random([k, m], burn::tensor::Distribution::Normal(0.0, 1.0), device);
+    let _ = a.clone().matmul(b.clone()).into_data(); // warm-up
+    let mut best = f64::MAX;
+    for _ in 0..5 {
+        let t = Instant::now();
+        let _ = a.clone().matmul(b.clone()).into_data();
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    2.0 * (n * k * m) as f64 / best / 1e9
+}
+
+fn settings(model: &LoadedModel, robots: usize, horizon: usize) -> MissionSettings {
+    let t = &model.card.team;
+    MissionSettings {
+        robots,
+        horizon,
+        delta: t.delta,
+        range: t.range,
+        speed: t.speed,
+        view: t.view,
+        policy: Policy::Learned,
+        comm: Comm::Star,
+        removals: vec![],
+        seed: 0,
+    }
+}
+
+pub fn run_bench(model_dir: Option<&Path>, quick: bool, out: &Path) -> anyhow::Result<()> {
+    let device = Device::flex();
+    let dir = model_dir
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| crate::assets::models_dir().join("mnist-star4"));
+    let model = load_model(&dir, &device).with_context(|| format!("loading {}", dir.display()))?;
+    let brain = model.brain().context("bench needs a team model")?;
+    let cfg = model.card.brain.clone().expect("team");
+    let grid = cfg.goal_grid;
+    let ds = MnistDataset::open(&crate::assets::assets_dir().join("mnist"), Split::Test)?;
+    let maps: Vec<(MapImage, usize)> = (0..ds.len())
+        .map(|i| ds.get(i).map(|s| (s.image, s.label)))
+        .collect::<Result<_, _>>()?;
+    let mut r = BenchReport {
+        machine: format!(
+            "{} ({} threads)",
+            cpu_name(),
+            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+        ),
+        model: model.name.clone(),
+        threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        ..Default::default()
+    };
+    let (base, per_nb) = model_flops(&cfg);
+    r.model_flops_per_robot_step = base;
+    r.model_flops_per_neighbour = per_nb;
+
+    reset_peak();
+    r.matmul_gflops = matmul_gflops(1024, 1024, 1024, &device);
+    r.matmul_gflops_model_shape = matmul_gflops(1024, cfg.hidden, 4 * cfg.hidden, &device);
+    r.peak_rss_mb.insert("matmul".into(), peak_rss_mb());
+    eprintln!(
+        "matmul: {:.1} GFLOP/s (1024³), {:.1} GFLOP/s (1024×{}×{})",
+        r.matmul_gflops,
+        r.matmul_gflops_model_shape,
+        cfg.hidden,
+        4 * cfg.hidden
+    );
+
+    for n in [1usize, 10, 80] {
+        reset_peak();
+        let chunk = (1024 / n).max(1);
+        let s = settings(&model, n, 12);
+        let target_steps = if quick { 100_000 } else { 600_000 };
+        let mut steps = 0usize;
+        let mut hist = vec![0u64; s.delta + 1];
+        let started = Instant::now();
+        let mut start = 0;
+        while steps < target_steps {
+            let batch: Vec<MissionMap> = (0..chunk)
+                .map(|k| {
+                    let i = (start + k) % maps.len();
+                    MissionMap {
+                        image: &maps[i].0,
+                        label: maps[i].1,
+                        key: i as u64,
+                    }
+                })
+                .collect();
+            let out = run_batch(brain, grid, &batch, &s, &device, false, None);
+            for (h, v) in hist.iter_mut().zip(out.degree_histogram) {
+                *h += v;
+            }
+            steps += chunk * n * 12;
+            start += chunk;
+        }
+        let rate = steps as f64 / started.elapsed().as_secs_f64();
+        r.eval_robot_steps_per_s.insert(n.to_string(), rate);
+        r.eval_rows_per_batch.insert(n.to_string(), chunk * n);
+        r.peak_rss_mb.insert(format!("eval_n{n}"), peak_rss_mb());
+        if n == 80 {
+            let total: u64 = hist.iter().sum();
+            r.mean_degree_n80 = hist.iter().enumerate().map(|(d, c)| d as f64 * *c as f64).sum::<f64>() / total.max(1) as f64;
+            r.eval_n80_gflops = rate * (base + per_nb * r.mean_degree_n80) / 1e9;
+            r.eval_n80_fraction_of_matmul = r.eval_n80_gflops / r.matmul_gflops;
+        }
+        eprintln!("eval N={n}: {rate:.0} robot-steps/s ({} rows a step)", chunk * n);
+    }
+
+    reset_peak();
+    let full = if quick { &maps[..2000] } else { &maps[..] };
+    let started = Instant::now();
+    r.eval_full_test_n10_t12_accuracy = team_accuracy(brain, grid, full, &settings(&model, 10, 12), &device);
+    r.eval_full_test_n10_t12_s = started.elapsed().as_secs_f64();
+    r.peak_rss_mb.insert("eval_full_test_n10".into(), peak_rss_mb());
+    eprintln!(
+        "full test N=10 T=12 ({} maps): {:.2} s, accuracy {:.2}%",
+        full.len(),
+        r.eval_full_test_n10_t12_s,
+        r.eval_full_test_n10_t12_accuracy
+    );
+
+    reset_peak();
+    let s = settings(&model, 80, 15);
+    let mut times = Vec::new();
+    for k in 0..(if quick { 5 } else { 21 }) {
+        let (img, label) = &maps[k];
+        let started = Instant::now();
+        let mut steps_json = 0usize;
+        run_one(brain, grid, img, *label, k as u64, &s, &device, &mut |step| {
+            steps_json += serde_json::to_string(step).map(|j| j.len()).unwrap_or(0);
+            true
+        });
+        times.push(started.elapsed().as_secs_f64() * 1000.0);
+    }
+    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    r.mission_n80_t15_ms = times[times.len() / 2];
+    r.peak_rss_mb.insert("mission_n80_t15".into(), peak_rss_mb());
+    eprintln!("mission N=80 T=15 (median of {}): {:.1} ms", times.len(), r.mission_n80_t15_ms);
+
+    reset_peak();
+    let ad = device.clone().autodiff();
+    let mut train_brain = cfg.init(&ad);
+    let mut optim = adam(5.0);
+    let (obs, enc, range, speed, grid) = DatasetSpec::Mnist.world_defaults();
+    let opts = TrainOptions {
+        dataset: DatasetSpec::Mnist,
+        out: std::env::temp_dir(),
+        robots: 5,
+        delta: cfg.delta,
+        horizon: 12,
+        obs,
+        encoder_size: enc,
+        range,
+        speed,
+        goal_grid: grid,
+        fusion: cfg.fusion,
+        epochs: 1,
+        phase1_epochs: 0,
+        batch: 64,
+        lr: 1e-3,
+        seed: 0,
+        limit: None,
+        validation: 0,
+        resume: false,
+        command: String::new(),
+    };
+    let mut ts = settings(&model, 5, 12);
+    ts.policy = Policy::Sample;
+    let batch: Vec<MissionMap> = maps[..64]
+        .iter()
+        .enumerate()
+        .map(|(k, (img, l))| MissionMap {
+            image: img,
+            label: *l,
+            key: k as u64,
+        })
+        .collect();
+    train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad); // warm-up
+    let n_steps = if quick { 3 } else { 10 };
+    let started = Instant::now();
+    for _ in 0..n_steps {
+        train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad);
+    }
+    r.train_steps_per_s = n_steps as f64 / started.elapsed().as_secs_f64();
+    r.peak_rss_mb.insert("train".into(), peak_rss_mb());
+    eprintln!("training (N=5, B=64, T=12): {:.2} steps/s", r.train_steps_per_s);
+
+    let json = serde_json::to_string_pretty(&r)? + "\n";
+    std::fs::write(out, &json).with_context(|| format!("writing {}", out.display()))?;
+    println!("{json}");
+    Ok(())
+}
+
+fn cpu_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}

@@ -1,0 +1,150 @@
+//! Message processors (Algorithm 1). [`StarLibrary`] holds one processor per star degree
+//! k = 1..δ: `H_k`, one LSTM cell applied to each neighbour's message `m(j,t)` from the
+//! robot's own state `(m(i,t), w(i,t))`, and `H̄_k`, a linear map of the *mean* of those k
+//! outputs. The mean makes the fusion truly permutation invariant (the paper's concat +
+//! linear is not, unless weights are tied). `m̂ = m + H̄_k(mean_j H_k(m_j; m_i, w_i))`, with
+//! `H̄_k` starting at zero, so switching communication on (phase 2) starts from the
+//! phase-1 team and only adds to it. A robot with no neighbour keeps `m̂ = m`.
+//!
+//! [`CompleteFusion`] is the Complete-⟨N⟩ baseline: N−1 fixed slots in robot order,
+//! concatenated, so it is order dependent and does not transfer to other team sizes.
+
+use burn::nn::{Initializer, Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::IndexingUpdateOp;
+
+use super::lstm::{LstmCell, LstmCellConfig};
+
+#[derive(Config, Debug)]
+pub struct StarLibraryConfig {
+    pub hidden: usize,
+    /// δ: the largest star the library has a processor for.
+    pub delta: usize,
+}
+
+#[derive(Module, Debug)]
+pub struct StarProcessor {
+    /// H_k
+    pub cell: LstmCell,
+    /// H̄_k
+    pub fuse: Linear,
+}
+
+/// `{H_k, H̄_k}` for k = 1..δ, the look-up library of the paper.
+#[derive(Module, Debug)]
+pub struct StarLibrary {
+    pub processors: Vec<StarProcessor>,
+}
+
+impl StarLibraryConfig {
+    pub fn init(&self, device: &Device) -> StarLibrary {
+        StarLibrary {
+            processors: (0..self.delta)
+                .map(|_| StarProcessor {
+                    cell: LstmCellConfig::new(self.hidden, self.hidden).init(device),
+                    fuse: LinearConfig::new(self.hidden, self.hidden)
+                        .with_initializer(Initializer::Zeros)
+                        .init(device),
+                })
+                .collect(),
+        }
+    }
+}
+
+/// The rows of one star degree in a step, as flat index lists.
+pub struct DegreeGroup {
+    pub degree: usize,
+    /// Rows (robots) whose star has this degree.
+    pub rows: Vec<i64>,
+    /// For each of those rows, its `degree` neighbour rows, concatenated.
+    pub neighbours: Vec<i64>,
+}
+
+fn index(values: &[i64], device: &Device) -> Tensor<1, Int> {
+    Tensor::from_data(TensorData::new(values.to_vec(), [values.len()]), device)
+}
+
+impl StarLibrary {
+    pub fn delta(&self) -> usize {
+        self.processors.len()
+    }
+
+    /// Fuses the messages of every robot of a step. `groups` cover the rows with degree
+    /// ≥ 1; all other rows keep their `m`. `H_k` runs once per degree over
+    /// `[rows_k · k, hidden]`.
+    ///
+    /// # Shapes
+    /// - m, w: `[rows, hidden]`; returns m̂ `[rows, hidden]`
+    pub fn fuse(&self, m: Tensor<2>, w: Tensor<2>, groups: &[DegreeGroup]) -> Tensor<2> {
+        if groups.is_empty() {
+            return m;
+        }
+        let device = m.device();
+        let [rows, hidden] = m.dims();
+        let mut updates = Vec::new();
+        let mut updated_rows = Vec::new();
+        for g in groups {
+            let (k, n) = (g.degree, g.rows.len());
+            let proc = &self.processors[k - 1];
+            let rows_t = index(&g.rows, &device);
+            let m_own = m.clone().select(0, rows_t.clone()); // [rows_k, hidden]
+            let w_own = w.clone().select(0, rows_t);
+            let m_nb = m.clone().select(0, index(&g.neighbours, &device)).reshape([n, k, hidden]); // [rows_k, k, hidden]
+            let h = proc.cell.step_shared_state(m_nb, m_own, w_own); // [rows_k, k, hidden]
+            let mean: Tensor<2> = h.mean_dim(1).reshape([n, hidden]); // [rows_k, hidden]
+            updates.push(proc.fuse.forward(mean)); // [rows_k, hidden]
+            updated_rows.extend_from_slice(&g.rows);
+        }
+        // Scatter the deltas back: zeros for rows without neighbours.
+        let delta = Tensor::cat(updates, 0); // [updated, hidden]
+        let delta =
+            Tensor::<2>::zeros([rows, hidden], &device).select_assign(0, index(&updated_rows, &device), delta, IndexingUpdateOp::Add);
+        m + delta
+    }
+}
+
+#[derive(Config, Debug)]
+pub struct CompleteFusionConfig {
+    pub hidden: usize,
+    /// N−1 of the team it is trained with.
+    pub slots: usize,
+}
+
+/// Complete-⟨N⟩: `m̂ = m + W·[H(m_j1); …; H(m_j(N−1))]`, empty slots zeroed.
+#[derive(Module, Debug)]
+pub struct CompleteFusion {
+    pub cell: LstmCell,
+    pub fuse: Linear,
+    pub slots: usize,
+}
+
+impl CompleteFusionConfig {
+    pub fn init(&self, device: &Device) -> CompleteFusion {
+        CompleteFusion {
+            cell: LstmCellConfig::new(self.hidden, self.hidden).init(device),
+            fuse: LinearConfig::new(self.slots * self.hidden, self.hidden)
+                .with_initializer(Initializer::Zeros)
+                .init(device),
+            slots: self.slots,
+        }
+    }
+}
+
+impl CompleteFusion {
+    /// `slots[r]`: the `self.slots` neighbour rows of row r (`-1` = empty slot).
+    ///
+    /// # Shapes
+    /// - m, w: `[rows, hidden]`; returns m̂ `[rows, hidden]`
+    pub fn fuse(&self, m: Tensor<2>, w: Tensor<2>, slots: &[i64]) -> Tensor<2> {
+        let device = m.device();
+        let [rows, hidden] = m.dims();
+        let s = self.slots;
+        let nb: Vec<i64> = slots.iter().map(|&j| j.max(0)).collect();
+        let mask: Vec<f32> = slots.iter().map(|&j| if j >= 0 { 1.0 } else { 0.0 }).collect();
+        let mask = Tensor::<3>::from_data(TensorData::new(mask, [rows, s, 1]), &device);
+        let m_nb = m.clone().select(0, index(&nb, &device)).reshape([rows, s, hidden]) * mask.clone(); // [rows, s, hidden]
+        let h = self.cell.step_shared_state(m_nb, m.clone(), w); // [rows, s, hidden]
+        let h = (h * mask).reshape([rows, s * hidden]); // [rows, s·hidden]
+        m + self.fuse.forward(h)
+    }
+}

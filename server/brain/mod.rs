@@ -1,0 +1,158 @@
+//! The learned parts of a robot (section V of the paper), as burn modules: encoders V and G1
+//! (eqs. 2–3), memory F (eq. 4, one LSTM step), the star message-processor library
+//! {H_k, H̄_k} (Algorithm 1) or the Complete-⟨N⟩ baseline fusion, goal head G2 and classifier
+//! C; the centralized full-image CNN baseline; and model directories (config.json, weights,
+//! training.csv). Every robot of a team runs the same [`Brain`].
+//!
+//! This module owns no robots, maps or randomness: the mission loop feeds it tensors.
+
+mod central;
+mod encoders;
+mod fusion;
+mod lstm;
+mod model_dir;
+
+pub use central::{CentralCnn, CentralCnnConfig};
+pub use encoders::{PatchEncoder, PatchEncoderConfig};
+pub use fusion::{CompleteFusion, CompleteFusionConfig, DegreeGroup, StarLibrary, StarLibraryConfig, StarProcessor};
+pub use lstm::{LstmCell, LstmCellConfig};
+pub use model_dir::{LoadedModel, ModelCard, ModelError, ModelKind, Net, TeamSettings, TrainingRecord, load_model, read_card, save_model};
+
+use burn::nn::{Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::relu;
+
+/// How a robot fuses its neighbours' messages.
+#[derive(Config, Debug, PartialEq, Eq, Copy)]
+pub enum FusionKind {
+    /// The star library {H_k, H̄_k}, k = 1..δ (the paper's method).
+    Star,
+    /// Complete-⟨N⟩: fixed slots for the N−1 other robots (the paper's baseline).
+    Complete,
+}
+
+#[derive(Config, Debug)]
+pub struct BrainConfig {
+    /// Side of the view as the encoders see it (after resizing).
+    pub view: usize,
+    pub channels: usize,
+    pub classes: usize,
+    /// δ: star degrees 1..=δ get a processor.
+    pub delta: usize,
+    /// Goal grid (columns, rows) over the map: G2 picks one cell.
+    pub goal_grid: [usize; 2],
+    pub fusion: FusionKind,
+    /// Complete-⟨N⟩: N−1.
+    #[config(default = 4)]
+    pub complete_slots: usize,
+    /// |v|, the classification features.
+    #[config(default = 64)]
+    pub visual_features: usize,
+    /// |u|, the goal features.
+    #[config(default = 32)]
+    pub goal_features: usize,
+    /// |m| = |w|, the LSTM state exchanged between robots.
+    #[config(default = 128)]
+    pub hidden: usize,
+    /// |û|: the tail of m̂ that G2 reads; C reads the head v̂.
+    #[config(default = 32)]
+    pub goal_hidden: usize,
+}
+
+/// Two linear layers with a ReLU between.
+#[derive(Module, Debug)]
+pub struct Mlp {
+    pub fc1: Linear,
+    pub fc2: Linear,
+}
+
+impl Mlp {
+    fn new(d_in: usize, hidden: usize, d_out: usize, device: &Device) -> Self {
+        Self {
+            fc1: LinearConfig::new(d_in, hidden).init(device),
+            fc2: LinearConfig::new(hidden, d_out).init(device),
+        }
+    }
+
+    /// # Shapes
+    /// `[rows, d_in]` → `[rows, d_out]`
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        self.fc2.forward(relu(self.fc1.forward(x)))
+    }
+}
+
+/// One robot's networks; the whole team shares them.
+#[derive(Module, Debug)]
+pub struct Brain {
+    /// V: view → classification features v.
+    pub v: PatchEncoder,
+    /// G1: (view, position) → goal features u.
+    pub g1: PatchEncoder,
+    /// F: x = [v; u] → (m, w).
+    pub memory: LstmCell,
+    /// {H_k, H̄_k}, empty for a Complete-⟨N⟩ model.
+    pub stars: StarLibrary,
+    pub complete: Option<CompleteFusion>,
+    /// G2: û → goal-cell logits.
+    pub g2: Mlp,
+    /// C: v̂ → class logits.
+    pub classifier: Mlp,
+    pub hidden: usize,
+    pub goal_hidden: usize,
+}
+
+impl BrainConfig {
+    pub fn init(&self, device: &Device) -> Brain {
+        let enc = |extra: usize, features: usize| {
+            PatchEncoderConfig::new(self.view, self.channels, features)
+                .with_extra(extra)
+                .init(device)
+        };
+        let (star_delta, complete) = match self.fusion {
+            FusionKind::Star => (self.delta, None),
+            FusionKind::Complete => (0, Some(CompleteFusionConfig::new(self.hidden, self.complete_slots).init(device))),
+        };
+        Brain {
+            v: enc(0, self.visual_features),
+            g1: enc(2, self.goal_features),
+            memory: LstmCellConfig::new(self.visual_features + self.goal_features, self.hidden).init(device),
+            stars: StarLibraryConfig::new(self.hidden, star_delta).init(device),
+            complete,
+            g2: Mlp::new(self.goal_hidden, 64, self.goal_grid[0] * self.goal_grid[1], device),
+            classifier: Mlp::new(self.hidden - self.goal_hidden, 128, self.classes, device),
+            hidden: self.hidden,
+            goal_hidden: self.goal_hidden,
+        }
+    }
+}
+
+impl Brain {
+    /// Eqs. 2–4: encode the views and advance every robot's memory by one step.
+    ///
+    /// # Shapes
+    /// - views: `[rows, channels, view, view]`, positions: `[rows, 2]` in [-1, 1]
+    /// - m, w: `[rows, hidden]`; returns `(m, w)`
+    pub fn observe(&self, views: Tensor<4>, positions: Tensor<2>, m: Tensor<2>, w: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let v = self.v.forward(views.clone(), None); // [rows, a]
+        let u = self.g1.forward(views, Some(positions)); // [rows, b]
+        self.memory.step(Tensor::cat(vec![v, u], 1), m, w)
+    }
+
+    /// C(v̂): class logits from the head of the fused state.
+    ///
+    /// # Shapes
+    /// `[rows, hidden]` → `[rows, classes]`
+    pub fn class_logits(&self, m_hat: Tensor<2>) -> Tensor<2> {
+        let split = self.hidden - self.goal_hidden;
+        self.classifier.forward(m_hat.narrow(1, 0, split))
+    }
+
+    /// G2(û): goal-cell logits from the tail of the fused state.
+    ///
+    /// # Shapes
+    /// `[rows, hidden]` → `[rows, cells]`
+    pub fn goal_logits(&self, m_hat: Tensor<2>) -> Tensor<2> {
+        let split = self.hidden - self.goal_hidden;
+        self.g2.forward(m_hat.narrow(1, split, self.goal_hidden))
+    }
+}

@@ -1,0 +1,467 @@
+//! The paper's experiments (section VI) as reports: accuracy vs number of robots with the
+//! centralized model beside it (Table I), Star-⟨δ⟩ vs Complete-⟨N⟩ on 5…80 robots without
+//! retraining (Table II), accuracy after removing k of 20 robots mid-mission (Fig. 7b), and
+//! the horizon T needed to reach a target accuracy per team size, with N·T (Fig. 7a).
+//!
+//! Accuracy is every active robot's final prediction `argmax q(i,T)` against the truth,
+//! averaged over robots, maps and seeds; a report carries the exact settings and seeds.
+//! Every number comes from [`crate::mission::run_batch`], the same loop the server runs.
+
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use burn::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::brain::{FusionKind, LoadedModel, ModelKind, Net};
+use crate::mission::{Comm, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch, team_belief};
+use crate::train::central_predict;
+use crate::world::{Dataset, MapImage, Split};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Experiment {
+    Accuracy,
+    Scale,
+    Removal,
+    Horizon,
+}
+
+impl std::str::FromStr for Experiment {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "accuracy" => Ok(Self::Accuracy),
+            "scale" => Ok(Self::Scale),
+            "removal" => Ok(Self::Removal),
+            "horizon" => Ok(Self::Horizon),
+            _ => Err(format!("unknown experiment '{s}' (accuracy, scale, removal or horizon)")),
+        }
+    }
+}
+
+/// The settings of an evaluation, exactly as the report records them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalRequest {
+    pub experiment: Experiment,
+    pub dataset: String,
+    pub split: Split,
+    /// Team sizes (accuracy, scale, horizon) or the one team size (removal).
+    pub robots: Vec<usize>,
+    /// Horizon T (for `horizon`, the longest one tried).
+    pub horizon: usize,
+    /// One run of every row per seed.
+    pub seeds: Vec<u64>,
+    /// `samples` maps of the split from `offset` on (all when absent).
+    pub samples: Option<usize>,
+    /// First map index used (e.g. 55000 for the training split's held-out validation maps).
+    #[serde(default)]
+    pub offset: usize,
+    pub policy: Policy,
+    /// Overrides of the model's own δ, range and speed.
+    pub delta: Option<usize>,
+    pub range: Option<f32>,
+    pub speed: Option<f32>,
+    /// `removal`: how many robots to remove, one row each.
+    pub removed: Vec<usize>,
+    /// `removal`: the step at which they leave (default T/2).
+    pub removal_step: Option<usize>,
+    /// `horizon`: the target accuracy, percent.
+    pub target: f64,
+}
+
+/// One line of a report's table.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Row {
+    pub model: String,
+    pub robots: usize,
+    pub horizon: usize,
+    pub removed: usize,
+    /// Mean over seeds of the robot-averaged accuracy, percent.
+    pub accuracy: f64,
+    /// Standard deviation over seeds.
+    pub std: f64,
+    /// Accuracy of the team's mean belief, percent.
+    pub team_accuracy: f64,
+    pub per_seed: Vec<f64>,
+    /// `horizon`: smallest T reaching the target (None: not within the longest T).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub horizon_needed: Option<usize>,
+    /// `horizon`: N·T at that T.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robot_steps_needed: Option<usize>,
+    /// `horizon`: accuracy after each step 1..=T (mean over seeds).
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub curve: Vec<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CentralRow {
+    pub model: String,
+    pub accuracy: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Report {
+    pub experiment: Experiment,
+    pub model: String,
+    pub compared: Vec<String>,
+    pub dataset: String,
+    pub split: Split,
+    pub samples: usize,
+    pub seeds: Vec<u64>,
+    /// Each view's share of the map, percent.
+    pub observation_percent: f64,
+    pub delta: usize,
+    pub range: f32,
+    pub speed: f32,
+    pub request: EvalRequest,
+    pub rows: Vec<Row>,
+    /// Table I form of `rows` (accuracy experiment).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub accuracy_vs_robots: Option<Vec<Row>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub centralized: Option<CentralRow>,
+    pub robot_steps: u64,
+    pub elapsed_s: f64,
+    pub robot_steps_per_s: f64,
+    pub created_unix: u64,
+}
+
+impl Report {
+    /// The table as CSV.
+    pub fn to_csv(&self) -> String {
+        let mut out = String::from("model,robots,horizon,removed,accuracy,std,team_accuracy,horizon_needed,robot_steps_needed\n");
+        for r in &self.rows {
+            let opt = |v: Option<usize>| v.map(|v| v.to_string()).unwrap_or_default();
+            out.push_str(&format!(
+                "{},{},{},{},{:.3},{:.3},{:.3},{},{}\n",
+                r.model,
+                r.robots,
+                r.horizon,
+                r.removed,
+                r.accuracy,
+                r.std,
+                r.team_accuracy,
+                opt(r.horizon_needed),
+                opt(r.robot_steps_needed)
+            ));
+        }
+        if let Some(c) = &self.centralized {
+            out.push_str(&format!("{},full image,,,{:.3},,,,\n", c.model, c.accuracy));
+        }
+        out
+    }
+}
+
+/// Progress and cancellation hooks of a running evaluation.
+pub struct EvalControl<'a> {
+    pub progress: &'a (dyn Fn(f64) + Sync),
+    /// Polled between chunks; `true` stops the evaluation.
+    pub cancel: &'a (dyn Fn() -> bool + Sync),
+}
+
+/// Maps of a split, loaded once when they are small (MNIST), rendered chunk by chunk when
+/// they are not (campus maps are 2.4 MB each).
+struct MapSource<'a> {
+    ds: &'a dyn Dataset,
+    offset: usize,
+    count: usize,
+    cached: Option<Vec<(MapImage, usize)>>,
+}
+
+impl<'a> MapSource<'a> {
+    fn new(ds: &'a dyn Dataset, offset: usize, count: usize) -> anyhow::Result<Self> {
+        let (w, h) = ds.map_size();
+        let bytes = count * w * h * ds.channels();
+        let cached = if bytes <= 512 << 20 {
+            Some(
+                (offset..offset + count)
+                    .map(|i| ds.get(i).map(|s| (s.image, s.label)))
+                    .collect::<Result<Vec<_>, _>>()?,
+            )
+        } else {
+            None
+        };
+        Ok(Self { ds, offset, count, cached })
+    }
+
+    fn chunk(&self, start: usize, len: usize) -> anyhow::Result<std::borrow::Cow<'_, [(MapImage, usize)]>> {
+        let end = (start + len).min(self.count);
+        Ok(match &self.cached {
+            Some(all) => std::borrow::Cow::Borrowed(&all[start..end]),
+            None => std::borrow::Cow::Owned(
+                (start..end)
+                    .map(|i| self.ds.get(self.offset + i).map(|s| (s.image, s.label)))
+                    .collect::<Result<Vec<_>, _>>()?,
+            ),
+        })
+    }
+}
+
+/// Tallies of one (model, settings) run over all maps.
+#[derive(Default)]
+struct Tally {
+    correct: usize,
+    total: usize,
+    team_correct: usize,
+    maps: usize,
+    /// correct/total after each step
+    curve: Vec<(usize, usize)>,
+    robot_steps: u64,
+}
+
+/// The mission settings an evaluation uses for a model and team size.
+pub fn settings_for(model: &LoadedModel, req: &EvalRequest, robots: usize, horizon: usize, seed: u64) -> MissionSettings {
+    let team = &model.card.team;
+    let comm = match model.card.brain.as_ref().map(|b| b.fusion) {
+        Some(FusionKind::Complete) => Comm::Complete,
+        _ => Comm::Star,
+    };
+    MissionSettings {
+        robots,
+        horizon,
+        delta: req.delta.unwrap_or(team.delta),
+        range: req.range.unwrap_or(team.range),
+        speed: req.speed.unwrap_or(team.speed),
+        view: team.view,
+        policy: req.policy,
+        comm,
+        removals: vec![],
+        seed,
+    }
+}
+
+fn run_team(
+    model: &LoadedModel,
+    src: &MapSource,
+    s: &MissionSettings,
+    curve: bool,
+    ctl: &EvalControl,
+    device: &Device,
+    mut tick: impl FnMut(),
+) -> anyhow::Result<Tally> {
+    let brain = model.brain().context("not a team model")?;
+    let grid = model.card.brain.as_ref().expect("team model").goal_grid;
+    let chunk = (1024 / s.robots.max(1)).max(1);
+    let mut tally = Tally {
+        curve: vec![(0, 0); s.horizon],
+        ..Default::default()
+    };
+    let mut start = 0;
+    while start < src.count {
+        if (ctl.cancel)() {
+            bail!("cancelled");
+        }
+        let maps = src.chunk(start, chunk)?;
+        let mm: Vec<MissionMap> = maps
+            .iter()
+            .enumerate()
+            .map(|(k, (img, label))| MissionMap {
+                image: img,
+                label: *label,
+                key: (src.offset + start + k) as u64,
+            })
+            .collect();
+        let mut per_step = vec![(0usize, 0usize); s.horizon];
+        let mut observer = |bi: usize, step: &crate::mission::Step| {
+            let label = mm[bi].label;
+            for (q, a) in step.beliefs.iter().zip(&step.active) {
+                if *a && !q.is_empty() {
+                    per_step[step.t].1 += 1;
+                    per_step[step.t].0 += (argmax(q) == label) as usize;
+                }
+            }
+            true
+        };
+        let out = run_batch(brain, grid, &mm, s, device, false, if curve { Some(&mut observer) } else { None });
+        for (k, v) in per_step.iter().enumerate() {
+            tally.curve[k].0 += v.0;
+            tally.curve[k].1 += v.1;
+        }
+        for (bi, map) in mm.iter().enumerate() {
+            for (q, a) in out.final_beliefs[bi].iter().zip(&out.active[bi]) {
+                if *a {
+                    tally.total += 1;
+                    tally.correct += (argmax(q) == map.label) as usize;
+                }
+            }
+            tally.team_correct += (argmax(&team_belief(&out.final_beliefs[bi], &out.active[bi])) == map.label) as usize;
+            tally.maps += 1;
+        }
+        tally.robot_steps += (mm.len() * s.robots * s.horizon) as u64;
+        start += chunk;
+        tick();
+    }
+    Ok(tally)
+}
+
+fn pct(a: usize, b: usize) -> f64 {
+    100.0 * a as f64 / b.max(1) as f64
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let m = v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len().max(1) as f64;
+    (m, var.sqrt())
+}
+
+/// Runs an evaluation. `compare` models get the same rows (scale experiment); `central`
+/// adds the full-image row (accuracy experiment).
+pub fn run_eval(
+    model: &LoadedModel,
+    compare: &[LoadedModel],
+    central: Option<&LoadedModel>,
+    ds: &dyn Dataset,
+    req: &EvalRequest,
+    ctl: &EvalControl,
+) -> anyhow::Result<Report> {
+    let started = Instant::now();
+    if model.card.kind != ModelKind::Team {
+        bail!(
+            "model '{}' is a {:?} model; evaluations run robot teams",
+            model.name,
+            model.card.kind
+        );
+    }
+    if req.seeds.is_empty() || req.robots.is_empty() || req.horizon == 0 {
+        bail!("an evaluation needs at least one seed, one team size and a horizon of at least 1");
+    }
+    let device = Device::flex();
+    if req.offset >= ds.len() {
+        bail!("offset {} is past the {} maps of the split", req.offset, ds.len());
+    }
+    let count = req.samples.unwrap_or(ds.len()).min(ds.len() - req.offset);
+    if count == 0 {
+        bail!("no maps to evaluate");
+    }
+    let src = MapSource::new(ds, req.offset, count)?;
+    let chunks_of = |robots: usize| count.div_ceil((1024 / robots.max(1)).max(1));
+    let mut models: Vec<&LoadedModel> = vec![model];
+    models.extend(compare.iter());
+    // Plan the runs: (model, robots, removed) × seeds.
+    let mut plan: Vec<(&LoadedModel, usize, usize)> = Vec::new();
+    match req.experiment {
+        Experiment::Accuracy | Experiment::Horizon => plan.extend(req.robots.iter().map(|&n| (model, n, 0))),
+        Experiment::Scale => {
+            for m in &models {
+                plan.extend(req.robots.iter().map(|&n| (*m, n, 0)));
+            }
+        }
+        Experiment::Removal => {
+            let n = req.robots[0];
+            let removed = if req.removed.is_empty() {
+                (0..n).step_by(2).collect()
+            } else {
+                req.removed.clone()
+            };
+            if let Some(bad) = removed.iter().find(|&&k| k >= n) {
+                bail!("cannot remove {bad} of {n} robots: at least one must stay");
+            }
+            plan.extend(removed.into_iter().map(|k| (model, n, k)));
+        }
+    }
+    let total_units: usize = plan.iter().map(|p| chunks_of(p.1) * req.seeds.len()).sum::<usize>().max(1);
+    let mut done_units = 0usize;
+    let mut rows = Vec::new();
+    let mut robot_steps = 0u64;
+    for (m, n, removed) in plan {
+        let mut per_seed = Vec::new();
+        let mut team = Vec::new();
+        let mut curve_sum = vec![0.0; req.horizon];
+        for &seed in &req.seeds {
+            let mut s = settings_for(m, req, n, req.horizon, seed);
+            if removed > 0 {
+                s.removals = vec![Removal {
+                    step: req.removal_step.unwrap_or(req.horizon / 2).min(req.horizon - 1),
+                    count: removed,
+                }];
+            }
+            let want_curve = req.experiment == Experiment::Horizon;
+            let tally = run_team(m, &src, &s, want_curve, ctl, &device, || {
+                done_units += 1;
+                (ctl.progress)(done_units as f64 / total_units as f64);
+            })?;
+            per_seed.push(pct(tally.correct, tally.total));
+            team.push(pct(tally.team_correct, tally.maps));
+            for (c, (k, t)) in curve_sum.iter_mut().zip(&tally.curve) {
+                *c += pct(*k, *t);
+            }
+            robot_steps += tally.robot_steps;
+        }
+        let (accuracy, std) = mean_std(&per_seed);
+        let curve: Vec<f64> = if req.experiment == Experiment::Horizon {
+            curve_sum.iter().map(|c| c / req.seeds.len() as f64).collect()
+        } else {
+            vec![]
+        };
+        let horizon_needed = curve.iter().position(|a| *a >= req.target).map(|t| t + 1);
+        rows.push(Row {
+            model: m.name.clone(),
+            robots: n,
+            horizon: req.horizon,
+            removed,
+            accuracy,
+            std,
+            team_accuracy: mean_std(&team).0,
+            per_seed,
+            horizon_needed,
+            robot_steps_needed: horizon_needed.map(|t| t * n),
+            curve,
+        });
+    }
+    let centralized = match (req.experiment, central) {
+        (Experiment::Accuracy, Some(c)) => Some(CentralRow {
+            model: c.name.clone(),
+            accuracy: central_accuracy(c, &src, &device)?,
+        }),
+        _ => None,
+    };
+    let team = &model.card.team;
+    let elapsed = started.elapsed().as_secs_f64();
+    let (mw, mh) = ds.map_size();
+    Ok(Report {
+        experiment: req.experiment,
+        model: model.name.clone(),
+        compared: compare.iter().map(|m| m.name.clone()).collect(),
+        dataset: req.dataset.clone(),
+        split: req.split,
+        samples: count,
+        seeds: req.seeds.clone(),
+        observation_percent: team.view.percent_of(mw, mh),
+        delta: req.delta.unwrap_or(team.delta),
+        range: req.range.unwrap_or(team.range),
+        speed: req.speed.unwrap_or(team.speed),
+        request: req.clone(),
+        accuracy_vs_robots: (req.experiment == Experiment::Accuracy).then(|| rows.clone()),
+        rows,
+        centralized,
+        robot_steps,
+        elapsed_s: elapsed,
+        robot_steps_per_s: robot_steps as f64 / elapsed.max(1e-9),
+        created_unix: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0),
+    })
+}
+
+fn central_accuracy(model: &LoadedModel, src: &MapSource, device: &Device) -> anyhow::Result<f64> {
+    let Net::Central(cnn) = &model.net else {
+        bail!("'{}' is not a central model", model.name)
+    };
+    let cfg = model.card.central.as_ref().expect("central card");
+    let mut correct = 0;
+    let mut start = 0;
+    while start < src.count {
+        let maps = src.chunk(start, 256)?;
+        let refs: Vec<&(MapImage, usize)> = maps.iter().collect();
+        correct += central_predict(cnn, cfg, &refs, device)
+            .iter()
+            .zip(maps.iter())
+            .filter(|(p, m)| **p == m.1)
+            .count();
+        start += 256;
+    }
+    Ok(pct(correct, src.count))
+}

@@ -1,0 +1,27 @@
+//! mapswarm — a team of simulated robots that classifies a map together, each robot seeing
+//! only a small patch of it and talking only to its neighbours (Liu et al., "Distributed Map
+//! Classification using Local Observations").
+//!
+//! Data flows one way (see `ARCHITECTURE.md`): a [`world::Dataset`] gives maps, the
+//! [`mission`] loop (Algorithm 2 of the paper) moves robots in a [`world`] and asks the
+//! [`brain`] for beliefs and goals, and yields one [`mission::Step`] per time step. Training,
+//! evaluation, recording, the REST API and the dashboard are consumers of that one loop.
+
+pub mod api;
+pub mod assets;
+pub mod bench;
+pub mod brain;
+pub mod eval;
+pub mod mission;
+pub mod record;
+pub mod train;
+pub mod world;
+
+/// Mixes a seed with a stream key (SplitMix64), so that every map of every mission gets its
+/// own independent random stream whatever batch it runs in.
+pub fn mix_seed(seed: u64, key: u64) -> u64 {
+    let mut z = seed ^ key.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(0x632B_E59B_D9B4_E019);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}

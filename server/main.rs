@@ -1,0 +1,541 @@
+//! The `mapswarm` command line: serve, train, eval, mission, dataset, recording, bench.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use burn::prelude::Device;
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use mapswarm::brain::{FusionKind, load_model};
+use mapswarm::eval::{EvalControl, EvalRequest, Experiment, run_eval};
+use mapswarm::mission::{MissionSettings, Removal, run_one};
+use mapswarm::train::{EpochStats, TrainOptions, TrainProgress, train_central, train_team};
+use mapswarm::world::{DatasetSpec, Split, open_dataset};
+
+#[derive(Parser)]
+#[command(name = "mapswarm", version, about = "A robot team that classifies a map from small local views")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the dashboard and REST API.
+    Serve(ServeArgs),
+    /// Train a model (offline) into a model directory.
+    Train(TrainArgs),
+    /// Run an experiment of the paper and write a report (JSON, CSV beside it).
+    Eval(EvalArgs),
+    /// Run one mission and print its outcome.
+    Mission(MissionArgs),
+    /// Look at a dataset.
+    #[command(subcommand)]
+    Dataset(DatasetCommand),
+    /// Look inside an .rrd recording (decoded with Rerun's reader).
+    #[command(subcommand)]
+    Recording(RecordingCommand),
+    /// Measure throughput, latency, memory and the CPU's matmul limit.
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    bind: String,
+    /// Where the SQLite database and recordings live.
+    #[arg(long, default_value = "mapswarm-data")]
+    data: PathBuf,
+    /// Folder of model directories (default: the shipped assets/models).
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Bearer token required for POST and DELETE (or MAPSWARM_TOKEN).
+    #[arg(long, env = "MAPSWARM_TOKEN")]
+    token: Option<String>,
+    /// Worker threads for missions and evaluations.
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    #[arg(long, default_value = "mnist")]
+    dataset: String,
+    #[arg(long, default_value_t = 5)]
+    robots: usize,
+    #[arg(long, default_value_t = 4)]
+    delta: usize,
+    #[arg(long, default_value_t = 12)]
+    horizon: usize,
+    /// View side p in map pixels (default per dataset).
+    #[arg(long)]
+    obs: Option<usize>,
+    /// Side the view is resized to for the encoders (default per dataset).
+    #[arg(long)]
+    encoder_size: Option<usize>,
+    #[arg(long)]
+    range: Option<f32>,
+    #[arg(long)]
+    speed: Option<f32>,
+    #[arg(long, default_value = "star", value_parser = ["star", "complete"])]
+    fusion: String,
+    /// Train the centralized full-image CNN instead of a team.
+    #[arg(long)]
+    central: bool,
+    #[arg(long, default_value_t = 6)]
+    epochs: usize,
+    /// Epochs of phase 1 (no communication) before phase 2.
+    #[arg(long, default_value_t = 3)]
+    phase1: usize,
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Use only the first N training maps.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Maps held out at the end of the training split for validation.
+    #[arg(long, default_value_t = 5000)]
+    validation: usize,
+    #[arg(long)]
+    resume: bool,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn list<T: std::str::FromStr>(s: &str) -> Result<Vec<T>, String> {
+    s.split(',')
+        .filter(|x| !x.is_empty())
+        .map(|x| x.trim().parse::<T>().map_err(|_| format!("'{x}' is not a number")))
+        .collect()
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    #[arg(long)]
+    model: PathBuf,
+    #[arg(long, default_value = "mnist")]
+    dataset: String,
+    #[arg(long, default_value = "test")]
+    split: String,
+    #[arg(long, default_value = "accuracy")]
+    experiment: String,
+    /// Team sizes, comma separated.
+    #[arg(long, default_value = "1,5,10")]
+    robots: String,
+    #[arg(long, default_value_t = 12)]
+    horizon: usize,
+    /// Number of seeds (seed-base, seed-base+1, …).
+    #[arg(long, default_value_t = 5)]
+    seeds: u64,
+    #[arg(long, default_value_t = 0)]
+    seed_base: u64,
+    #[arg(long)]
+    samples: Option<usize>,
+    /// First map index (55000 on the training split: its held-out validation maps).
+    #[arg(long, default_value_t = 0)]
+    offset: usize,
+    #[arg(long, default_value = "learned", value_parser = ["learned", "greedy", "sample", "random"])]
+    policy: String,
+    /// Other team models to run on the same rows (e.g. a Complete-⟨5⟩ model).
+    #[arg(long)]
+    compare: Vec<PathBuf>,
+    /// The centralized model for the full-image row.
+    #[arg(long)]
+    central: Option<PathBuf>,
+    /// Removal experiment: robots removed, comma separated.
+    #[arg(long, default_value = "")]
+    removed: String,
+    #[arg(long)]
+    removal_step: Option<usize>,
+    /// Horizon experiment: target accuracy, percent.
+    #[arg(long, default_value_t = 97.0)]
+    target: f64,
+    #[arg(long)]
+    delta: Option<usize>,
+    #[arg(long)]
+    range: Option<f32>,
+    #[arg(long)]
+    speed: Option<f32>,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct MissionArgs {
+    #[arg(long)]
+    model: PathBuf,
+    #[arg(long, default_value = "mnist")]
+    dataset: String,
+    #[arg(long, default_value = "test")]
+    split: String,
+    #[arg(long, default_value_t = 0)]
+    index: usize,
+    #[arg(long)]
+    robots: Option<usize>,
+    #[arg(long)]
+    horizon: Option<usize>,
+    #[arg(long)]
+    delta: Option<usize>,
+    #[arg(long)]
+    range: Option<f32>,
+    #[arg(long)]
+    speed: Option<f32>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value = "learned", value_parser = ["learned", "greedy", "sample", "random"])]
+    policy: String,
+    /// Remove robots mid-mission: STEP:COUNT, comma separated.
+    #[arg(long, default_value = "")]
+    remove: String,
+    /// Write a Rerun recording.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Print the result as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Write one map as PNG.
+    Preview {
+        #[arg(long)]
+        dataset: String,
+        #[arg(long, default_value = "test")]
+        split: String,
+        #[arg(long, default_value_t = 0)]
+        index: usize,
+        #[arg(long)]
+        no_clouds: bool,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Maps per class.
+    Stats {
+        #[arg(long)]
+        dataset: String,
+        #[arg(long, default_value = "test")]
+        split: String,
+    },
+}
+
+#[derive(Subcommand)]
+enum RecordingCommand {
+    /// Entities and steps of a recording.
+    Inspect { file: PathBuf },
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    #[arg(long, default_value = "bench.json")]
+    out: PathBuf,
+    /// The model to benchmark.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Smaller workloads (a quick look, not the reported figures).
+    #[arg(long)]
+    quick: bool,
+}
+
+struct BarProgress {
+    bar: Option<ProgressBar>,
+}
+
+impl TrainProgress for BarProgress {
+    fn batch(&mut self, epoch: usize, done: usize, total: usize, loss: f64, accuracy: f64) {
+        let bar = self.bar.get_or_insert_with(|| {
+            let b = ProgressBar::new(total as u64);
+            b.set_style(ProgressStyle::with_template("epoch {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}<{eta})").expect("template"));
+            b
+        });
+        bar.set_length(total as u64);
+        bar.set_prefix(format!("{}", epoch + 1));
+        bar.set_position(done as u64);
+        bar.set_message(format!("loss {loss:.4} acc {accuracy:.2}%"));
+    }
+    fn epoch(&mut self, s: &EpochStats) {
+        if let Some(b) = self.bar.take() {
+            b.finish_and_clear();
+        }
+        eprintln!(
+            "epoch {} (phase {}): loss {:.4}, train {:.2}%, validation {:.2}%, {:.0} s",
+            s.epoch, s.phase, s.loss, s.train_accuracy, s.validation_accuracy, s.seconds
+        );
+    }
+}
+
+fn command_line() -> String {
+    let mut args: Vec<String> = std::env::args().collect();
+    if let Some(first) = args.first_mut() {
+        *first = "mapswarm".into();
+    }
+    args.join(" ")
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Serve(a) => {
+            let rt = tokio::runtime::Runtime::new()?;
+            rt.block_on(mapswarm::api::serve(mapswarm::api::ServeOptions {
+                bind: a.bind,
+                data: a.data,
+                models: a.models.unwrap_or_else(mapswarm::assets::models_dir),
+                token: a.token.filter(|t| !t.is_empty()),
+                workers: a.workers.max(1),
+            }))
+        }
+        Command::Train(a) => {
+            let dataset: DatasetSpec = a.dataset.parse()?;
+            let (obs, enc, range, speed, grid) = dataset.world_defaults();
+            let opts = TrainOptions {
+                obs: a.obs.unwrap_or(obs),
+                encoder_size: a.encoder_size.unwrap_or(enc.min(a.obs.unwrap_or(obs))),
+                range: a.range.unwrap_or(range),
+                speed: a.speed.unwrap_or(speed),
+                goal_grid: grid,
+                dataset,
+                out: a.out,
+                robots: a.robots,
+                delta: a.delta,
+                horizon: a.horizon,
+                fusion: if a.fusion == "complete" {
+                    FusionKind::Complete
+                } else {
+                    FusionKind::Star
+                },
+                epochs: a.epochs,
+                phase1_epochs: a.phase1,
+                batch: a.batch,
+                lr: a.lr,
+                seed: a.seed,
+                limit: a.limit,
+                validation: a.validation,
+                resume: a.resume,
+                command: command_line(),
+            };
+            let mut progress = BarProgress { bar: None };
+            let card = if a.central {
+                train_central(&opts, &mut progress)?
+            } else {
+                train_team(&opts, &mut progress)?
+            };
+            eprintln!(
+                "trained {} in {:.0} s, validation accuracy {:.2}%",
+                opts.out.display(),
+                card.training.wall_seconds,
+                card.training.validation_accuracy.unwrap_or(0.0)
+            );
+            if !card.training.degree_histogram.is_empty() {
+                eprintln!("star degrees met in phase 2 (0..=δ): {:?}", card.training.degree_histogram);
+            }
+            Ok(())
+        }
+        Command::Eval(a) => {
+            let device = Device::flex();
+            let model = load_model(&a.model, &device)?;
+            let compare = a.compare.iter().map(|p| load_model(p, &device)).collect::<Result<Vec<_>, _>>()?;
+            let central = a.central.as_ref().map(|p| load_model(p, &device)).transpose()?;
+            let split: Split = a.split.parse()?;
+            let spec: DatasetSpec = a.dataset.parse()?;
+            let ds = open_dataset(&spec, split, &mapswarm::assets::assets_dir())?;
+            let req = EvalRequest {
+                experiment: a.experiment.parse::<Experiment>().map_err(anyhow::Error::msg)?,
+                dataset: spec.to_string(),
+                split,
+                robots: list(&a.robots).map_err(anyhow::Error::msg)?,
+                horizon: a.horizon,
+                seeds: (a.seed_base..a.seed_base + a.seeds).collect(),
+                samples: a.samples,
+                offset: a.offset,
+                policy: a.policy.parse().map_err(anyhow::Error::msg)?,
+                delta: a.delta,
+                range: a.range,
+                speed: a.speed,
+                removed: list(&a.removed).map_err(anyhow::Error::msg)?,
+                removal_step: a.removal_step,
+                target: a.target,
+            };
+            let bar = ProgressBar::new(1000);
+            bar.set_style(ProgressStyle::with_template("eval [{bar:30}] {percent}% ({elapsed}<{eta})").expect("template"));
+            let cancel = || false;
+            let progress = |f: f64| bar.set_position((f * 1000.0) as u64);
+            let report = run_eval(
+                &model,
+                &compare,
+                central.as_ref(),
+                ds.as_ref(),
+                &req,
+                &EvalControl {
+                    progress: &progress,
+                    cancel: &cancel,
+                },
+            )?;
+            bar.finish_and_clear();
+            std::fs::write(&a.out, serde_json::to_string_pretty(&report)? + "\n")
+                .with_context(|| format!("writing {}", a.out.display()))?;
+            let csv = a.out.with_extension("csv");
+            std::fs::write(&csv, report.to_csv())?;
+            print!("{}", report.to_csv());
+            eprintln!(
+                "{} robot-steps in {:.1} s ({:.0} robot-steps/s); wrote {} and {}",
+                report.robot_steps,
+                report.elapsed_s,
+                report.robot_steps_per_s,
+                a.out.display(),
+                csv.display()
+            );
+            Ok(())
+        }
+        Command::Mission(a) => {
+            let device = Device::flex();
+            let model = load_model(&a.model, &device)?;
+            let brain = model.brain().context("a mission needs a team model, not a central one")?;
+            let card = &model.card;
+            let spec: DatasetSpec = a.dataset.parse()?;
+            let ds = open_dataset(&spec, a.split.parse()?, &mapswarm::assets::assets_dir())?;
+            let sample = ds.get(a.index)?;
+            if ds.map_size() != (card.team.map_size[0], card.team.map_size[1]) {
+                bail!(
+                    "model {} flies over {:?} maps, dataset {} has {:?}",
+                    model.name,
+                    card.team.map_size,
+                    spec,
+                    ds.map_size()
+                );
+            }
+            let mut removals = Vec::new();
+            for part in a.remove.split(',').filter(|p| !p.is_empty()) {
+                let (step, count) = part.split_once(':').context("--remove takes STEP:COUNT")?;
+                removals.push(Removal {
+                    step: step.parse()?,
+                    count: count.parse()?,
+                });
+            }
+            let req_like = mapswarm::eval::EvalRequest {
+                experiment: Experiment::Accuracy,
+                dataset: spec.to_string(),
+                split: a.split.parse()?,
+                robots: vec![],
+                horizon: 0,
+                seeds: vec![],
+                samples: None,
+                offset: 0,
+                policy: a.policy.parse().map_err(anyhow::Error::msg)?,
+                delta: a.delta,
+                range: a.range,
+                speed: a.speed,
+                removed: vec![],
+                removal_step: None,
+                target: 0.0,
+            };
+            let mut s: MissionSettings = mapswarm::eval::settings_for(
+                &model,
+                &req_like,
+                a.robots.unwrap_or(card.team.robots),
+                a.horizon.unwrap_or(card.team.horizon),
+                a.seed,
+            );
+            s.removals = removals;
+            let grid = card.brain.as_ref().expect("team").goal_grid;
+            let mut recorder = match &a.record {
+                Some(p) => Some(mapswarm::record::Recorder::create(
+                    p,
+                    &format!("cli-{}", a.index),
+                    &sample.image,
+                    Some(sample.label),
+                )?),
+                None => None,
+            };
+            let mut record_err = None;
+            let result = run_one(brain, grid, &sample.image, sample.label, a.index as u64, &s, &device, &mut |step| {
+                if let Some(r) = recorder.as_mut() {
+                    if let Err(e) = r.step(step) {
+                        record_err = Some(e);
+                        return false;
+                    }
+                }
+                true
+            });
+            if let Some(e) = record_err {
+                return Err(e);
+            }
+            if let Some(r) = recorder {
+                r.finish()?;
+            }
+            if a.json {
+                let out = serde_json::json!({ "model": model.name, "dataset": spec.to_string(), "index": a.index, "settings": s, "result": result });
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            } else {
+                for (i, q) in result.final_beliefs.iter().enumerate() {
+                    match result.predictions[i] {
+                        Some(p) => println!("robot {i:>3}: predicts {p} ({:.1}%)", 100.0 * q[p]),
+                        None => println!("robot {i:>3}: removed"),
+                    }
+                }
+                println!(
+                    "team predicts {} ({}), truth {}: {}",
+                    result.prediction,
+                    ds.class_names()[result.prediction],
+                    result.truth,
+                    if result.correct { "correct" } else { "wrong" }
+                );
+            }
+            if let Some(p) = &a.record {
+                eprintln!("recording written to {} (open it with: rerun {})", p.display(), p.display());
+            }
+            Ok(())
+        }
+        Command::Dataset(DatasetCommand::Preview {
+            dataset,
+            split,
+            index,
+            no_clouds,
+            out,
+        }) => {
+            let mut spec: DatasetSpec = dataset.parse()?;
+            if no_clouds {
+                if let DatasetSpec::Campus { clouds } = &mut spec {
+                    *clouds = false;
+                }
+            }
+            let ds = open_dataset(&spec, split.parse()?, &mapswarm::assets::assets_dir())?;
+            let sample = ds.get(index)?;
+            std::fs::write(&out, sample.image.to_png()).with_context(|| format!("writing {}", out.display()))?;
+            eprintln!(
+                "{} {split} #{index}: class {} ({}), {}x{} written to {}",
+                spec,
+                sample.label,
+                ds.class_names()[sample.label],
+                sample.image.width,
+                sample.image.height,
+                out.display()
+            );
+            Ok(())
+        }
+        Command::Dataset(DatasetCommand::Stats { dataset, split }) => {
+            let spec: DatasetSpec = dataset.parse()?;
+            let ds = open_dataset(&spec, split.parse()?, &mapswarm::assets::assets_dir())?;
+            let mut counts = vec![0usize; ds.class_names().len()];
+            for i in 0..ds.len() {
+                counts[ds.label(i)?] += 1;
+            }
+            let (w, h) = ds.map_size();
+            println!("{spec} {split}: {} maps of {w}x{h}x{}", ds.len(), ds.channels());
+            for (name, c) in ds.class_names().iter().zip(counts) {
+                println!("{name}\t{c}");
+            }
+            Ok(())
+        }
+        Command::Recording(RecordingCommand::Inspect { file }) => {
+            let s = mapswarm::record::read_rrd(&file)?;
+            println!("{}", serde_json::to_string_pretty(&s)?);
+            Ok(())
+        }
+        Command::Bench(a) => mapswarm::bench::run_bench(a.model.as_deref(), a.quick, &a.out),
+    }
+}

@@ -1,0 +1,470 @@
+//! Algorithm 2 of the paper, written once: a batch of maps, `robots` robots on each, `horizon`
+//! steps. Each step every robot observes (V, G1), updates its memory (F), hears the
+//! neighbours of its star after the δ cap and fuses them (Algorithm 1), forms a belief (C),
+//! picks a goal (G2) and moves toward it. The loop yields one [`Step`] per map per time step
+//! to an observer — recording, live streaming, evaluation and persistence all consume that
+//! stream and none reaches back in — and, when training, keeps the tensors the losses need.
+//!
+//! Every network runs once per step over all `maps × robots` rows; `H_k` once per star degree.
+//! Each map has its own random stream, seeded by (`seed`, the map's key), so a mission's
+//! outcome does not depend on which batch it ran in.
+
+use burn::prelude::*;
+use burn::tensor::activation::{log_softmax, softmax};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::brain::{Brain, DegreeGroup};
+use crate::world::{CommGraph, MapImage, ViewSpec, complete_slots, crop_into, decompose, move_toward, start_positions, valid_box};
+
+/// How robots choose their goals.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Policy {
+    /// G2's most likely goal cell.
+    Greedy,
+    /// A uniformly random goal cell each step (the paper's "random actions" baseline).
+    Random,
+    /// A goal cell sampled from G2's distribution with the map's seeded stream, as in training.
+    Sample,
+    /// The policy missions and evaluations use by default (see [`Policy::LEARNED`]).
+    Learned,
+}
+
+impl Policy {
+    /// What `learned` means: sampling, as trained. Chosen on the 5,000 held-out validation
+    /// maps of the training split (docs/reports/validation-policy-*.json): sampled goals gave
+    /// 90.6 / 97.8 / 98.2 % for 1 / 5 / 10 robots, greedy ones 74.0 / 78.3 / 78.6 % — a greedy
+    /// robot keeps choosing the same cell and re-observes one patch.
+    pub const LEARNED: Policy = Policy::Sample;
+
+    fn resolved(self) -> Policy {
+        if self == Policy::Learned { Self::LEARNED } else { self }
+    }
+}
+
+impl std::str::FromStr for Policy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "learned" => Ok(Policy::Learned),
+            "greedy" => Ok(Policy::Greedy),
+            "sample" => Ok(Policy::Sample),
+            "random" => Ok(Policy::Random),
+            other => Err(format!("'{other}' is not learned, greedy, sample or random")),
+        }
+    }
+}
+
+/// Who hears whom.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Comm {
+    /// No communication (training phase 1, or a lone robot).
+    Off,
+    /// In-range neighbours, δ cap, star processors (the paper's method).
+    Star,
+    /// Complete-⟨N⟩ baseline: fixed slots for the first N−1 other robots, any range.
+    Complete,
+}
+
+/// `count` robots, chosen at random, leave the mission at the start of step `step`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Removal {
+    pub step: usize,
+    pub count: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MissionSettings {
+    pub robots: usize,
+    pub horizon: usize,
+    pub delta: usize,
+    pub range: f32,
+    pub speed: f32,
+    pub view: ViewSpec,
+    pub policy: Policy,
+    pub comm: Comm,
+    pub removals: Vec<Removal>,
+    pub seed: u64,
+}
+
+/// One map of a batch: its image, its true label, and the key of its random stream.
+#[derive(Clone, Copy)]
+pub struct MissionMap<'a> {
+    pub image: &'a MapImage,
+    pub label: usize,
+    pub key: u64,
+}
+
+/// What a mission looked like at one time step, on one map.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Step {
+    pub t: usize,
+    /// Centre of each robot's view when it observed at `t`, pixels.
+    pub positions: Vec<[f32; 2]>,
+    /// False once a robot was removed.
+    pub active: Vec<bool>,
+    /// Side of the square view (footprint), pixels.
+    pub view: usize,
+    /// Links after the δ cap, `[from, to]`: `to` listens to `from`.
+    pub links: Vec<[usize; 2]>,
+    /// Each robot's star: the robots it listens to.
+    pub stars: Vec<Vec<usize>>,
+    /// The goal each robot heads to after `t`, pixels.
+    pub goals: Vec<[f32; 2]>,
+    /// q(i, t) for each robot.
+    pub beliefs: Vec<Vec<f32>>,
+}
+
+/// What the loop returns for the whole batch.
+pub struct BatchOutcome {
+    /// Final beliefs q(i, T), `[maps][robots][classes]`.
+    pub final_beliefs: Vec<Vec<Vec<f32>>>,
+    /// Which robots were still in the mission at the end, `[maps][robots]`.
+    pub active: Vec<Vec<bool>>,
+    /// Steps run (less than the horizon if the observer stopped the mission).
+    pub steps: usize,
+    /// Star degree of each active robot at each step, counted 0..=δ.
+    pub degree_histogram: Vec<u64>,
+    /// Present when the loop ran in training mode.
+    pub train: Option<TrainTensors>,
+}
+
+/// The tensors training needs, one entry per step.
+pub struct TrainTensors {
+    /// `[rows, classes]` class logits at each step.
+    pub class_logits: Vec<Tensor<2>>,
+    /// `[rows]` log π(goal) of the chosen goal at each step that moved the robots.
+    pub log_probs: Vec<Tensor<1>>,
+    /// `[rows]` entropy of G2's distribution at those steps.
+    pub entropies: Vec<Tensor<1>>,
+}
+
+/// Observer of the step stream: `(map index in the batch, step)`; return `false` to stop.
+pub type Observer<'o> = &'o mut dyn FnMut(usize, &Step) -> bool;
+
+fn goal_of_cell(cell: usize, grid: [usize; 2], bounds: (f32, f32, f32, f32)) -> [f32; 2] {
+    let (cx, cy) = (cell % grid[0], cell / grid[0]);
+    [
+        bounds.0 + (cx as f32 + 0.5) * (bounds.2 - bounds.0) / grid[0] as f32,
+        bounds.1 + (cy as f32 + 0.5) * (bounds.3 - bounds.1) / grid[1] as f32,
+    ]
+}
+
+fn to_vec(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 tensor")
+}
+
+/// Runs the missions of a batch. `train` keeps the tensors for the losses (the brain must
+/// then be on an autodiff device).
+pub fn run_batch(
+    brain: &Brain,
+    goal_grid: [usize; 2],
+    maps: &[MissionMap],
+    s: &MissionSettings,
+    device: &Device,
+    train: bool,
+    mut observer: Option<Observer>,
+) -> BatchOutcome {
+    let (b, n, t_max) = (maps.len(), s.robots, s.horizon);
+    let rows = b * n;
+    let hidden = brain.hidden;
+    let e = s.view.encoder_size;
+    let ch = maps.first().map(|m| m.image.channels).unwrap_or(1);
+    let cells = goal_grid[0] * goal_grid[1];
+    let mut rngs: Vec<ChaCha8Rng> = maps
+        .iter()
+        .map(|m| ChaCha8Rng::seed_from_u64(crate::mix_seed(s.seed, m.key)))
+        .collect();
+    let bounds: Vec<_> = maps.iter().map(|m| valid_box(m.image.width, m.image.height, s.view.size)).collect();
+    let mut pos: Vec<Vec<[f32; 2]>> = maps
+        .iter()
+        .zip(rngs.iter_mut())
+        .map(|(m, rng)| start_positions(n, m.image.width, m.image.height, s.view.size, rng))
+        .collect();
+    let mut active = vec![vec![true; n]; b];
+    let mut m = Tensor::<2>::zeros([rows, hidden], device);
+    let mut w = Tensor::<2>::zeros([rows, hidden], device);
+    let mut views = vec![0.0f32; rows * ch * e * e];
+    let mut locs = vec![0.0f32; rows * 2];
+    let mut hist = vec![0u64; s.delta + 1];
+    let mut tensors = train.then(|| TrainTensors {
+        class_logits: Vec::new(),
+        log_probs: Vec::new(),
+        entropies: Vec::new(),
+    });
+    let mut final_beliefs = vec![vec![Vec::new(); n]; b];
+    let mut steps_run = 0;
+    let classes = brain.classifier.fc2.weight.dims()[1];
+
+    'steps: for t in 0..t_max {
+        for r in s.removals.iter().filter(|r| r.step == t) {
+            for (bi, rng) in rngs.iter_mut().enumerate() {
+                let mut alive: Vec<usize> = (0..n).filter(|&i| active[bi][i]).collect();
+                for _ in 0..r.count.min(alive.len().saturating_sub(1)) {
+                    let k = rng.gen_range(0..alive.len());
+                    active[bi][alive.swap_remove(k)] = false;
+                }
+            }
+        }
+        // Observe: O(i,t) and l(i,t) for every row.
+        let patch = ch * e * e;
+        for (bi, map) in maps.iter().enumerate() {
+            let (bx0, by0, bx1, by1) = bounds[bi];
+            for i in 0..n {
+                let r = bi * n + i;
+                crop_into(map.image, pos[bi][i], s.view, &mut views[r * patch..(r + 1) * patch]);
+                locs[r * 2] = 2.0 * (pos[bi][i][0] - bx0) / (bx1 - bx0).max(1.0) - 1.0;
+                locs[r * 2 + 1] = 2.0 * (pos[bi][i][1] - by0) / (by1 - by0).max(1.0) - 1.0;
+            }
+        }
+        let view_t = Tensor::<4>::from_data(TensorData::new(views.clone(), [rows, ch, e, e]), device);
+        let loc_t = Tensor::<2>::from_data(TensorData::new(locs.clone(), [rows, 2]), device);
+        let (m_obs, w_obs) = brain.observe(view_t, loc_t, m, w); // [rows, hidden] each
+
+        // Communicate: capped graph, star decomposition, fusion.
+        let mut star_lists: Vec<Vec<Vec<usize>>> = vec![vec![Vec::new(); n]; b];
+        let m_hat = match s.comm {
+            Comm::Off => m_obs,
+            Comm::Star => {
+                let mut groups: Vec<DegreeGroup> = (1..=s.delta)
+                    .map(|degree| DegreeGroup {
+                        degree,
+                        rows: Vec::new(),
+                        neighbours: Vec::new(),
+                    })
+                    .collect();
+                for bi in 0..b {
+                    let graph = CommGraph::within_range(&pos[bi], &active[bi], s.range).cap_degree(s.delta, &mut rngs[bi]);
+                    for star in decompose(&graph) {
+                        if active[bi][star.center] {
+                            hist[star.degree().min(s.delta)] += 1;
+                        }
+                        let k = star.degree();
+                        if k > 0 {
+                            let g = &mut groups[k - 1];
+                            g.rows.push((bi * n + star.center) as i64);
+                            g.neighbours.extend(star.leaves.iter().map(|&j| (bi * n + j) as i64));
+                        }
+                        star_lists[bi][star.center] = star.leaves;
+                    }
+                }
+                groups.retain(|g| !g.rows.is_empty());
+                brain.stars.fuse(m_obs, w_obs.clone(), &groups)
+            }
+            Comm::Complete => {
+                let fusion = brain.complete.as_ref().expect("Comm::Complete needs a Complete-⟨N⟩ model");
+                let mut slots = Vec::with_capacity(rows * fusion.slots);
+                for bi in 0..b {
+                    for (i, list) in complete_slots(&active[bi], fusion.slots).into_iter().enumerate() {
+                        star_lists[bi][i] = list.iter().flatten().copied().collect();
+                        hist[star_lists[bi][i].len().min(s.delta)] += 1;
+                        slots.extend(list.iter().map(|j| j.map(|j| (bi * n + j) as i64).unwrap_or(-1)));
+                    }
+                }
+                fusion.fuse(m_obs, w_obs.clone(), &slots)
+            }
+        };
+        if s.comm == Comm::Off {
+            for bi in 0..b {
+                hist[0] += active[bi].iter().filter(|a| **a).count() as u64;
+            }
+        }
+        m = m_hat.clone();
+        w = w_obs;
+
+        // Belief q(i,t): every step when someone watches or learns from it, else only at T.
+        let last = t + 1 == t_max;
+        let beliefs: Option<Vec<f32>> = if last || observer.is_some() || train {
+            let logits = brain.class_logits(m_hat.clone()); // [rows, classes]
+            let q = to_vec(softmax(logits.clone().detach(), 1));
+            if let Some(tt) = tensors.as_mut() {
+                tt.class_logits.push(logits);
+            }
+            Some(q)
+        } else {
+            None
+        };
+
+        // Goals g(i,t) = G2(û(i,t)).
+        let policy = s.policy.resolved();
+        let chosen: Vec<usize> = match policy {
+            Policy::Random => (0..rows).map(|r| rngs[r / n].gen_range(0..cells)).collect(),
+            Policy::Greedy | Policy::Sample | Policy::Learned => {
+                let logits = brain.goal_logits(m_hat); // [rows, cells]
+                let logp = log_softmax(logits, 1); // [rows, cells]
+                let probs = to_vec(logp.clone().detach().exp());
+                let chosen: Vec<usize> = (0..rows)
+                    .map(|r| {
+                        let p = &probs[r * cells..(r + 1) * cells];
+                        if policy == Policy::Greedy {
+                            p.iter().enumerate().fold(0, |best, (k, v)| if *v > p[best] { k } else { best })
+                        } else {
+                            let mut u: f32 = rngs[r / n].r#gen();
+                            p.iter()
+                                .position(|v| {
+                                    u -= v;
+                                    u <= 0.0
+                                })
+                                .unwrap_or(cells - 1)
+                        }
+                    })
+                    .collect();
+                if let (Some(tt), false) = (tensors.as_mut(), last) {
+                    let idx: Vec<i64> = chosen.iter().map(|&c| c as i64).collect();
+                    let idx = Tensor::<2, Int>::from_data(TensorData::new(idx, [rows, 1]), device);
+                    tt.log_probs.push(logp.clone().gather(1, idx).reshape([rows]));
+                    let ent: Tensor<1> = (logp.clone().exp() * logp).sum_dim(1).neg().reshape([rows]);
+                    tt.entropies.push(ent);
+                }
+                chosen
+            }
+        };
+
+        for bi in 0..b {
+            let goals: Vec<[f32; 2]> = (0..n).map(|i| goal_of_cell(chosen[bi * n + i], goal_grid, bounds[bi])).collect();
+            let q = beliefs.as_ref();
+            if let Some(obs) = observer.as_mut() {
+                let step = Step {
+                    t,
+                    positions: pos[bi].clone(),
+                    active: active[bi].clone(),
+                    view: s.view.size,
+                    links: star_lists[bi]
+                        .iter()
+                        .enumerate()
+                        .flat_map(|(to, leaves)| leaves.iter().map(move |&from| [from, to]))
+                        .collect(),
+                    stars: star_lists[bi].clone(),
+                    goals: goals.clone(),
+                    beliefs: (0..n)
+                        .map(|i| {
+                            q.map(|q| q[(bi * n + i) * classes..(bi * n + i + 1) * classes].to_vec())
+                                .unwrap_or_default()
+                        })
+                        .collect(),
+                };
+                if !obs(bi, &step) {
+                    steps_run = t + 1;
+                    if let Some(q) = q {
+                        fill_final(&mut final_beliefs, q, n, classes);
+                    }
+                    break 'steps;
+                }
+            }
+            if last {
+                if let Some(q) = q {
+                    for i in 0..n {
+                        final_beliefs[bi][i] = q[(bi * n + i) * classes..(bi * n + i + 1) * classes].to_vec();
+                    }
+                }
+            }
+            for i in 0..n {
+                if active[bi][i] {
+                    pos[bi][i] = move_toward(pos[bi][i], goals[i], s.speed, bounds[bi]);
+                }
+            }
+        }
+        steps_run = t + 1;
+    }
+    BatchOutcome {
+        final_beliefs,
+        active,
+        steps: steps_run,
+        degree_histogram: hist,
+        train: tensors,
+    }
+}
+
+fn fill_final(out: &mut [Vec<Vec<f32>>], q: &[f32], n: usize, classes: usize) {
+    for (bi, robots) in out.iter_mut().enumerate() {
+        for (i, belief) in robots.iter_mut().enumerate() {
+            *belief = q[(bi * n + i) * classes..(bi * n + i + 1) * classes].to_vec();
+        }
+    }
+}
+
+/// argmax of a belief vector.
+pub fn argmax(q: &[f32]) -> usize {
+    q.iter().enumerate().fold(0, |best, (k, v)| if *v > q[best] { k } else { best })
+}
+
+/// Mean belief of the active robots: the team's answer.
+pub fn team_belief(beliefs: &[Vec<f32>], active: &[bool]) -> Vec<f32> {
+    let classes = beliefs.iter().map(|b| b.len()).max().unwrap_or(0);
+    let mut mean = vec![0.0; classes];
+    let mut count = 0.0;
+    for (q, _) in beliefs.iter().zip(active).filter(|(q, a)| **a && q.len() == classes) {
+        for (m, v) in mean.iter_mut().zip(q) {
+            *m += v;
+        }
+        count += 1.0;
+    }
+    if count > 0.0 {
+        mean.iter_mut().for_each(|m| *m /= count);
+    }
+    mean
+}
+
+/// The outcome of one mission, as the CLI prints it and the API returns it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MissionResult {
+    pub steps: usize,
+    /// q(i, T) of every robot (empty for a removed robot).
+    pub final_beliefs: Vec<Vec<f32>>,
+    pub active: Vec<bool>,
+    /// Each active robot's own prediction argmax q(i, T).
+    pub predictions: Vec<Option<usize>>,
+    pub team_belief: Vec<f32>,
+    pub prediction: usize,
+    pub truth: usize,
+    pub correct: bool,
+    /// Share of active robots whose own prediction is right.
+    pub robot_accuracy: f64,
+}
+
+/// One mission on one map: the batch loop with a batch of one. `observer` sees each step
+/// and may stop the mission by returning `false` (cancellation).
+#[allow(clippy::too_many_arguments)]
+pub fn run_one(
+    brain: &Brain,
+    goal_grid: [usize; 2],
+    map: &MapImage,
+    truth: usize,
+    key: u64,
+    s: &MissionSettings,
+    device: &Device,
+    observer: &mut dyn FnMut(&Step) -> bool,
+) -> MissionResult {
+    let maps = [MissionMap {
+        image: map,
+        label: truth,
+        key,
+    }];
+    let mut obs = |_: usize, step: &Step| observer(step);
+    let out = run_batch(brain, goal_grid, &maps, s, device, false, Some(&mut obs));
+    let beliefs = out.final_beliefs.into_iter().next().unwrap_or_default();
+    let active = out.active.into_iter().next().unwrap_or_default();
+    let predictions: Vec<Option<usize>> = beliefs
+        .iter()
+        .zip(&active)
+        .map(|(q, a)| (*a && !q.is_empty()).then(|| argmax(q)))
+        .collect();
+    let live = predictions.iter().flatten().count();
+    let right = predictions.iter().flatten().filter(|p| **p == truth).count();
+    let team = team_belief(&beliefs, &active);
+    let prediction = argmax(&team);
+    MissionResult {
+        steps: out.steps,
+        final_beliefs: beliefs,
+        active,
+        predictions,
+        prediction,
+        truth,
+        correct: prediction == truth && !team.is_empty(),
+        team_belief: team,
+        robot_accuracy: if live == 0 { 0.0 } else { right as f64 / live as f64 },
+    }
+}

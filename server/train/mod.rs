@@ -1,0 +1,384 @@
+//! Offline training (section VI-B of the paper). A team model trains in two phases:
+//! phase 1 with communication off, so that each robot learns to look and classify alone;
+//! phase 2 with the star library (or the Complete-⟨N⟩ fusion) switched on, all weights
+//! training. The loss is the cross-entropy of the beliefs (every step, and the final one
+//! again) plus REINFORCE for G2's goals: reward `J = −CE(q(i,T))` averaged over the map's
+//! robots (the paper's J), baseline the batch mean, an entropy bonus. Adam throughout.
+//!
+//! Rollouts are the one mission loop ([`crate::mission::run_batch`]) in training mode.
+//! The last `validation` maps of the training split are held out and scored after every
+//! epoch; the test split is never touched here.
+
+mod central;
+
+pub use central::{central_input, central_predict, train_central};
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use burn::grad_clipping::GradientClippingConfig;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use burn::tensor::activation::log_softmax;
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::brain::{Brain, BrainConfig, FusionKind, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_model};
+use crate::mission::{Comm, MissionMap, MissionSettings, Policy, argmax, run_batch};
+use crate::world::{Dataset, DatasetSpec, MapImage, Split, ViewSpec, open_dataset};
+
+/// Everything `mapswarm train` takes.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub dataset: DatasetSpec,
+    pub out: PathBuf,
+    pub robots: usize,
+    pub delta: usize,
+    pub horizon: usize,
+    /// View side p in map pixels.
+    pub obs: usize,
+    /// Side the view is resized to for the encoders.
+    pub encoder_size: usize,
+    pub range: f32,
+    pub speed: f32,
+    pub goal_grid: [usize; 2],
+    pub fusion: FusionKind,
+    pub epochs: usize,
+    pub phase1_epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub seed: u64,
+    /// Use only the first `limit` training maps (smoke tests).
+    pub limit: Option<usize>,
+    /// Held-out maps at the end of the training split.
+    pub validation: usize,
+    pub resume: bool,
+    /// The command line, recorded in config.json.
+    pub command: String,
+}
+
+impl DatasetSpec {
+    /// Defaults the paper leaves open, per dataset: (view p, encoder side, range, speed, goal grid).
+    pub fn world_defaults(&self) -> (usize, usize, f32, f32, [usize; 2]) {
+        match self {
+            // 4×4 of 28×28 (2.04 %). Range 10 px: with 5 robots starting uniformly at random,
+            // every star degree 0..4 occurs in training; speed 6 px lets a robot cross the
+            // digit in a few steps; goals on a 7×7 grid.
+            DatasetSpec::Mnist => (4, 4, 10.0, 6.0, [7, 7]),
+            // 64×64 of 1024×768 (0.52 %), seen at 16×16. Range 480 px as in the paper.
+            DatasetSpec::Campus { .. } => (64, 16, 480.0, 96.0, [8, 6]),
+            DatasetSpec::Folder(_) => (32, 16, 160.0, 32.0, [8, 8]),
+        }
+    }
+}
+
+/// A per-epoch line of training.csv.
+#[derive(Clone, Debug, Serialize)]
+pub struct EpochStats {
+    pub epoch: usize,
+    pub phase: usize,
+    pub loss: f64,
+    pub train_accuracy: f64,
+    pub validation_accuracy: f64,
+    pub seconds: f64,
+}
+
+/// Progress callbacks (the CLI draws a bar; tests stay quiet).
+pub trait TrainProgress {
+    fn batch(&mut self, _epoch: usize, _done: usize, _total: usize, _loss: f64, _accuracy: f64) {}
+    fn epoch(&mut self, _stats: &EpochStats) {}
+}
+
+/// No output.
+pub struct Quiet;
+impl TrainProgress for Quiet {}
+
+/// Loads maps `indices` of a dataset into memory.
+pub fn load_maps(ds: &dyn Dataset, indices: &[usize]) -> anyhow::Result<Vec<(MapImage, usize)>> {
+    indices
+        .iter()
+        .map(|&i| ds.get(i).map(|s| (s.image, s.label)).map_err(anyhow::Error::from))
+        .collect()
+}
+
+pub fn adam(lr_clip: f32) -> ModuleOptimizer {
+    AdamConfig::new()
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(lr_clip)))
+        .init()
+}
+
+/// Accuracy (%) of the team on `maps`, every robot's final prediction counted.
+pub fn team_accuracy(brain: &Brain, grid: [usize; 2], maps: &[(MapImage, usize)], s: &MissionSettings, device: &Device) -> f64 {
+    let chunk = (1024 / s.robots.max(1)).max(1);
+    let (mut correct, mut total) = (0usize, 0usize);
+    for (c, batch) in maps.chunks(chunk).enumerate() {
+        let mm: Vec<MissionMap> = batch
+            .iter()
+            .enumerate()
+            .map(|(k, (img, label))| MissionMap {
+                image: img,
+                label: *label,
+                key: (c * chunk + k) as u64,
+            })
+            .collect();
+        let out = run_batch(brain, grid, &mm, s, device, false, None);
+        for (bi, map) in mm.iter().enumerate() {
+            for (q, a) in out.final_beliefs[bi].iter().zip(&out.active[bi]) {
+                if *a {
+                    total += 1;
+                    correct += (argmax(q) == map.label) as usize;
+                }
+            }
+        }
+    }
+    100.0 * correct as f64 / total.max(1) as f64
+}
+
+/// Trains a team model into `opts.out`. Returns the final card.
+pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyhow::Result<ModelCard> {
+    if opts.robots == 0 || opts.horizon == 0 || opts.batch == 0 || opts.delta == 0 {
+        bail!("robots, horizon, batch and delta must be at least 1");
+    }
+    let assets = crate::assets::assets_dir();
+    let ds = open_dataset(&opts.dataset, Split::Train, &assets)?;
+    let (mw, mh) = ds.map_size();
+    let n_total = opts.limit.unwrap_or(ds.len()).min(ds.len());
+    if n_total <= opts.validation {
+        bail!(
+            "{n_total} training maps leave none after holding out {} for validation",
+            opts.validation
+        );
+    }
+    let train_idx: Vec<usize> = (0..n_total - opts.validation).collect();
+    let val_idx: Vec<usize> = (n_total - opts.validation..n_total).collect();
+    eprintln!(
+        "loading {} training and {} validation maps of {}",
+        train_idx.len(),
+        val_idx.len(),
+        ds.name()
+    );
+    let train_maps = load_maps(ds.as_ref(), &train_idx)?;
+    let val_maps = load_maps(ds.as_ref(), &val_idx)?;
+
+    let view = ViewSpec {
+        size: opts.obs,
+        encoder_size: opts.encoder_size,
+    };
+    let brain_cfg = BrainConfig::new(
+        opts.encoder_size,
+        ds.channels(),
+        ds.class_names().len(),
+        opts.delta,
+        opts.goal_grid,
+        opts.fusion,
+    )
+    .with_complete_slots(opts.robots.saturating_sub(1).max(1));
+    let device = Device::flex();
+    device.seed(opts.seed);
+    let ad = device.clone().autodiff();
+    let mut brain = brain_cfg.init(&ad);
+    let mut optim = adam(5.0);
+    let ckpt = opts.out.join("checkpoint");
+    let mut record = TrainingRecord {
+        command: opts.command.clone(),
+        seed: opts.seed,
+        epochs: opts.epochs,
+        phase1_epochs: opts.phase1_epochs,
+        batch: opts.batch,
+        lr: opts.lr,
+        train_maps: train_maps.len(),
+        validation_maps: val_maps.len(),
+        degree_histogram: vec![0; opts.delta + 1],
+        ..Default::default()
+    };
+    if opts.resume && ckpt.join("model.bpk").is_file() {
+        let card = crate::brain::read_card(&opts.out)?;
+        brain = brain.load_file(ckpt.join("model.bpk"));
+        optim = optim.load(ckpt.join("optim.bpk")).context("loading the optimizer checkpoint")?;
+        record.epochs_done = card.training.epochs_done;
+        record.wall_seconds = card.training.wall_seconds;
+        record.degree_histogram = card.training.degree_histogram.clone();
+        eprintln!("resuming after epoch {}", record.epochs_done);
+    } else {
+        std::fs::create_dir_all(&opts.out)?;
+        std::fs::write(
+            opts.out.join("training.csv"),
+            "epoch,phase,loss,train_accuracy,validation_accuracy,seconds\n",
+        )?;
+    }
+    let team = TeamSettings {
+        robots: opts.robots,
+        delta: opts.delta,
+        horizon: opts.horizon,
+        view,
+        range: opts.range,
+        speed: opts.speed,
+        map_size: [mw, mh],
+    };
+    let mut card = ModelCard {
+        kind: ModelKind::Team,
+        dataset: opts.dataset.to_string(),
+        classes: ds.class_names().to_vec(),
+        brain: Some(brain_cfg.clone()),
+        central: None,
+        team: team.clone(),
+        training: record.clone(),
+    };
+    let fused = match opts.fusion {
+        FusionKind::Star => Comm::Star,
+        FusionKind::Complete => Comm::Complete,
+    };
+    for epoch in record.epochs_done..opts.epochs {
+        let started = Instant::now();
+        let phase = if epoch < opts.phase1_epochs { 1 } else { 2 };
+        let comm = if phase == 1 { Comm::Off } else { fused };
+        let mut order: Vec<usize> = (0..train_maps.len()).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(crate::mix_seed(opts.seed, epoch as u64)));
+        let batches = order.len().div_ceil(opts.batch);
+        let (mut loss_sum, mut correct, mut seen) = (0.0, 0usize, 0usize);
+        for (k, chunk) in order.chunks(opts.batch).enumerate() {
+            let maps: Vec<MissionMap> = chunk
+                .iter()
+                .map(|&i| MissionMap {
+                    image: &train_maps[i].0,
+                    label: train_maps[i].1,
+                    key: (epoch * 10_000_000 + i) as u64,
+                })
+                .collect();
+            let s = MissionSettings {
+                robots: opts.robots,
+                horizon: opts.horizon,
+                delta: opts.delta,
+                range: opts.range,
+                speed: opts.speed,
+                view,
+                policy: Policy::Sample,
+                comm,
+                removals: vec![],
+                seed: opts.seed,
+            };
+            let (loss, acc, hist) = train_step(&mut brain, &mut optim, opts, &maps, &s, &ad);
+            if phase == 2 {
+                for (h, v) in record.degree_histogram.iter_mut().zip(hist) {
+                    *h += v;
+                }
+            }
+            loss_sum += loss * chunk.len() as f64;
+            correct += (acc * (chunk.len() * opts.robots) as f64).round() as usize;
+            seen += chunk.len();
+            progress.batch(
+                epoch,
+                k + 1,
+                batches,
+                loss_sum / seen as f64,
+                100.0 * correct as f64 / (seen * opts.robots) as f64,
+            );
+        }
+        let val_settings = MissionSettings {
+            robots: opts.robots,
+            horizon: opts.horizon,
+            delta: opts.delta,
+            range: opts.range,
+            speed: opts.speed,
+            view,
+            policy: Policy::Learned,
+            comm,
+            removals: vec![],
+            seed: opts.seed,
+        };
+        let valid = brain.valid();
+        let val_acc = team_accuracy(&valid, opts.goal_grid, &val_maps, &val_settings, &device);
+        let stats = EpochStats {
+            epoch: epoch + 1,
+            phase,
+            loss: loss_sum / seen.max(1) as f64,
+            train_accuracy: 100.0 * correct as f64 / (seen * opts.robots).max(1) as f64,
+            validation_accuracy: val_acc,
+            seconds: started.elapsed().as_secs_f64(),
+        };
+        progress.epoch(&stats);
+        let mut csv = std::fs::OpenOptions::new().append(true).open(opts.out.join("training.csv"))?;
+        writeln!(
+            csv,
+            "{},{},{:.5},{:.3},{:.3},{:.1}",
+            stats.epoch, stats.phase, stats.loss, stats.train_accuracy, stats.validation_accuracy, stats.seconds
+        )?;
+        record.epochs_done = epoch + 1;
+        record.wall_seconds += stats.seconds;
+        record.validation_accuracy = Some(val_acc);
+        card.training = record.clone();
+        save_model(&opts.out, &card, &Net::Team(brain.clone()))?;
+        std::fs::create_dir_all(&ckpt)?;
+        brain
+            .clone()
+            .save_file(ckpt.join("model.bpk"))
+            .map_err(|e| anyhow::anyhow!("saving checkpoint: {e}"))?;
+        optim
+            .save(ckpt.join("optim.bpk"))
+            .map_err(|e| anyhow::anyhow!("saving optimizer: {e}"))?;
+    }
+    Ok(card)
+}
+
+/// Cross-entropy `[rows]` of logits against targets.
+fn cross_entropy(logits: Tensor<2>, targets: &Tensor<2, Int>) -> Tensor<1> {
+    let rows = logits.dims()[0];
+    log_softmax(logits, 1).gather(1, targets.clone()).neg().reshape([rows])
+}
+
+/// One optimisation step on one batch of maps; returns (loss, final accuracy, degree histogram).
+/// `brain` must live on an autodiff device.
+pub fn train_step(
+    brain: &mut Brain,
+    optim: &mut ModuleOptimizer,
+    opts: &TrainOptions,
+    maps: &[MissionMap],
+    s: &MissionSettings,
+    device: &Device,
+) -> (f64, f64, Vec<u64>) {
+    let n = s.robots;
+    let rows = maps.len() * n;
+    let out = run_batch(brain, opts.goal_grid, maps, s, device, true, None);
+    let tt = out.train.expect("training mode keeps tensors");
+    let labels: Vec<i64> = maps.iter().flat_map(|m| std::iter::repeat_n(m.label as i64, n)).collect();
+    let targets = Tensor::<2, Int>::from_data(TensorData::new(labels, [rows, 1]), device);
+    let steps = tt.class_logits.len();
+    let ce: Vec<Tensor<1>> = tt.class_logits.into_iter().map(|l| cross_entropy(l, &targets)).collect();
+    let final_ce = ce[steps - 1].clone();
+    let mean_ce = Tensor::stack::<2>(ce, 0).mean(); // over steps and rows
+    let cls_loss = (mean_ce + final_ce.clone().mean()) * 0.5;
+
+    // REINFORCE: per-map reward J_b = mean_i −CE_i(T), baseline the batch mean.
+    let final_ce_host: Vec<f32> = final_ce.detach().into_data().convert::<f32>().try_to_vec().expect("f32");
+    let rewards: Vec<f32> = final_ce_host.chunks(n).map(|c| -c.iter().sum::<f32>() / n as f32).collect();
+    let mean_r = rewards.iter().sum::<f32>() / rewards.len() as f32;
+    let std_r = (rewards.iter().map(|r| (r - mean_r).powi(2)).sum::<f32>() / rewards.len() as f32).sqrt() + 1e-3;
+    let adv: Vec<f32> = rewards.iter().flat_map(|r| std::iter::repeat_n((r - mean_r) / std_r, n)).collect();
+    let mut loss = cls_loss.clone();
+    if !tt.log_probs.is_empty() {
+        let adv = Tensor::<1>::from_data(TensorData::new(adv, [rows]), device);
+        let lp: Tensor<1> = Tensor::stack::<2>(tt.log_probs, 0).sum_dim(0).reshape([rows]); // [rows]
+        let pg = (lp * adv).mean().neg() / (steps as f32);
+        let ent = Tensor::stack::<2>(tt.entropies, 0).mean();
+        loss = loss + pg - ent * 0.01;
+    }
+    let value: f64 = cls_loss.clone().into_scalar::<f32>() as f64;
+    let grads = GradientsParams::from_grads(loss.backward(), &*brain);
+    *brain = optim.step(opts.lr, brain.clone(), grads);
+    let correct = out
+        .final_beliefs
+        .iter()
+        .zip(maps)
+        .map(|(qs, m)| qs.iter().filter(|q| argmax(q) == m.label).count())
+        .sum::<usize>();
+    (value, correct as f64 / rows as f64, out.degree_histogram)
+}
+
+/// The folder training writes into for a given name under `models/`.
+pub fn default_out(name: &str) -> PathBuf {
+    Path::new("models").join(name)
+}

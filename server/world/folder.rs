@@ -1,0 +1,122 @@
+//! A folder of user images in the torchvision ImageFolder layout, `root/<class>/*.png|jpg`,
+//! either with `train/` and `test/` sub-roots or split 80/20 by a seeded shuffle. Every map
+//! is resized to the size of the first image so that one model can fly over all of them.
+
+use std::path::{Path, PathBuf};
+
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+
+use super::{Dataset, MapImage, Sample, Split, WorldError};
+
+pub struct FolderDataset {
+    name: String,
+    classes: Vec<String>,
+    files: Vec<(PathBuf, usize)>,
+    size: (usize, usize),
+}
+
+fn list_classes(root: &Path) -> Result<Vec<(String, Vec<PathBuf>)>, WorldError> {
+    let io = |e: std::io::Error| WorldError::Io(format!("{}: {e}", root.display()));
+    let mut classes = Vec::new();
+    for entry in std::fs::read_dir(root).map_err(io)? {
+        let entry = entry.map_err(io)?;
+        if !entry.path().is_dir() {
+            continue;
+        }
+        let mut files: Vec<PathBuf> = std::fs::read_dir(entry.path())
+            .map_err(io)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                matches!(
+                    p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
+                    Some("png" | "jpg" | "jpeg")
+                )
+            })
+            .collect();
+        files.sort();
+        classes.push((entry.file_name().to_string_lossy().to_string(), files));
+    }
+    classes.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(classes)
+}
+
+impl FolderDataset {
+    pub fn open(root: &Path, split: Split, seed: u64) -> Result<Self, WorldError> {
+        let has_splits = root.join("train").is_dir() && root.join("test").is_dir();
+        let classes = if has_splits {
+            list_classes(&root.join(split.to_string()))?
+        } else {
+            list_classes(root)?
+        };
+        if classes.is_empty() {
+            return Err(WorldError::Io(format!("{}: no class folders with images", root.display())));
+        }
+        let mut files = Vec::new();
+        for (label, (_, paths)) in classes.iter().enumerate() {
+            let mut paths = paths.clone();
+            if !has_splits {
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(crate::mix_seed(seed, label as u64));
+                paths.shuffle(&mut rng);
+                let cut = (paths.len() * 4).div_ceil(5);
+                paths = match split {
+                    Split::Train => paths[..cut].to_vec(),
+                    Split::Test => paths[cut..].to_vec(),
+                };
+            }
+            files.extend(paths.into_iter().map(|p| (p, label)));
+        }
+        if files.is_empty() {
+            return Err(WorldError::Io(format!("{}: no images in the {split} split", root.display())));
+        }
+        let first = load(&files[0].0)?;
+        Ok(Self {
+            name: format!("folder:{}", root.display()),
+            classes: classes.into_iter().map(|c| c.0).collect(),
+            size: (first.width, first.height),
+            files,
+        })
+    }
+}
+
+fn load(path: &Path) -> Result<MapImage, WorldError> {
+    let bytes = std::fs::read(path).map_err(|e| WorldError::Io(format!("{}: {e}", path.display())))?;
+    MapImage::decode(&bytes, 3).map_err(|e| WorldError::Corrupt {
+        file: path.display().to_string(),
+        reason: e.to_string(),
+    })
+}
+
+impl Dataset for FolderDataset {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+    fn len(&self) -> usize {
+        self.files.len()
+    }
+    fn class_names(&self) -> &[String] {
+        &self.classes
+    }
+    fn map_size(&self) -> (usize, usize) {
+        self.size
+    }
+    fn channels(&self) -> usize {
+        3
+    }
+    fn get(&self, index: usize) -> Result<Sample, WorldError> {
+        let (path, label) = self
+            .files
+            .get(index)
+            .ok_or(WorldError::IndexOutOfRange { index, len: self.len() })?;
+        Ok(Sample {
+            image: load(path)?.resized(self.size.0, self.size.1),
+            label: *label,
+        })
+    }
+    fn label(&self, index: usize) -> Result<usize, WorldError> {
+        self.files
+            .get(index)
+            .map(|f| f.1)
+            .ok_or(WorldError::IndexOutOfRange { index, len: self.len() })
+    }
+}

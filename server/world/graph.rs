@@ -1,0 +1,131 @@
+//! Who talks to whom. [`CommGraph`] is the undirected graph of active robots within range
+//! `r`; [`CommGraph::cap_degree`] applies the paper's Remark 1 (each robot listens to at most
+//! δ in-range neighbours, chosen uniformly at random with a seeded RNG), giving a
+//! [`CappedGraph`] of directed links `j → i`; [`decompose`] splits it into one directed star
+//! per robot (eq. 1, `G = ∪ S_{d_i}`), whose degree picks the message processor `H_{d_i}`.
+
+use std::collections::BTreeSet;
+
+use rand::Rng;
+use rand::seq::SliceRandom;
+
+/// Undirected communication graph among the active robots.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CommGraph {
+    /// `neighbours[i]`: robots within range of `i`, ascending.
+    pub neighbours: Vec<Vec<usize>>,
+}
+
+/// Directed links after the δ cap: `(from, to)` means `to` listens to `from`.
+#[derive(Clone, Debug, PartialEq, Eq, Default)]
+pub struct CappedGraph {
+    pub n: usize,
+    pub links: BTreeSet<(usize, usize)>,
+}
+
+/// The star of robot `center`: the neighbours it listens to, each edge pointing at it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Star {
+    pub center: usize,
+    pub leaves: Vec<usize>,
+}
+
+impl Star {
+    pub fn degree(&self) -> usize {
+        self.leaves.len()
+    }
+}
+
+impl CommGraph {
+    /// Robots within `range` of each other (Euclidean, centre to centre); inactive robots
+    /// (removed from the mission) have no links.
+    pub fn within_range(positions: &[[f32; 2]], active: &[bool], range: f32) -> Self {
+        let n = positions.len();
+        let r2 = range * range;
+        let mut neighbours = vec![Vec::new(); n];
+        for i in 0..n {
+            if !active[i] {
+                continue;
+            }
+            for j in (i + 1)..n {
+                if !active[j] {
+                    continue;
+                }
+                let (dx, dy) = (positions[i][0] - positions[j][0], positions[i][1] - positions[j][1]);
+                if dx * dx + dy * dy <= r2 {
+                    neighbours[i].push(j);
+                    neighbours[j].push(i);
+                }
+            }
+        }
+        for list in &mut neighbours {
+            list.sort_unstable();
+        }
+        Self { neighbours }
+    }
+
+    /// Each robot keeps at most `delta` of its neighbours, chosen uniformly at random; the
+    /// chosen ones stay in ascending order (the fusion is order-invariant anyway).
+    pub fn cap_degree(&self, delta: usize, rng: &mut impl Rng) -> CappedGraph {
+        let mut links = BTreeSet::new();
+        for (i, list) in self.neighbours.iter().enumerate() {
+            let chosen: Vec<usize> = if list.len() > delta {
+                let mut pick: Vec<usize> = list.choose_multiple(rng, delta).copied().collect();
+                pick.sort_unstable();
+                pick
+            } else {
+                list.clone()
+            };
+            links.extend(chosen.into_iter().map(|j| (j, i)));
+        }
+        CappedGraph {
+            n: self.neighbours.len(),
+            links,
+        }
+    }
+
+    pub fn degree_histogram(&self, max: usize) -> Vec<usize> {
+        let mut h = vec![0; max + 1];
+        for list in &self.neighbours {
+            h[list.len().min(max)] += 1;
+        }
+        h
+    }
+}
+
+impl CappedGraph {
+    /// The graph with no links (robots alone, training phase 1).
+    pub fn empty(n: usize) -> Self {
+        Self { n, links: BTreeSet::new() }
+    }
+}
+
+/// Eq. 1: one star per robot, its in-neighbours as leaves.
+pub fn decompose(graph: &CappedGraph) -> Vec<Star> {
+    let mut stars: Vec<Star> = (0..graph.n)
+        .map(|center| Star {
+            center,
+            leaves: Vec::new(),
+        })
+        .collect();
+    for &(from, to) in &graph.links {
+        stars[to].leaves.push(from);
+    }
+    stars
+}
+
+/// The Complete-⟨N⟩ baseline's fixed slots: robot `i` hears the first `slots` other active
+/// robots in index order (`None` pads the slots when there are fewer).
+pub fn complete_slots(active: &[bool], slots: usize) -> Vec<Vec<Option<usize>>> {
+    (0..active.len())
+        .map(|i| {
+            let mut others: Vec<Option<usize>> = if active[i] {
+                (0..active.len()).filter(|&j| j != i && active[j]).take(slots).map(Some).collect()
+            } else {
+                Vec::new()
+            };
+            others.resize(slots, None);
+            others
+        })
+        .collect()
+}

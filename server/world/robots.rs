@@ -1,0 +1,91 @@
+//! Robots in the map: where they may stand, what they see (`O(i,t)`, a p×p crop around the
+//! robot), and how they move toward a goal at a bounded speed without leaving the map.
+
+use rand::Rng;
+
+use super::MapImage;
+
+/// The observation a robot takes: a `size × size` pixel square of the map, area-averaged
+/// down to `encoder_size × encoder_size` for the encoders (the paper's "resized for VGG").
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ViewSpec {
+    pub size: usize,
+    pub encoder_size: usize,
+}
+
+impl ViewSpec {
+    /// The observation's share of the map, in percent (MNIST 4×4 of 28×28: 2.04 %).
+    pub fn percent_of(&self, map_w: usize, map_h: usize) -> f64 {
+        100.0 * (self.size * self.size) as f64 / (map_w * map_h) as f64
+    }
+}
+
+/// The box a robot's centre may occupy so that its view stays inside the map:
+/// `(min_x, min_y, max_x, max_y)`.
+pub fn valid_box(map_w: usize, map_h: usize, view: usize) -> (f32, f32, f32, f32) {
+    let half = view as f32 / 2.0;
+    (half, half, (map_w as f32 - half).max(half), (map_h as f32 - half).max(half))
+}
+
+/// Uniform random start positions inside the valid box.
+pub fn start_positions(n: usize, map_w: usize, map_h: usize, view: usize, rng: &mut impl Rng) -> Vec<[f32; 2]> {
+    let (x0, y0, x1, y1) = valid_box(map_w, map_h, view);
+    (0..n).map(|_| [rng.gen_range(x0..=x1), rng.gen_range(y0..=y1)]).collect()
+}
+
+/// One step from `pos` toward `goal`, at most `speed` pixels, clamped to the valid box.
+pub fn move_toward(pos: [f32; 2], goal: [f32; 2], speed: f32, bounds: (f32, f32, f32, f32)) -> [f32; 2] {
+    let (dx, dy) = (goal[0] - pos[0], goal[1] - pos[1]);
+    let dist = (dx * dx + dy * dy).sqrt();
+    let scale = if dist > speed && dist > 0.0 { speed / dist } else { 1.0 };
+    [
+        (pos[0] + dx * scale).clamp(bounds.0, bounds.2),
+        (pos[1] + dy * scale).clamp(bounds.1, bounds.3),
+    ]
+}
+
+/// Writes the robot's observation at `center` into `out` as `channels × e × e` floats in
+/// [0,1] (channels-first), e = `view.encoder_size`.
+pub fn crop_into(map: &MapImage, center: [f32; 2], view: ViewSpec, out: &mut [f32]) {
+    let p = view.size.min(map.width).min(map.height);
+    let x0 = ((center[0] - p as f32 / 2.0).round().max(0.0) as usize).min(map.width - p);
+    let y0 = ((center[1] - p as f32 / 2.0).round().max(0.0) as usize).min(map.height - p);
+    area_resize(map, x0, y0, p, p, view.encoder_size, view.encoder_size, out);
+}
+
+/// Area-average of the `w × h` window at (x0, y0) into `ow × oh` (CHW floats).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn area_resize(map: &MapImage, x0: usize, y0: usize, w: usize, h: usize, ow: usize, oh: usize, out: &mut [f32]) {
+    let c = map.channels;
+    debug_assert_eq!(out.len(), c * ow * oh);
+    if ow == w && oh == h {
+        for y in 0..h {
+            let row = ((y0 + y) * map.width + x0) * c;
+            for x in 0..w {
+                for ch in 0..c {
+                    out[(ch * oh + y) * ow + x] = map.pixels[row + x * c + ch] as f32 / 255.0;
+                }
+            }
+        }
+        return;
+    }
+    for oy in 0..oh {
+        let sy0 = oy * h / oh;
+        let sy1 = ((oy + 1) * h / oh).max(sy0 + 1);
+        for ox in 0..ow {
+            let sx0 = ox * w / ow;
+            let sx1 = ((ox + 1) * w / ow).max(sx0 + 1);
+            let n = ((sy1 - sy0) * (sx1 - sx0)) as f32 * 255.0;
+            for ch in 0..c {
+                let mut sum = 0u32;
+                for sy in sy0..sy1 {
+                    let row = ((y0 + sy) * map.width + x0) * c + ch;
+                    for sx in sx0..sx1 {
+                        sum += map.pixels[row + sx * c] as u32;
+                    }
+                }
+                out[(ch * oh + oy) * ow + ox] = sum as f32 / n;
+            }
+        }
+    }
+}

@@ -1,0 +1,87 @@
+// Drives the dashboard in Debian's headless Chromium like a person would:
+// start a 10-robot mission from the form, watch it to the end, check what is drawn,
+// then run an evaluation and check its plot. Screenshots go to OUT_DIR.
+// Usage: node dashboard.mjs BASE_URL OUT_DIR
+import { chromium } from 'playwright-core';
+import { mkdtempSync, mkdirSync } from 'node:fs';
+import { tmpdir } from 'node:os';
+import { join } from 'node:path';
+
+const [base, outDir] = process.argv.slice(2);
+mkdirSync(outDir, { recursive: true });
+const fail = (msg) => { console.error(`FAIL: ${msg}`); process.exit(1); };
+
+const context = await chromium.launchPersistentContext(mkdtempSync(join(tmpdir(), 'mapswarm-chromium-')), {
+  executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
+  headless: true,
+  viewport: { width: 1400, height: 900 },
+  args: ['--headless', '--no-sandbox', '--disable-gpu', '--no-first-run', '--disable-background-networking',
+         '--disable-component-update', '--disable-sync', '--disable-quic'],
+});
+const page = context.pages()[0] || await context.newPage();
+const errors = [];
+page.on('pageerror', e => errors.push(String(e)));
+page.setDefaultTimeout(90_000);
+
+await page.goto(base);
+await page.waitForFunction(() => document.querySelectorAll('#mission-form [name=model] option').length > 0);
+
+// An invalid value is explained next to its field, with the API's message.
+await page.fill('#mission-form [name=robots]', '0');
+await page.click('#start-mission');
+const note = await page.waitForSelector('#mission-form .field-error');
+const noteText = await note.textContent();
+if (!/out of range/.test(noteText)) fail(`field error says '${noteText}'`);
+
+// A real 10-robot mission.
+await page.selectOption('#mission-form [name=model]', 'mnist-star4');
+await page.fill('#mission-form [name=robots]', '10');
+await page.fill('#mission-form [name=index]', '3');
+await page.click('#start-mission');
+await page.waitForFunction(() => document.querySelector('#mission-status').textContent === 'done');
+await page.waitForFunction(() => document.querySelector('#map-canvas').dataset.robotsDrawn === '10');
+const bars = await page.$$eval('#team-bars .bar', b => b.length);
+if (bars !== 10) fail(`team belief panel has ${bars} bars, expected 10 classes`);
+const predicted = (await page.textContent('#team-prediction')).trim();
+if (!/^[0-9]$/.test(predicted)) fail(`predicted class shown as '${predicted}'`);
+const truth = (await page.textContent('#team-truth')).trim();
+if (truth !== '0') fail(`true class of MNIST test #3 shown as '${truth}' (it is 0)`);
+// Click the first robot: its star and its own belief appear.
+const pos = await page.evaluate(async () => {
+  const id = new URLSearchParams(location.search).get('mission');
+  const res = await fetch(`/api/missions/${id}/events`);
+  const text = await res.text();
+  const steps = text.split('\n').filter(l => l.startsWith('data:')).map(l => JSON.parse(l.slice(5))).filter(d => d.positions);
+  return steps[steps.length - 1].positions[0];
+});
+await page.fill('#scrubber', '11');
+await page.dispatchEvent('#scrubber', 'input');
+const box = await page.$eval('#map-canvas', c => { const r = c.getBoundingClientRect(); return { x: r.left, y: r.top, w: r.width, h: r.height, cw: c.width }; });
+const scale = box.w / 28;
+await page.mouse.click(box.x + pos[0] * scale, box.y + pos[1] * scale);
+await page.waitForFunction(() => document.querySelectorAll('#robot-bars .bar').length === 10);
+const starText = await page.textContent('#robot-star');
+if (!/^star S\d/.test(starText)) fail(`robot panel says '${starText}'`);
+await page.screenshot({ path: join(outDir, 'mission.png'), fullPage: true });
+
+// Missions list shows it with a recording link.
+await page.click('nav button[data-tab=missions]');
+await page.waitForSelector('#missions-table tbody tr a[href$=".rrd"]');
+
+// An evaluation, drawn as a plot.
+await page.click('nav button[data-tab=evaluations]');
+await page.selectOption('#eval-form [name=model]', 'mnist-star4');
+await page.selectOption('#eval-form [name=experiment]', 'accuracy');
+await page.fill('#eval-form [name=robots]', '1,5,10');
+await page.fill('#eval-form [name=samples]', '200');
+await page.fill('#eval-form [name=seeds]', '1');
+await page.click('#start-eval');
+await page.waitForFunction(() => /· done/.test(document.querySelector('#report-title').textContent));
+await page.waitForFunction(() => Number(document.querySelector('#plot').dataset.pointsDrawn) >= 3);
+const rows = await page.$$eval('#report-table tbody tr', r => r.length);
+if (rows < 3) fail(`report table has ${rows} rows`);
+await page.screenshot({ path: join(outDir, 'evaluation.png'), fullPage: true });
+
+if (errors.length) fail(`page errors: ${errors.join('; ')}`);
+await context.close();
+console.log('dashboard: 1 passed, 0 failed');

@@ -1,0 +1,41 @@
+//! The dashboard in a real headless Chromium (Debian's, driven by playwright-core from
+//! node): a 10-robot mission from the form to the end, then an evaluation plot.
+//! Screenshots land in `target/screenshots/`. `.ci/run` installs chromium and the node
+//! package; elsewhere, without them, the test says so and passes only outside CI.
+
+mod common;
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use common::Server;
+
+#[test]
+fn dashboard_runs_a_mission_and_draws_an_evaluation_in_chromium() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let script = root.join("tests/browser/dashboard.mjs");
+    let have_browser =
+        std::path::Path::new("/usr/bin/chromium").exists() && root.join("tests/browser/node_modules/playwright-core").is_dir();
+    if !have_browser {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI must install chromium and tests/browser/node_modules (see .ci/run)"
+        );
+        eprintln!("skipping: install chromium and run `npm ci` in tests/browser (as .ci/run does)");
+        return;
+    }
+    let data = tempfile::tempdir().unwrap();
+    let server = Server::start(data.path(), 2, 8, None);
+    let shots = root.join("target/screenshots");
+    let out = Command::new("node")
+        .arg(&script)
+        .arg(&server.base)
+        .arg(&shots)
+        .output()
+        .expect("node runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "browser test failed\nstdout:\n{stdout}\nstderr:\n{stderr}");
+    assert!(shots.join("mission.png").is_file() && shots.join("evaluation.png").is_file());
+    server.stop();
+}

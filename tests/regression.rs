@@ -1,0 +1,95 @@
+//! Results that must not move when the code gets faster: a mission does not depend on the
+//! batch it runs in, and the shipped model's accuracy and predictions on a fixed slice of the
+//! test split equal the committed golden values to the last digit.
+
+use burn::prelude::Device;
+use mapswarm::brain::load_model;
+use mapswarm::mission::{Comm, MissionMap, MissionSettings, Policy, run_batch};
+use mapswarm::world::*;
+
+fn model_dir() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/models/mnist-star4")
+}
+
+fn settings(robots: usize, seed: u64) -> MissionSettings {
+    MissionSettings {
+        robots,
+        horizon: 12,
+        delta: 4,
+        range: 10.0,
+        speed: 6.0,
+        view: ViewSpec { size: 4, encoder_size: 4 },
+        policy: Policy::Learned,
+        comm: Comm::Star,
+        removals: vec![],
+        seed,
+    }
+}
+
+#[test]
+fn a_mission_does_not_depend_on_the_batch_it_runs_in() {
+    let device = Device::flex();
+    let model = load_model(&model_dir(), &device).unwrap();
+    let brain = model.brain().unwrap();
+    let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
+    let samples: Vec<_> = (0..24).map(|i| ds.get(i).unwrap()).collect();
+    let maps: Vec<MissionMap> = samples
+        .iter()
+        .enumerate()
+        .map(|(i, s)| MissionMap {
+            image: &s.image,
+            label: s.label,
+            key: i as u64,
+        })
+        .collect();
+    let s = settings(10, 3);
+    let together = run_batch(brain, [7, 7], &maps, &s, &device, false, None);
+    for (i, m) in maps.iter().enumerate().step_by(5) {
+        let alone = run_batch(brain, [7, 7], std::slice::from_ref(m), &s, &device, false, None);
+        for (a, b) in alone.final_beliefs[0].iter().zip(&together.final_beliefs[i]) {
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() <= 1e-5, "map {i}: {x} alone vs {y} in a batch");
+            }
+        }
+    }
+}
+
+#[test]
+fn shipped_model_results_equal_the_golden_values() {
+    let device = Device::flex();
+    let model = load_model(&model_dir(), &device).unwrap();
+    let brain = model.brain().unwrap();
+    let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
+    let samples: Vec<_> = (0..200).map(|i| ds.get(i).unwrap()).collect();
+    let maps: Vec<MissionMap> = samples
+        .iter()
+        .enumerate()
+        .map(|(i, s)| MissionMap {
+            image: &s.image,
+            label: s.label,
+            key: i as u64,
+        })
+        .collect();
+    let out = run_batch(brain, [7, 7], &maps, &settings(5, 0), &device, false, None);
+    let predictions: Vec<Vec<usize>> = out
+        .final_beliefs
+        .iter()
+        .map(|qs| qs.iter().map(|q| mapswarm::mission::argmax(q)).collect())
+        .collect();
+    let correct: usize = predictions
+        .iter()
+        .zip(&maps)
+        .map(|(p, m)| p.iter().filter(|&&x| x == m.label).count())
+        .sum();
+    let accuracy = format!("{:.4}", 100.0 * correct as f64 / (maps.len() * 5) as f64);
+    let golden_path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/golden/mnist-star4-n5-seed0.json");
+    let current = serde_json::json!({ "accuracy": accuracy, "predictions": predictions });
+    if std::env::var("MAPSWARM_BLESS").is_ok() {
+        std::fs::create_dir_all(golden_path.parent().unwrap()).unwrap();
+        std::fs::write(&golden_path, serde_json::to_string(&current).unwrap() + "\n").unwrap();
+    }
+    let golden: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&golden_path).expect("golden file (MAPSWARM_BLESS=1 writes it)")).unwrap();
+    assert_eq!(current["accuracy"], golden["accuracy"]);
+    assert_eq!(current["predictions"], golden["predictions"]);
+}

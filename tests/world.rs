@@ -1,0 +1,189 @@
+//! The world: datasets, crops, motion, the communication graph, δ cap and star decomposition.
+
+use std::collections::BTreeSet;
+
+use mapswarm::world::*;
+use proptest::prelude::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn assets() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets")
+}
+
+#[test]
+fn mnist_test_split_has_the_canonical_label_counts() {
+    let ds = MnistDataset::open(&assets().join("mnist"), Split::Test).unwrap();
+    assert_eq!(ds.len(), 10_000);
+    assert_eq!(ds.map_size(), (28, 28));
+    let mut counts = [0usize; 10];
+    for i in 0..ds.len() {
+        counts[ds.label(i).unwrap()] += 1;
+    }
+    assert_eq!(counts, [980, 1135, 1032, 1010, 982, 892, 958, 1028, 974, 1009]);
+    let s = ds.get(0).unwrap();
+    assert_eq!(s.label, 7);
+    assert_eq!(s.image.pixels.len(), 784);
+    assert!(matches!(ds.get(10_000), Err(WorldError::IndexOutOfRange { .. })));
+}
+
+#[test]
+fn mnist_train_split_loads() {
+    let ds = MnistDataset::open(&assets().join("mnist"), Split::Train).unwrap();
+    assert_eq!(ds.len(), 60_000);
+}
+
+fn write_gz(path: &std::path::Path, bytes: &[u8]) {
+    use std::io::Write;
+    let mut enc = flate2::write::GzEncoder::new(std::fs::File::create(path).unwrap(), flate2::Compression::fast());
+    enc.write_all(bytes).unwrap();
+    enc.finish().unwrap();
+}
+
+#[test]
+fn truncated_or_wrong_idx_files_are_errors_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = std::fs::read(assets().join("mnist/t10k-labels-idx1-ubyte.gz")).unwrap();
+    std::fs::write(dir.path().join("t10k-labels-idx1-ubyte.gz"), &raw).unwrap();
+    // Truncated image file: a header for 10,000 images and only 100 of them.
+    let mut header = vec![0, 0, 8, 3, 0, 0, 0x27, 0x10, 0, 0, 0, 28, 0, 0, 0, 28];
+    header.extend(vec![0u8; 784 * 100]);
+    let images = dir.path().join("t10k-images-idx3-ubyte.gz");
+    write_gz(&images, &header);
+    let err = MnistDataset::open(dir.path(), Split::Test)
+        .err()
+        .expect("truncated file must fail")
+        .to_string();
+    assert!(err.contains("t10k-images-idx3-ubyte"), "{err}");
+    assert!(err.contains("truncated"), "{err}");
+    // Wrong magic number.
+    let mut bad = header.clone();
+    bad[3] = 1;
+    write_gz(&images, &bad);
+    let err = MnistDataset::open(dir.path(), Split::Test).err().unwrap().to_string();
+    assert!(err.contains("magic"), "{err}");
+    // Not gzip at all, garbage.
+    std::fs::write(dir.path().join("t10k-images-idx3-ubyte.gz"), [0x1f, 0x8b, 1, 2, 3]).unwrap();
+    assert!(MnistDataset::open(dir.path(), Split::Test).is_err());
+    // Empty file.
+    std::fs::write(&images, []).unwrap();
+    assert!(MnistDataset::open(dir.path(), Split::Test).is_err());
+}
+
+#[test]
+fn campus_maps_are_deterministic_and_classes_differ() {
+    let ds = CampusDataset::new(Split::Test, true);
+    assert_eq!(ds.len(), 2000);
+    let a = ds.get(0).unwrap();
+    let b = ds.get(0).unwrap();
+    assert_eq!((a.image.width, a.image.height, a.image.channels), (1024, 768, 3));
+    assert_eq!(a.image.to_png(), b.image.to_png());
+    let c = ds.get(1).unwrap();
+    assert_ne!(a.label, c.label);
+    let diff = a.image.pixels.iter().zip(&c.image.pixels).filter(|(x, y)| x != y).count();
+    assert!(
+        diff > a.image.pixels.len() / 4,
+        "two classes should look different ({diff} bytes differ)"
+    );
+    assert_eq!(CampusDataset::new(Split::Train, true).len(), 20_000);
+}
+
+#[test]
+fn clouds_cover_about_forty_percent() {
+    let clear = CampusDataset::new(Split::Test, false);
+    let cloudy = CampusDataset::new(Split::Test, true);
+    let mut total = 0.0;
+    for i in 0..3 {
+        total += cloud_cover(&clear.get(i).unwrap().image, &cloudy.get(i).unwrap().image);
+    }
+    let cover = total / 3.0;
+    assert!((0.30..=0.50).contains(&cover), "clouds cover {:.1}%", cover * 100.0);
+}
+
+#[test]
+fn crops_stay_inside_the_map_and_report_their_share() {
+    let pixels: Vec<u8> = (0..28 * 28).map(|i| (i % 256) as u8).collect();
+    let map = MapImage::new(28, 28, 1, pixels);
+    let view = ViewSpec { size: 4, encoder_size: 4 };
+    assert!((view.percent_of(28, 28) - 2.04).abs() < 0.01);
+    let mut out = vec![0.0; 16];
+    crop_into(&map, [0.0, 0.0], view, &mut out); // clamped to the top-left corner
+    assert_eq!(out[0], map.at(0, 0, 0));
+    crop_into(&map, [100.0, 100.0], view, &mut out); // clamped to the bottom-right corner
+    assert_eq!(out[15], map.at(27, 27, 0));
+    crop_into(&map, [14.0, 14.0], view, &mut out);
+    assert_eq!(out[0], map.at(12, 12, 0));
+}
+
+#[test]
+fn motion_is_bounded_and_stays_in_the_map() {
+    let bounds = valid_box(28, 28, 4);
+    let p = move_toward([2.0, 2.0], [26.0, 2.0], 6.0, bounds);
+    assert_eq!(p, [8.0, 2.0]);
+    let p = move_toward([2.0, 2.0], [3.0, 2.0], 6.0, bounds);
+    assert_eq!(p, [3.0, 2.0]);
+    let p = move_toward([25.0, 25.0], [100.0, 100.0], 50.0, bounds);
+    assert!(p[0] <= 26.0 && p[1] <= 26.0);
+}
+
+#[test]
+fn complete_slots_pad_and_truncate() {
+    let slots = complete_slots(&[true, true, true], 4);
+    assert_eq!(slots[0], vec![Some(1), Some(2), None, None]);
+    let slots = complete_slots(&vec![true; 80], 4);
+    assert_eq!(slots[79], vec![Some(0), Some(1), Some(2), Some(3)]);
+    assert_eq!(slots[1], vec![Some(0), Some(2), Some(3), Some(4)]);
+}
+
+fn positions(n: usize, seed: u64) -> Vec<[f32; 2]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    start_positions(n, 100, 80, 4, &mut rng)
+}
+
+proptest! {
+    #[test]
+    fn stars_union_is_the_capped_graph(n in 1usize..40, delta in 1usize..6, range in 1.0f32..80.0, seed in any::<u64>()) {
+        let pos = positions(n, seed);
+        let mut active = vec![true; n];
+        if n > 3 { active[n / 2] = false; }
+        let full = CommGraph::within_range(&pos, &active, range);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let capped = full.cap_degree(delta, &mut rng);
+        let stars = decompose(&capped);
+        prop_assert_eq!(stars.len(), n);
+        let union: BTreeSet<(usize, usize)> = stars.iter().flat_map(|s| s.leaves.iter().map(move |&j| (j, s.center))).collect();
+        prop_assert_eq!(&union, &capped.links);
+        for s in &stars {
+            prop_assert!(s.degree() <= delta);
+            // a robot keeps all its neighbours when it has at most δ
+            prop_assert_eq!(s.degree(), full.neighbours[s.center].len().min(delta));
+            for &j in &s.leaves {
+                prop_assert!(j != s.center);
+                prop_assert!(active[j] && active[s.center]);
+                let d = ((pos[j][0] - pos[s.center][0]).powi(2) + (pos[j][1] - pos[s.center][1]).powi(2)).sqrt();
+                prop_assert!(d <= range + 1e-3, "edge of length {} beyond range {}", d, range);
+            }
+        }
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_graph(n in 2usize..30, delta in 1usize..5, seed in any::<u64>()) {
+        let pos = positions(n, seed);
+        let active = vec![true; n];
+        let g = CommGraph::within_range(&pos, &active, 40.0);
+        let a = g.cap_degree(delta, &mut ChaCha8Rng::seed_from_u64(seed));
+        let b = g.cap_degree(delta, &mut ChaCha8Rng::seed_from_u64(seed));
+        prop_assert_eq!(a, b);
+    }
+
+    #[test]
+    fn the_range_graph_is_symmetric(n in 2usize..30, seed in any::<u64>()) {
+        let pos = positions(n, seed);
+        let g = CommGraph::within_range(&pos, &vec![true; n], 30.0);
+        for (i, list) in g.neighbours.iter().enumerate() {
+            for &j in list {
+                prop_assert!(g.neighbours[j].contains(&i));
+            }
+        }
+    }
+}

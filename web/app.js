@@ -1,0 +1,421 @@
+// mapswarm dashboard: a client of the public REST API, nothing more.
+'use strict';
+
+const $ = (sel, root = document) => root.querySelector(sel);
+const $$ = (sel, root = document) => [...root.querySelectorAll(sel)];
+const state = { models: [], datasets: [], mission: null, steps: [], current: -1, playing: true, follow: true,
+                selected: null, mapImg: null, source: null, classNames: [], timer: null };
+
+async function api(path, opts = {}) {
+  const res = await fetch(path, opts);
+  const type = res.headers.get('content-type') || '';
+  const body = type.includes('json') ? await res.json() : await res.text();
+  if (!res.ok) {
+    const err = new Error(body && body.error ? body.error.message : `HTTP ${res.status}`);
+    err.code = body && body.error ? body.error.code : 'http'; err.status = res.status;
+    throw err;
+  }
+  return body;
+}
+
+function colour(i) {
+  const h = (i * 137.508) % 360;
+  return `hsl(${h}, 75%, 60%)`;
+}
+
+// ------------------------------------------------------------------ tabs
+$$('nav button').forEach(b => b.addEventListener('click', () => showTab(b.dataset.tab)));
+function showTab(name) {
+  $$('nav button').forEach(b => b.classList.toggle('active', b.dataset.tab === name));
+  $$('.tab').forEach(t => t.classList.toggle('active', t.id === `tab-${name}`));
+  if (name === 'missions') loadMissions();
+  if (name === 'evaluations') loadEvaluations();
+  if (name === 'models') renderModels();
+}
+
+// ------------------------------------------------------------------ start-up
+async function init() {
+  try {
+    const h = await api('/api/health');
+    $('#health').textContent = `${h.status} · ${h.models} models · ${h.workers} workers`;
+  } catch (e) { $('#health').textContent = 'server unreachable'; }
+  state.models = await api('/api/models');
+  state.datasets = await api('/api/datasets');
+  const teams = state.models.filter(m => m.kind === 'team');
+  for (const sel of [$('#mission-form [name=model]'), $('#eval-form [name=model]')]) {
+    sel.innerHTML = teams.map(m => `<option value="${m.name}">${m.name}</option>`).join('');
+    if (teams.some(m => m.name === 'mnist-star4')) sel.value = 'mnist-star4';
+  }
+  $('#mission-form [name=dataset]').innerHTML = state.datasets.map(d => `<option value="${d.name}">${d.name}</option>`).join('');
+  $('#mission-form [name=model]').addEventListener('change', applyModelDefaults);
+  applyModelDefaults();
+  const id = new URLSearchParams(location.search).get('mission');
+  if (id) openMission(id);
+}
+
+function applyModelDefaults() {
+  const m = state.models.find(m => m.name === $('#mission-form [name=model]').value);
+  if (!m) return;
+  const f = $('#mission-form');
+  f.delta.value = m.delta; f.delta.max = m.delta;
+  f.horizon.value = m.horizon; f.range.value = m.range; f.speed.value = m.speed;
+  f.dataset.value = m.dataset;
+}
+
+// ------------------------------------------------------------------ field errors
+function clearErrors(form) {
+  $$('.field-error', form).forEach(e => e.remove());
+  $$('.invalid', form).forEach(e => e.classList.remove('invalid'));
+  $('.error', form).textContent = '';
+}
+function showError(form, err) {
+  const m = /^([a-z_]+)(\[\d+\])?(\.[a-z_]+)?: (.*)$/.exec(err.message || '');
+  const input = m && $(`[data-field="${m[1]}"]`, form);
+  if (input) {
+    input.classList.add('invalid');
+    const note = document.createElement('span');
+    note.className = 'field-error'; note.textContent = m[4];
+    input.closest('label').appendChild(note);
+  } else {
+    $('.error', form).textContent = err.message;
+  }
+}
+
+function num(v) { return v === '' || v === undefined ? undefined : Number(v); }
+
+// ------------------------------------------------------------------ start a mission
+$('#mission-form').addEventListener('submit', async ev => {
+  ev.preventDefault();
+  const f = ev.target;
+  clearErrors(f);
+  const body = { model: f.model.value, dataset: f.dataset.value, split: f.split.value,
+                 robots: num(f.robots.value), delta: num(f.delta.value), horizon: num(f.horizon.value),
+                 range: num(f.range.value), speed: num(f.speed.value), seed: num(f.seed.value), policy: f.policy.value };
+  try {
+    if (f.upload.files.length) {
+      const up = await api('/api/maps', { method: 'POST', body: f.upload.files[0],
+                                          headers: { 'content-type': f.upload.files[0].type || 'application/octet-stream' } });
+      body.map_id = up.id;
+    } else if (!f.random.checked) {
+      body.index = num(f.index.value);
+    }
+    const text = f.removals.value.trim();
+    if (text) {
+      body.removals = text.split(',').map(p => {
+        const [step, count] = p.split(':').map(Number);
+        if (!Number.isInteger(step) || !Number.isInteger(count)) throw Object.assign(new Error('removals: write step:count, e.g. 6:4'), {});
+        return { step, count };
+      });
+    }
+    for (const k of Object.keys(body)) if (body[k] === undefined || Number.isNaN(body[k])) delete body[k];
+    const res = await api('/api/missions', { method: 'POST', headers: { 'content-type': 'application/json' }, body: JSON.stringify(body) });
+    openMission(res.id);
+  } catch (e) { showError(f, e); }
+});
+
+// ------------------------------------------------------------------ mission view
+async function openMission(id) {
+  showTab('mission');
+  if (state.source) state.source.close();
+  clearInterval(state.timer);
+  state.steps = []; state.current = -1; state.selected = null; state.follow = true; state.playing = true;
+  $('#play').textContent = 'Pause';
+  const m = await api(`/api/missions/${id}`);
+  state.mission = m;
+  state.classNames = m.spec.class_names || [];
+  $('#mission-title').textContent = `Mission ${id} · ${m.spec.model} · ${m.spec.map_id ? 'uploaded map' : `${m.spec.dataset} ${m.spec.split} #${m.spec.index}`}`;
+  setStatus(m.status);
+  const img = new Image();
+  img.onload = () => { state.mapImg = img; sizeCanvas(); draw(); };
+  img.src = m.map_url;
+  history.replaceState(null, '', `?mission=${id}`);
+  const src = new EventSource(m.events_url);
+  state.source = src;
+  src.addEventListener('step', e => {
+    state.steps.push(JSON.parse(e.data));
+    $('#scrubber').max = state.steps.length - 1;
+    if (state.follow) { state.current = state.steps.length - 1; $('#scrubber').value = state.current; draw(); }
+  });
+  src.addEventListener('end', async e => {
+    src.close();
+    const end = JSON.parse(e.data);
+    setStatus(end.status);
+    state.mission = await api(`/api/missions/${id}`);
+    state.follow = false;
+    draw();
+    if (state.playing && state.steps.length) startReplay();
+  });
+  src.onerror = () => src.close();
+}
+
+function setStatus(s) { $('#mission-status').textContent = s; }
+
+function sizeCanvas() {
+  const c = $('#map-canvas');
+  const [w, h] = state.mission.spec.map_size;
+  const scale = Math.min(640 / w, 480 / h);
+  c.width = Math.round(w * scale); c.height = Math.round(h * scale);
+  state.scale = scale;
+}
+
+function startReplay() {
+  clearInterval(state.timer);
+  state.current = 0;
+  state.timer = setInterval(() => {
+    if (!state.playing) return;
+    if (state.current >= state.steps.length - 1) { clearInterval(state.timer); return; }
+    state.current += 1; $('#scrubber').value = state.current; draw();
+  }, 400);
+}
+
+$('#play').addEventListener('click', () => {
+  state.playing = !state.playing;
+  $('#play').textContent = state.playing ? 'Pause' : 'Play';
+  if (state.playing && !state.follow && state.current >= state.steps.length - 1) startReplay();
+  else if (state.playing && !state.follow && !state.timer) startReplay();
+});
+$('#scrubber').addEventListener('input', e => {
+  state.follow = false; state.current = Number(e.target.value); draw();
+});
+$('#map-canvas').addEventListener('click', e => {
+  const step = state.steps[state.current];
+  if (!step) return;
+  const r = e.target.getBoundingClientRect();
+  const x = (e.clientX - r.left) * (e.target.width / r.width) / state.scale;
+  const y = (e.clientY - r.top) * (e.target.height / r.height) / state.scale;
+  let best = null, bestD = Infinity;
+  step.positions.forEach((p, i) => {
+    if (!step.active[i]) return;
+    const d = Math.hypot(p[0] - x, p[1] - y);
+    if (d < bestD) { bestD = d; best = i; }
+  });
+  state.selected = bestD <= Math.max(step.view, 12 / state.scale) ? best : null;
+  draw();
+});
+
+function star(ctx, x, y, r) {
+  ctx.beginPath();
+  for (let k = 0; k < 10; k++) {
+    const a = -Math.PI / 2 + k * Math.PI / 5, rr = k % 2 ? r * 0.45 : r;
+    ctx.lineTo(x + rr * Math.cos(a), y + rr * Math.sin(a));
+  }
+  ctx.closePath();
+}
+
+function draw() {
+  const c = $('#map-canvas'), ctx = c.getContext('2d');
+  const s = state.scale || 1;
+  ctx.clearRect(0, 0, c.width, c.height);
+  if (state.mapImg) { ctx.imageSmoothingEnabled = false; ctx.drawImage(state.mapImg, 0, 0, c.width, c.height); }
+  const step = state.steps[state.current];
+  if (!step) { c.dataset.robotsDrawn = '0'; return; }
+  $('#step-counter').textContent = `step ${step.t + 1} / ${state.mission.spec.settings.horizon}`;
+  const n = step.positions.length;
+  const px = p => [p[0] * s, p[1] * s];
+  // trails
+  for (let i = 0; i < n; i++) {
+    if (!step.active[i]) continue;
+    ctx.strokeStyle = colour(i); ctx.globalAlpha = 0.55; ctx.lineWidth = 1.5; ctx.beginPath();
+    for (let t = 0; t <= state.current; t++) { const [x, y] = px(state.steps[t].positions[i]); t ? ctx.lineTo(x, y) : ctx.moveTo(x, y); }
+    ctx.stroke();
+  }
+  ctx.globalAlpha = 1;
+  // links (dashed), the selected robot's star on top
+  ctx.setLineDash([5, 4]); ctx.lineWidth = 1; ctx.strokeStyle = 'rgba(255,255,255,0.7)';
+  for (const [from, to] of step.links) {
+    const [x1, y1] = px(step.positions[from]), [x2, y2] = px(step.positions[to]);
+    ctx.beginPath(); ctx.moveTo(x1, y1); ctx.lineTo(x2, y2); ctx.stroke();
+  }
+  if (state.selected !== null) {
+    ctx.setLineDash([]); ctx.lineWidth = 3; ctx.strokeStyle = colour(state.selected);
+    for (const j of step.stars[state.selected]) {
+      const [x1, y1] = px(step.positions[j]), [x2, y2] = px(step.positions[state.selected]);
+      ctx.beginPath(); ctx.moveTo(x1, y1); ctx.lineTo(x2, y2); ctx.stroke();
+    }
+  }
+  ctx.setLineDash([]);
+  // footprints, robots, goals
+  let drawn = 0;
+  const half = step.view * s / 2;
+  for (let i = 0; i < n; i++) {
+    if (!step.active[i]) continue;
+    const [x, y] = px(step.positions[i]);
+    ctx.strokeStyle = colour(i); ctx.lineWidth = i === state.selected ? 3 : 1.5;
+    ctx.fillStyle = colour(i); ctx.globalAlpha = 0.25;
+    ctx.fillRect(x - half, y - half, 2 * half, 2 * half);
+    ctx.globalAlpha = 1;
+    ctx.strokeRect(x - half, y - half, 2 * half, 2 * half);
+    const [gx, gy] = px(step.goals[i]);
+    star(ctx, gx, gy, Math.max(4, half * 0.6)); ctx.fill();
+    drawn++;
+  }
+  c.dataset.robotsDrawn = String(drawn);
+  drawBeliefs(step);
+}
+
+function bars(el, q) {
+  const top = q.indexOf(Math.max(...q));
+  el.innerHTML = q.map((v, k) =>
+    `<div class="bar${k === top ? ' top' : ''}"><span class="label">${state.classNames[k] ?? k}</span>` +
+    `<span class="track"><span class="fill" style="width:${(100 * v).toFixed(1)}%;display:block"></span></span>` +
+    `<span>${(100 * v).toFixed(0)}%</span></div>`).join('');
+}
+
+function drawBeliefs(step) {
+  const live = step.beliefs.filter((q, i) => step.active[i] && q.length);
+  if (!live.length) return;
+  const k = live[0].length;
+  const team = Array.from({ length: k }, (_, c) => live.reduce((a, q) => a + q[c], 0) / live.length);
+  bars($('#team-bars'), team);
+  const pred = team.indexOf(Math.max(...team));
+  $('#team-prediction').textContent = state.classNames[pred] ?? pred;
+  const spec = state.mission.spec;
+  const result = state.mission.result;
+  const truth = result ? result.truth : null;
+  $('#team-truth').textContent = truth === null || truth === undefined ? (spec.map_id ? 'unknown (upload)' : '…') : (state.classNames[truth] ?? truth);
+  const v = $('#team-verdict');
+  if (truth === null || truth === undefined) { v.textContent = `step ${step.t + 1}`; v.className = 'verdict'; }
+  else { v.textContent = pred === truth ? 'correct' : 'wrong'; v.className = `verdict ${pred === truth ? 'ok' : 'bad'}`; }
+  const i = state.selected;
+  if (i !== null && step.beliefs[i] && step.beliefs[i].length) {
+    $('#robot-title').textContent = `Robot ${i}`;
+    $('#robot-star').textContent = `star S${step.stars[i].length}: hears ${step.stars[i].length ? step.stars[i].map(j => 'r' + j).join(', ') : 'nobody'}`;
+    bars($('#robot-bars'), step.beliefs[i]);
+  } else {
+    $('#robot-title').textContent = 'Robot –'; $('#robot-star').textContent = 'click a robot'; $('#robot-bars').innerHTML = '';
+  }
+}
+
+// ------------------------------------------------------------------ missions list
+async function loadMissions() {
+  const list = await api('/api/missions?limit=50');
+  $('#missions-table tbody').innerHTML = list.map(m => {
+    const r = m.result;
+    const res = r ? `${r.prediction_name}${r.truth_name !== null && r.truth_name !== undefined ? ` / ${r.truth_name} ${r.correct ? '✓' : '✗'}` : ''}` : '';
+    const url = `${location.origin}${m.recording_url}`;
+    const map = m.spec.map_id ? 'upload' : `${m.spec.dataset} #${m.spec.index}`;
+    const rec = m.status === 'done' || m.status === 'cancelled' ? `<a href="${m.recording_url}">.rrd</a> <code>rerun ${url}</code>` : '';
+    return `<tr><td>${m.id}</td><td>${m.spec.model}</td><td>${map}</td><td>${m.spec.settings.robots}</td><td>${m.status}</td><td>${res}</td><td>${rec}</td>` +
+      `<td><button data-open="${m.id}">open</button></td></tr>`;
+  }).join('');
+  $$('#missions-table [data-open]').forEach(b => b.addEventListener('click', () => openMission(b.dataset.open)));
+}
+
+// ------------------------------------------------------------------ evaluations
+$('#eval-form [name=experiment]').addEventListener('change', e => {
+  const f = $('#eval-form');
+  f.robots.value = { accuracy: '1,5,10', scale: '5,10,20,40,80', removal: '20', horizon: '1,5,10' }[e.target.value];
+  f.horizon.value = e.target.value === 'horizon' ? 30 : (e.target.value === 'removal' ? 10 : '');
+});
+$('#eval-form').addEventListener('submit', async ev => {
+  ev.preventDefault();
+  const f = ev.target;
+  clearErrors(f);
+  const body = { model: f.model.value, experiment: f.experiment.value,
+                 robots: f.robots.value.split(',').filter(x => x.trim()).map(Number),
+                 horizon: num(f.horizon.value), seeds: num(f.seeds.value), samples: num(f.samples.value) };
+  for (const k of Object.keys(body)) if (body[k] === undefined) delete body[k];
+  try {
+    const res = await api('/api/evaluations', { method: 'POST', headers: { 'content-type': 'application/json' }, body: JSON.stringify(body) });
+    await loadEvaluations();
+    watchEvaluation(res.id);
+  } catch (e) { showError(f, e); }
+});
+
+async function loadEvaluations() {
+  const list = await api('/api/evaluations?limit=30');
+  $('#evals-table tbody').innerHTML = list.map(e =>
+    `<tr data-id="${e.id}"><td>${e.id}</td><td>${e.spec.request.experiment}</td><td>${e.spec.model}</td>` +
+    `<td><progress max="1" value="${e.progress}"></progress></td><td>${e.status}${e.error ? ': ' + e.error : ''}</td>` +
+    `<td><button data-open="${e.id}">open</button></td></tr>`).join('');
+  $$('#evals-table [data-open]').forEach(b => b.addEventListener('click', () => watchEvaluation(b.dataset.open)));
+}
+
+async function watchEvaluation(id) {
+  clearInterval(state.evalTimer);
+  const tick = async () => {
+    const e = await api(`/api/evaluations/${id}`);
+    const row = $(`#evals-table tr[data-id="${id}"]`);
+    if (row) { $('progress', row).value = e.progress; row.children[4].textContent = e.status; }
+    $('#report-title').textContent = `Report ${id} · ${e.spec.request.experiment} · ${e.status} (${Math.round(100 * e.progress)}%)`;
+    if (e.status !== 'queued' && e.status !== 'running') {
+      clearInterval(state.evalTimer);
+      if (e.report) renderReport(e);
+    }
+  };
+  await tick();
+  state.evalTimer = setInterval(tick, 700);
+}
+
+function renderReport(e) {
+  const r = e.report;
+  const exp = r.experiment;
+  let series = {};
+  const xKey = exp === 'removal' ? 'removed' : 'robots';
+  const yKey = exp === 'horizon' ? 'horizon_needed' : 'accuracy';
+  for (const row of r.rows) {
+    (series[row.model] = series[row.model] || []).push([row[xKey], row[yKey]]);
+  }
+  const labels = { accuracy: ['robots N', 'accuracy %'], scale: ['robots N', 'accuracy %'], removal: ['robots removed', 'accuracy %'], horizon: ['robots N', 'horizon T needed'] }[exp];
+  const extra = exp === 'horizon' ? { 'N·T': r.rows.filter(x => x.robot_steps_needed).map(x => [x.robots, x.robot_steps_needed]) } : {};
+  plot($('#plot'), series, labels, r.centralized ? { label: `${r.centralized.model} (full image)`, y: r.centralized.accuracy } : null, extra);
+  const cols = ['model', 'robots', 'horizon', 'removed', 'accuracy', 'std', 'team_accuracy', 'horizon_needed', 'robot_steps_needed'];
+  const fmt = v => typeof v === 'number' && !Number.isInteger(v) ? v.toFixed(2) : (v ?? '');
+  $('#report-table').innerHTML = `<table><thead><tr>${cols.map(c => `<th>${c}</th>`).join('')}</tr></thead><tbody>` +
+    r.rows.map(row => `<tr>${cols.map(c => `<td>${fmt(row[c])}</td>`).join('')}</tr>`).join('') +
+    (r.centralized ? `<tr><td>${r.centralized.model}</td><td>full image</td><td></td><td></td><td>${r.centralized.accuracy.toFixed(2)}</td></tr>` : '') +
+    `</tbody></table><p class="muted">${r.samples} ${r.dataset} ${r.split} maps · seeds ${r.seeds.join(', ')} · view ${r.observation_percent.toFixed(2)}% of the map · δ=${r.delta} · ${Math.round(r.robot_steps_per_s)} robot-steps/s</p>`;
+  const a = $('#report-csv'); a.href = e.csv_url; a.hidden = false;
+}
+
+function plot(canvas, series, [xl, yl], hline, extra) {
+  const ctx = canvas.getContext('2d');
+  const W = canvas.width, H = canvas.height, L = 60, R = 160, T = 20, B = 45;
+  ctx.clearRect(0, 0, W, H);
+  const all = Object.values(series).flat().concat(Object.values(extra).flat()).filter(p => p[1] !== null && p[1] !== undefined);
+  if (hline) all.push([all.length ? all[0][0] : 0, hline.y]);
+  if (!all.length) { canvas.dataset.pointsDrawn = '0'; return; }
+  const xs = all.map(p => p[0]), ys = all.map(p => p[1]);
+  let x0 = Math.min(...xs), x1 = Math.max(...xs), y0 = Math.min(...ys), y1 = Math.max(...ys);
+  if (x0 === x1) { x0 -= 1; x1 += 1; }
+  const pad = (y1 - y0) * 0.1 || 1; y0 -= pad; y1 += pad;
+  const X = x => L + (x - x0) / (x1 - x0) * (W - L - R), Y = y => H - B - (y - y0) / (y1 - y0) * (H - T - B);
+  ctx.strokeStyle = '#8b98a5'; ctx.fillStyle = '#8b98a5'; ctx.font = '12px sans-serif'; ctx.lineWidth = 1;
+  ctx.beginPath(); ctx.moveTo(L, T); ctx.lineTo(L, H - B); ctx.lineTo(W - R, H - B); ctx.stroke();
+  for (let k = 0; k <= 4; k++) {
+    const y = y0 + (y1 - y0) * k / 4; ctx.fillText(y.toFixed(1), 8, Y(y) + 4);
+    ctx.globalAlpha = 0.15; ctx.beginPath(); ctx.moveTo(L, Y(y)); ctx.lineTo(W - R, Y(y)); ctx.stroke(); ctx.globalAlpha = 1;
+  }
+  [...new Set(xs)].forEach(x => ctx.fillText(String(x), X(x) - 6, H - B + 16));
+  ctx.fillText(xl, (W - R) / 2, H - 8);
+  ctx.save(); ctx.translate(14, H / 2 + 30); ctx.rotate(-Math.PI / 2); ctx.fillText(yl, 0, 0); ctx.restore();
+  let points = 0, k = 0;
+  const draw = (name, pts, dashed) => {
+    const c = colour(k++);
+    ctx.strokeStyle = c; ctx.fillStyle = c; ctx.lineWidth = 2; ctx.setLineDash(dashed ? [6, 4] : []);
+    ctx.beginPath();
+    pts.filter(p => p[1] !== null && p[1] !== undefined).forEach((p, i) => i ? ctx.lineTo(X(p[0]), Y(p[1])) : ctx.moveTo(X(p[0]), Y(p[1])));
+    ctx.stroke(); ctx.setLineDash([]);
+    for (const p of pts) if (p[1] !== null && p[1] !== undefined) { ctx.beginPath(); ctx.arc(X(p[0]), Y(p[1]), 4, 0, 7); ctx.fill(); points++; }
+    ctx.fillText(name, W - R + 10, T + 16 * k);
+  };
+  for (const [name, pts] of Object.entries(series)) draw(name, pts, false);
+  for (const [name, pts] of Object.entries(extra)) draw(name, pts, true);
+  if (hline) {
+    ctx.strokeStyle = '#3fb950'; ctx.setLineDash([3, 3]); ctx.beginPath(); ctx.moveTo(L, Y(hline.y)); ctx.lineTo(W - R, Y(hline.y)); ctx.stroke();
+    ctx.setLineDash([]); ctx.fillStyle = '#3fb950'; ctx.fillText(hline.label, W - R + 10, T + 16 * (++k));
+  }
+  canvas.dataset.pointsDrawn = String(points);
+}
+
+// ------------------------------------------------------------------ models
+function renderModels() {
+  $('#models-table tbody').innerHTML = state.models.map(m => {
+    const test = m.test_accuracy && m.test_accuracy.rows ? m.test_accuracy.rows.map(r => `N=${r.robots}: ${r.accuracy.toFixed(2)}%`).join(', ') : '';
+    return `<tr><td>${m.name}</td><td>${m.fusion}</td><td>${m.dataset}</td><td>${m.delta}</td><td>${m.robots}</td><td>${m.horizon}</td>` +
+      `<td>${m.obs}px (${m.observation_percent.toFixed(2)}%)</td><td>${m.range}</td><td>${m.speed}</td>` +
+      `<td>${m.validation_accuracy !== null ? m.validation_accuracy.toFixed(2) + '%' : ''}</td><td>${test}</td></tr>`;
+  }).join('');
+}
+
+init();
