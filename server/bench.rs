@@ -210,8 +210,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, out: &Path) -> anyhow::R
     reset_peak();
     let s = settings(&model, 80, 15);
     let mut times = Vec::new();
-    for k in 0..(if quick { 5 } else { 21 }) {
-        let (img, label) = &maps[k];
+    for (k, (img, label)) in maps.iter().enumerate().take(if quick { 5 } else { 21 }) {
         let started = Instant::now();
         let mut steps_json = 0usize;
         run_one(brain, grid, img, *label, k as u64, &s, &device, &mut |step| {

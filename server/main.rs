@@ -453,11 +453,11 @@ fn main() -> anyhow::Result<()> {
             };
             let mut record_err = None;
             let result = run_one(brain, grid, &sample.image, sample.label, a.index as u64, &s, &device, &mut |step| {
-                if let Some(r) = recorder.as_mut() {
-                    if let Err(e) = r.step(step) {
-                        record_err = Some(e);
-                        return false;
-                    }
+                if let Some(r) = recorder.as_mut()
+                    && let Err(e) = r.step(step)
+                {
+                    record_err = Some(e);
+                    return false;
                 }
                 true
             });
@@ -498,10 +498,8 @@ fn main() -> anyhow::Result<()> {
             out,
         }) => {
             let mut spec: DatasetSpec = dataset.parse()?;
-            if no_clouds {
-                if let DatasetSpec::Campus { clouds } = &mut spec {
-                    *clouds = false;
-                }
+            if let (true, DatasetSpec::Campus { clouds }) = (no_clouds, &mut spec) {
+                *clouds = false;
             }
             let ds = open_dataset(&spec, split.parse()?, &mapswarm::assets::assets_dir())?;
             let sample = ds.get(index)?;

@@ -213,11 +213,11 @@ pub fn run_batch(
         let patch = ch * e * e;
         for (bi, map) in maps.iter().enumerate() {
             let (bx0, by0, bx1, by1) = bounds[bi];
-            for i in 0..n {
+            for (i, p) in pos[bi].iter().enumerate() {
                 let r = bi * n + i;
-                crop_into(map.image, pos[bi][i], s.view, &mut views[r * patch..(r + 1) * patch]);
-                locs[r * 2] = 2.0 * (pos[bi][i][0] - bx0) / (bx1 - bx0).max(1.0) - 1.0;
-                locs[r * 2 + 1] = 2.0 * (pos[bi][i][1] - by0) / (by1 - by0).max(1.0) - 1.0;
+                crop_into(map.image, *p, s.view, &mut views[r * patch..(r + 1) * patch]);
+                locs[r * 2] = 2.0 * (p[0] - bx0) / (bx1 - bx0).max(1.0) - 1.0;
+                locs[r * 2 + 1] = 2.0 * (p[1] - by0) / (by1 - by0).max(1.0) - 1.0;
             }
         }
         let view_t = Tensor::<4>::from_data(TensorData::new(views.clone(), [rows, ch, e, e]), device);
@@ -268,9 +268,7 @@ pub fn run_batch(
             }
         };
         if s.comm == Comm::Off {
-            for bi in 0..b {
-                hist[0] += active[bi].iter().filter(|a| **a).count() as u64;
-            }
+            hist[0] += active.iter().flatten().filter(|a| **a).count() as u64;
         }
         m = m_hat.clone();
         w = w_obs;
@@ -354,11 +352,9 @@ pub fn run_batch(
                     break 'steps;
                 }
             }
-            if last {
-                if let Some(q) = q {
-                    for i in 0..n {
-                        final_beliefs[bi][i] = q[(bi * n + i) * classes..(bi * n + i + 1) * classes].to_vec();
-                    }
+            if let (true, Some(q)) = (last, q) {
+                for (i, belief) in final_beliefs[bi].iter_mut().enumerate() {
+                    *belief = q[(bi * n + i) * classes..(bi * n + i + 1) * classes].to_vec();
                 }
             }
             for i in 0..n {

@@ -19,10 +19,10 @@ fn dockerfile_cmd() -> Vec<String> {
 fn wait_health(base: &str) {
     let start = Instant::now();
     loop {
-        if let Ok(r) = agent().get(&format!("{base}/api/health")).call() {
-            if r.status() == 200 {
-                return;
-            }
+        if let Ok(r) = agent().get(&format!("{base}/api/health")).call()
+            && r.status() == 200
+        {
+            return;
         }
         assert!(start.elapsed() < Duration::from_secs(60), "no health at {base}");
         std::thread::sleep(Duration::from_millis(100));

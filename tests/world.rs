@@ -130,7 +130,7 @@ fn motion_is_bounded_and_stays_in_the_map() {
 fn complete_slots_pad_and_truncate() {
     let slots = complete_slots(&[true, true, true], 4);
     assert_eq!(slots[0], vec![Some(1), Some(2), None, None]);
-    let slots = complete_slots(&vec![true; 80], 4);
+    let slots = complete_slots(&[true; 80], 4);
     assert_eq!(slots[79], vec![Some(0), Some(1), Some(2), Some(3)]);
     assert_eq!(slots[1], vec![Some(0), Some(2), Some(3), Some(4)]);
 }

@@ -717,7 +717,7 @@ pub async fn events(State(s): State<AppState>, Path(id): Path<String>) -> ApiRes
                         rx.borrow_and_update();
                         let next = live.steps.lock().unwrap_or_else(|p| p.into_inner()).get(k).cloned();
                         if let Some(step) = next {
-                            let ev = Event::default().event("step").data(step.to_string());
+                            let ev = Event::default().event("step").data(&*step);
                             return Some((Ok(ev), (source, k + 1, false, shutdown)));
                         }
                         if live.done.load(Ordering::SeqCst) {
@@ -841,10 +841,10 @@ pub fn validate_evaluation(s: &AppState, r: &EvaluationRequest) -> ApiResult<(Ev
         if let Some(bad) = removed.iter().find(|&&k| k >= robots[0]) {
             return Err(ApiError::field("removed", format!("cannot remove {bad} of {} robots", robots[0])));
         }
-        if let Some(st) = r.removal_step {
-            if st >= horizon {
-                return Err(ApiError::field("removal_step", format!("{st} is not below the horizon {horizon}")));
-            }
+        if let Some(st) = r.removal_step
+            && st >= horizon
+        {
+            return Err(ApiError::field("removal_step", format!("{st} is not below the horizon {horizon}")));
         }
     }
     let target = r.target.unwrap_or(97.0);
@@ -1056,15 +1056,15 @@ pub async fn require_token(State(s): State<AppState>, req: axum::extract::Reques
         *req.method(),
         axum::http::Method::POST | axum::http::Method::DELETE | axum::http::Method::PUT | axum::http::Method::PATCH
     );
-    if let (true, Some(token)) = (mutating, s.token.as_deref()) {
-        if !authorized(req.headers(), token) {
-            return ApiError::new(
-                StatusCode::UNAUTHORIZED,
-                "unauthorized",
-                "this server needs 'Authorization: Bearer <token>' for POST and DELETE",
-            )
-            .into_response();
-        }
+    if let (true, Some(token)) = (mutating, s.token.as_deref())
+        && !authorized(req.headers(), token)
+    {
+        return ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "unauthorized",
+            "this server needs 'Authorization: Bearer <token>' for POST and DELETE",
+        )
+        .into_response();
     }
     next.run(req).await
 }

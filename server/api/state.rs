@@ -187,7 +187,8 @@ impl AppState {
         Ok(ds)
     }
 
-    /// Queues a job, or says the queue is full.
+    /// Queues a job, or gives it back when the queue is full.
+    #[allow(clippy::result_large_err)]
     pub fn enqueue(&self, job: Job) -> Result<(), Job> {
         match self.queue.try_send(job) {
             Ok(()) => Ok(()),

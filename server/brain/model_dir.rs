@@ -85,6 +85,7 @@ pub struct ModelCard {
 
 /// The networks of a model.
 #[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant)] // one per loaded model, never in bulk
 pub enum Net {
     Team(Brain),
     Central(CentralCnn),

@@ -232,6 +232,8 @@ pub fn settings_for(model: &LoadedModel, req: &EvalRequest, robots: usize, horiz
     }
 }
 
+/// Runs every chunk of maps through the mission loop, on all cores: chunks are independent
+/// (each map has its own random stream), so the tallies do not depend on the order.
 fn run_team(
     model: &LoadedModel,
     src: &MapSource,
@@ -239,61 +241,96 @@ fn run_team(
     curve: bool,
     ctl: &EvalControl,
     device: &Device,
-    mut tick: impl FnMut(),
+    tick: &(dyn Fn() + Sync),
 ) -> anyhow::Result<Tally> {
     let brain = model.brain().context("not a team model")?;
     let grid = model.card.brain.as_ref().expect("team model").goal_grid;
     let chunk = (1024 / s.robots.max(1)).max(1);
-    let mut tally = Tally {
+    let chunks = src.count.div_ceil(chunk);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(chunks)
+        .max(1);
+    let run_chunks = || -> anyhow::Result<Tally> {
+        let mut tally = Tally {
+            curve: vec![(0, 0); s.horizon],
+            ..Default::default()
+        };
+        loop {
+            let c = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            if c >= chunks {
+                return Ok(tally);
+            }
+            if (ctl.cancel)() {
+                bail!("cancelled");
+            }
+            let start = c * chunk;
+            let maps = src.chunk(start, chunk)?;
+            let mm: Vec<MissionMap> = maps
+                .iter()
+                .enumerate()
+                .map(|(k, (img, label))| MissionMap {
+                    image: img,
+                    label: *label,
+                    key: (src.offset + start + k) as u64,
+                })
+                .collect();
+            let mut per_step = vec![(0usize, 0usize); s.horizon];
+            let mut observer = |bi: usize, step: &crate::mission::Step| {
+                let label = mm[bi].label;
+                for (q, a) in step.beliefs.iter().zip(&step.active) {
+                    if *a && !q.is_empty() {
+                        per_step[step.t].1 += 1;
+                        per_step[step.t].0 += (argmax(q) == label) as usize;
+                    }
+                }
+                true
+            };
+            let out = run_batch(brain, grid, &mm, s, device, false, if curve { Some(&mut observer) } else { None });
+            for (k, v) in per_step.iter().enumerate() {
+                tally.curve[k].0 += v.0;
+                tally.curve[k].1 += v.1;
+            }
+            for (bi, map) in mm.iter().enumerate() {
+                for (q, a) in out.final_beliefs[bi].iter().zip(&out.active[bi]) {
+                    if *a {
+                        tally.total += 1;
+                        tally.correct += (argmax(q) == map.label) as usize;
+                    }
+                }
+                tally.team_correct += (argmax(&team_belief(&out.final_beliefs[bi], &out.active[bi])) == map.label) as usize;
+                tally.maps += 1;
+            }
+            tally.robot_steps += (mm.len() * s.robots * s.horizon) as u64;
+            tick();
+        }
+    };
+    let parts: Vec<anyhow::Result<Tally>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads).map(|_| scope.spawn(run_chunks)).collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked"))))
+            .collect()
+    });
+    let mut total = Tally {
         curve: vec![(0, 0); s.horizon],
         ..Default::default()
     };
-    let mut start = 0;
-    while start < src.count {
-        if (ctl.cancel)() {
-            bail!("cancelled");
+    for part in parts {
+        let part = part?;
+        total.correct += part.correct;
+        total.total += part.total;
+        total.team_correct += part.team_correct;
+        total.maps += part.maps;
+        total.robot_steps += part.robot_steps;
+        for (t, p) in total.curve.iter_mut().zip(&part.curve) {
+            t.0 += p.0;
+            t.1 += p.1;
         }
-        let maps = src.chunk(start, chunk)?;
-        let mm: Vec<MissionMap> = maps
-            .iter()
-            .enumerate()
-            .map(|(k, (img, label))| MissionMap {
-                image: img,
-                label: *label,
-                key: (src.offset + start + k) as u64,
-            })
-            .collect();
-        let mut per_step = vec![(0usize, 0usize); s.horizon];
-        let mut observer = |bi: usize, step: &crate::mission::Step| {
-            let label = mm[bi].label;
-            for (q, a) in step.beliefs.iter().zip(&step.active) {
-                if *a && !q.is_empty() {
-                    per_step[step.t].1 += 1;
-                    per_step[step.t].0 += (argmax(q) == label) as usize;
-                }
-            }
-            true
-        };
-        let out = run_batch(brain, grid, &mm, s, device, false, if curve { Some(&mut observer) } else { None });
-        for (k, v) in per_step.iter().enumerate() {
-            tally.curve[k].0 += v.0;
-            tally.curve[k].1 += v.1;
-        }
-        for (bi, map) in mm.iter().enumerate() {
-            for (q, a) in out.final_beliefs[bi].iter().zip(&out.active[bi]) {
-                if *a {
-                    tally.total += 1;
-                    tally.correct += (argmax(q) == map.label) as usize;
-                }
-            }
-            tally.team_correct += (argmax(&team_belief(&out.final_beliefs[bi], &out.active[bi])) == map.label) as usize;
-            tally.maps += 1;
-        }
-        tally.robot_steps += (mm.len() * s.robots * s.horizon) as u64;
-        start += chunk;
-        tick();
     }
-    Ok(tally)
+    Ok(total)
 }
 
 fn pct(a: usize, b: usize) -> f64 {
@@ -362,7 +399,7 @@ pub fn run_eval(
         }
     }
     let total_units: usize = plan.iter().map(|p| chunks_of(p.1) * req.seeds.len()).sum::<usize>().max(1);
-    let mut done_units = 0usize;
+    let done_units = std::sync::atomic::AtomicUsize::new(0);
     let mut rows = Vec::new();
     let mut robot_steps = 0u64;
     for (m, n, removed) in plan {
@@ -378,10 +415,11 @@ pub fn run_eval(
                 }];
             }
             let want_curve = req.experiment == Experiment::Horizon;
-            let tally = run_team(m, &src, &s, want_curve, ctl, &device, || {
-                done_units += 1;
-                (ctl.progress)(done_units as f64 / total_units as f64);
-            })?;
+            let tick = || {
+                let done = done_units.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                (ctl.progress)(done as f64 / total_units as f64);
+            };
+            let tally = run_team(m, &src, &s, want_curve, ctl, &device, &tick)?;
             per_seed.push(pct(tally.correct, tally.total));
             team.push(pct(tally.team_correct, tally.maps));
             for (c, (k, t)) in curve_sum.iter_mut().zip(&tally.curve) {
