@@ -12,8 +12,9 @@ use burn::prelude::*;
 use serde::Serialize;
 
 use crate::brain::{BrainConfig, LoadedModel, load_model};
+use crate::eval::team_accuracy;
 use crate::mission::{Comm, MissionMap, MissionSettings, Policy, run_batch, run_one};
-use crate::train::{TrainOptions, adam, team_accuracy, train_step};
+use crate::train::{TrainOptions, adam, train_step};
 use crate::world::{Dataset, DatasetSpec, MapImage, MnistDataset, Split};
 
 /// Resets the kernel's peak-RSS mark for this process (Linux ≥ 4.0).
@@ -156,42 +157,30 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, out: &Path) -> anyhow::R
 
     for n in [1usize, 10, 80] {
         reset_peak();
-        let chunk = (1024 / n).max(1);
         let s = settings(&model, n, 12);
-        let target_steps = if quick { 100_000 } else { 600_000 };
-        let mut steps = 0usize;
-        let mut hist = vec![0u64; s.delta + 1];
+        // full batches of ~1024 robot rows, through the evaluation's own path (all cores)
+        let count = ((if quick { 100_000 } else { 600_000 }) / (n * 12)).clamp(1, maps.len());
         let started = Instant::now();
-        let mut start = 0;
-        while steps < target_steps {
-            let batch: Vec<MissionMap> = (0..chunk)
-                .map(|k| {
-                    let i = (start + k) % maps.len();
-                    MissionMap {
-                        image: &maps[i].0,
-                        label: maps[i].1,
-                        key: i as u64,
-                    }
-                })
-                .collect();
-            let out = run_batch(brain, grid, &batch, &s, &device, false, None);
-            for (h, v) in hist.iter_mut().zip(out.degree_histogram) {
-                *h += v;
-            }
-            steps += chunk * n * 12;
-            start += chunk;
-        }
-        let rate = steps as f64 / started.elapsed().as_secs_f64();
+        team_accuracy(brain, grid, &maps[..count], &s, &device);
+        let rate = (count * n * 12) as f64 / started.elapsed().as_secs_f64();
         r.eval_robot_steps_per_s.insert(n.to_string(), rate);
-        r.eval_rows_per_batch.insert(n.to_string(), chunk * n);
+        r.eval_rows_per_batch.insert(n.to_string(), (1024 / n).max(1) * n);
         r.peak_rss_mb.insert(format!("eval_n{n}"), peak_rss_mb());
         if n == 80 {
+            let batch: Vec<MissionMap> = (0..12)
+                .map(|i| MissionMap {
+                    image: &maps[i].0,
+                    label: maps[i].1,
+                    key: i as u64,
+                })
+                .collect();
+            let hist = run_batch(brain, grid, &batch, &s, &device, false, None).degree_histogram;
             let total: u64 = hist.iter().sum();
             r.mean_degree_n80 = hist.iter().enumerate().map(|(d, c)| d as f64 * *c as f64).sum::<f64>() / total.max(1) as f64;
             r.eval_n80_gflops = rate * (base + per_nb * r.mean_degree_n80) / 1e9;
             r.eval_n80_fraction_of_matmul = r.eval_n80_gflops / r.matmul_gflops;
         }
-        eprintln!("eval N={n}: {rate:.0} robot-steps/s ({} rows a step)", chunk * n);
+        eprintln!("eval N={n}: {rate:.0} robot-steps/s ({count} maps)");
     }
 
     reset_peak();

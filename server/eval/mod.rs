@@ -13,7 +13,7 @@ use anyhow::{Context, bail};
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::brain::{FusionKind, LoadedModel, ModelKind, Net};
+use crate::brain::{Brain, FusionKind, LoadedModel, ModelKind, Net};
 use crate::mission::{Comm, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch, team_belief};
 use crate::train::central_predict;
 use crate::world::{Dataset, MapImage, Split};
@@ -164,10 +164,10 @@ pub struct EvalControl<'a> {
 /// Maps of a split, loaded once when they are small (MNIST), rendered chunk by chunk when
 /// they are not (campus maps are 2.4 MB each).
 struct MapSource<'a> {
-    ds: &'a dyn Dataset,
+    ds: Option<&'a dyn Dataset>,
     offset: usize,
     count: usize,
-    cached: Option<Vec<(MapImage, usize)>>,
+    cached: Option<std::borrow::Cow<'a, [(MapImage, usize)]>>,
 }
 
 impl<'a> MapSource<'a> {
@@ -175,26 +175,41 @@ impl<'a> MapSource<'a> {
         let (w, h) = ds.map_size();
         let bytes = count * w * h * ds.channels();
         let cached = if bytes <= 512 << 20 {
-            Some(
-                (offset..offset + count)
-                    .map(|i| ds.get(i).map(|s| (s.image, s.label)))
-                    .collect::<Result<Vec<_>, _>>()?,
-            )
+            let maps = (offset..offset + count)
+                .map(|i| ds.get(i).map(|s| (s.image, s.label)))
+                .collect::<Result<Vec<_>, _>>()?;
+            Some(std::borrow::Cow::Owned(maps))
         } else {
             None
         };
-        Ok(Self { ds, offset, count, cached })
+        Ok(Self {
+            ds: Some(ds),
+            offset,
+            count,
+            cached,
+        })
+    }
+
+    /// Maps already in memory; their keys are their positions in the slice.
+    fn borrowed(maps: &'a [(MapImage, usize)]) -> Self {
+        Self {
+            ds: None,
+            offset: 0,
+            count: maps.len(),
+            cached: Some(std::borrow::Cow::Borrowed(maps)),
+        }
     }
 
     fn chunk(&self, start: usize, len: usize) -> anyhow::Result<std::borrow::Cow<'_, [(MapImage, usize)]>> {
         let end = (start + len).min(self.count);
-        Ok(match &self.cached {
-            Some(all) => std::borrow::Cow::Borrowed(&all[start..end]),
-            None => std::borrow::Cow::Owned(
+        Ok(match (&self.cached, self.ds) {
+            (Some(all), _) => std::borrow::Cow::Borrowed(&all[start..end]),
+            (None, Some(ds)) => std::borrow::Cow::Owned(
                 (start..end)
-                    .map(|i| self.ds.get(self.offset + i).map(|s| (s.image, s.label)))
+                    .map(|i| ds.get(self.offset + i).map(|s| (s.image, s.label)))
                     .collect::<Result<Vec<_>, _>>()?,
             ),
+            (None, None) => unreachable!("a source has maps in memory or a dataset"),
         })
     }
 }
@@ -234,8 +249,10 @@ pub fn settings_for(model: &LoadedModel, req: &EvalRequest, robots: usize, horiz
 
 /// Runs every chunk of maps through the mission loop, on all cores: chunks are independent
 /// (each map has its own random stream), so the tallies do not depend on the order.
+#[allow(clippy::too_many_arguments)]
 fn run_team(
-    model: &LoadedModel,
+    brain: &Brain,
+    grid: [usize; 2],
     src: &MapSource,
     s: &MissionSettings,
     curve: bool,
@@ -243,8 +260,6 @@ fn run_team(
     device: &Device,
     tick: &(dyn Fn() + Sync),
 ) -> anyhow::Result<Tally> {
-    let brain = model.brain().context("not a team model")?;
-    let grid = model.card.brain.as_ref().expect("team model").goal_grid;
     let chunk = (1024 / s.robots.max(1)).max(1);
     let chunks = src.count.div_ceil(chunk);
     let next = std::sync::atomic::AtomicUsize::new(0);
@@ -333,6 +348,18 @@ fn run_team(
     Ok(total)
 }
 
+/// Accuracy (%) of a team on maps in memory, every active robot's final prediction
+/// counted: the parallel path of `run_eval`, used by training's validation and the bench.
+pub fn team_accuracy(brain: &Brain, grid: [usize; 2], maps: &[(MapImage, usize)], s: &MissionSettings, device: &Device) -> f64 {
+    let ctl = EvalControl {
+        progress: &|_| {},
+        cancel: &|| false,
+    };
+    let tally =
+        run_team(brain, grid, &MapSource::borrowed(maps), s, false, &ctl, device, &|| {}).expect("maps in memory cannot fail to load");
+    pct(tally.correct, tally.total)
+}
+
 fn pct(a: usize, b: usize) -> f64 {
     100.0 * a as f64 / b.max(1) as f64
 }
@@ -419,7 +446,9 @@ pub fn run_eval(
                 let done = done_units.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
                 (ctl.progress)(done as f64 / total_units as f64);
             };
-            let tally = run_team(m, &src, &s, want_curve, ctl, &device, &tick)?;
+            let brain = m.brain().context("not a team model")?;
+            let grid = m.card.brain.as_ref().expect("team model").goal_grid;
+            let tally = run_team(brain, grid, &src, &s, want_curve, ctl, &device, &tick)?;
             per_seed.push(pct(tally.correct, tally.total));
             team.push(pct(tally.team_correct, tally.maps));
             for (c, (k, t)) in curve_sum.iter_mut().zip(&tally.curve) {

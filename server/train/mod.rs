@@ -111,32 +111,7 @@ pub fn adam(lr_clip: f32) -> ModuleOptimizer {
         .init()
 }
 
-/// Accuracy (%) of the team on `maps`, every robot's final prediction counted.
-pub fn team_accuracy(brain: &Brain, grid: [usize; 2], maps: &[(MapImage, usize)], s: &MissionSettings, device: &Device) -> f64 {
-    let chunk = (1024 / s.robots.max(1)).max(1);
-    let (mut correct, mut total) = (0usize, 0usize);
-    for (c, batch) in maps.chunks(chunk).enumerate() {
-        let mm: Vec<MissionMap> = batch
-            .iter()
-            .enumerate()
-            .map(|(k, (img, label))| MissionMap {
-                image: img,
-                label: *label,
-                key: (c * chunk + k) as u64,
-            })
-            .collect();
-        let out = run_batch(brain, grid, &mm, s, device, false, None);
-        for (bi, map) in mm.iter().enumerate() {
-            for (q, a) in out.final_beliefs[bi].iter().zip(&out.active[bi]) {
-                if *a {
-                    total += 1;
-                    correct += (argmax(q) == map.label) as usize;
-                }
-            }
-        }
-    }
-    100.0 * correct as f64 / total.max(1) as f64
-}
+pub use crate::eval::team_accuracy;
 
 /// Trains a team model into `opts.out`. Returns the final card.
 pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyhow::Result<ModelCard> {
