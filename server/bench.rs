@@ -202,7 +202,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, out: &Path) -> anyhow::R
     for (k, (img, label)) in maps.iter().enumerate().take(if quick { 5 } else { 21 }) {
         let started = Instant::now();
         let mut steps_json = 0usize;
-        run_one(brain, grid, img, *label, k as u64, &s, &device, &mut |step| {
+        run_one(brain, grid, img, Some(*label), k as u64, &s, &device, &mut |step| {
             steps_json += serde_json::to_string(step).map(|j| j.len()).unwrap_or(0);
             true
         });

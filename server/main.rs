@@ -452,15 +452,24 @@ fn main() -> anyhow::Result<()> {
                 None => None,
             };
             let mut record_err = None;
-            let result = run_one(brain, grid, &sample.image, sample.label, a.index as u64, &s, &device, &mut |step| {
-                if let Some(r) = recorder.as_mut()
-                    && let Err(e) = r.step(step)
-                {
-                    record_err = Some(e);
-                    return false;
-                }
-                true
-            });
+            let result = run_one(
+                brain,
+                grid,
+                &sample.image,
+                Some(sample.label),
+                a.index as u64,
+                &s,
+                &device,
+                &mut |step| {
+                    if let Some(r) = recorder.as_mut()
+                        && let Err(e) = r.step(step)
+                    {
+                        record_err = Some(e);
+                        return false;
+                    }
+                    true
+                },
+            );
             if let Some(e) = record_err {
                 return Err(e);
             }
@@ -481,8 +490,8 @@ fn main() -> anyhow::Result<()> {
                     "team predicts {} ({}), truth {}: {}",
                     result.prediction,
                     ds.class_names()[result.prediction],
-                    result.truth,
-                    if result.correct { "correct" } else { "wrong" }
+                    sample.label,
+                    if result.correct == Some(true) { "correct" } else { "wrong" }
                 );
             }
             if let Some(p) = &a.record {

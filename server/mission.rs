@@ -404,7 +404,8 @@ pub fn team_belief(beliefs: &[Vec<f32>], active: &[bool]) -> Vec<f32> {
     mean
 }
 
-/// The outcome of one mission, as the CLI prints it and the API returns it.
+/// The outcome of one mission, as the CLI prints it and the API returns it. The truth is
+/// unknown on a user's own map, and so then is everything measured against it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MissionResult {
     pub steps: usize,
@@ -415,10 +416,10 @@ pub struct MissionResult {
     pub predictions: Vec<Option<usize>>,
     pub team_belief: Vec<f32>,
     pub prediction: usize,
-    pub truth: usize,
-    pub correct: bool,
+    pub truth: Option<usize>,
+    pub correct: Option<bool>,
     /// Share of active robots whose own prediction is right.
-    pub robot_accuracy: f64,
+    pub robot_accuracy: Option<f64>,
 }
 
 /// One mission on one map: the batch loop with a batch of one. `observer` sees each step
@@ -428,7 +429,7 @@ pub fn run_one(
     brain: &Brain,
     goal_grid: [usize; 2],
     map: &MapImage,
-    truth: usize,
+    truth: Option<usize>,
     key: u64,
     s: &MissionSettings,
     device: &Device,
@@ -436,7 +437,7 @@ pub fn run_one(
 ) -> MissionResult {
     let maps = [MissionMap {
         image: map,
-        label: truth,
+        label: truth.unwrap_or(0),
         key,
     }];
     let mut obs = |_: usize, step: &Step| observer(step);
@@ -449,18 +450,17 @@ pub fn run_one(
         .map(|(q, a)| (*a && !q.is_empty()).then(|| argmax(q)))
         .collect();
     let live = predictions.iter().flatten().count();
-    let right = predictions.iter().flatten().filter(|p| **p == truth).count();
     let team = team_belief(&beliefs, &active);
     let prediction = argmax(&team);
     MissionResult {
         steps: out.steps,
         final_beliefs: beliefs,
+        predictions: predictions.clone(),
         active,
-        predictions,
         prediction,
         truth,
-        correct: prediction == truth && !team.is_empty(),
+        correct: truth.map(|t| prediction == t && !team.is_empty()),
         team_belief: team,
-        robot_accuracy: if live == 0 { 0.0 } else { right as f64 / live as f64 },
+        robot_accuracy: truth.map(|t| predictions.iter().flatten().filter(|p| **p == t).count() as f64 / live.max(1) as f64),
     }
 }

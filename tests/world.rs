@@ -187,3 +187,29 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn an_image_folder_is_a_dataset_with_a_seeded_split() {
+    let dir = tempfile::tempdir().unwrap();
+    for (class, shade) in [("cats", 40u8), ("dogs", 200u8)] {
+        std::fs::create_dir_all(dir.path().join(class)).unwrap();
+        for k in 0..5 {
+            let img = image::RgbImage::from_pixel(40 + k, 30, image::Rgb([shade, shade, shade]));
+            img.save(dir.path().join(class).join(format!("{k}.png"))).unwrap();
+        }
+    }
+    std::fs::write(dir.path().join("cats/notes.txt"), "not an image").unwrap();
+    let train = FolderDataset::open(dir.path(), Split::Train, 0).unwrap();
+    let test = FolderDataset::open(dir.path(), Split::Test, 0).unwrap();
+    assert_eq!(train.class_names(), ["cats".to_string(), "dogs".to_string()]);
+    assert_eq!((train.len(), test.len()), (8, 2));
+    let s = train.get(0).unwrap();
+    assert_eq!(
+        (s.image.width, s.image.height),
+        train.map_size(),
+        "every map has the first image's size"
+    );
+    assert!(FolderDataset::open(&dir.path().join("missing"), Split::Train, 0).is_err());
+    let spec: DatasetSpec = format!("folder:{}", dir.path().display()).parse().unwrap();
+    assert_eq!(open_dataset(&spec, Split::Test, dir.path()).unwrap().len(), 2);
+}

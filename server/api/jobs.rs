@@ -61,20 +61,13 @@ impl Job {
     }
 }
 
-/// The mission outcome the API shows (truth is unknown on an uploaded map).
+/// The mission outcome the API shows: the loop's result with the class names beside it.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct MissionOutcome {
-    pub steps: usize,
-    pub final_beliefs: Vec<Vec<f32>>,
-    pub active: Vec<bool>,
-    pub predictions: Vec<Option<usize>>,
-    pub team_belief: Vec<f32>,
-    pub prediction: usize,
+    #[serde(flatten)]
+    pub result: crate::mission::MissionResult,
     pub prediction_name: String,
-    pub truth: Option<usize>,
     pub truth_name: Option<String>,
-    pub correct: Option<bool>,
-    pub robot_accuracy: Option<f64>,
 }
 
 fn end_status(live: &LiveJob) -> (&'static str, Option<&'static str>) {
@@ -166,47 +159,31 @@ fn run_mission(
     });
     let horizon = spec.settings.horizon.max(1);
     let mut io_error: Option<anyhow::Error> = None;
-    let result = run_one(
-        brain,
-        grid,
-        &map,
-        truth.unwrap_or(0),
-        key,
-        &spec.settings,
-        &state.device,
-        &mut |step| {
-            let json = serde_json::to_string(step).expect("a step serializes");
-            if let Err(e) = writeln!(steps_file, "{json}")
-                .map_err(anyhow::Error::from)
-                .and_then(|_| recorder.step(step))
-            {
-                io_error.get_or_insert(e);
-            }
-            live.push_step(json);
-            live.set_progress((step.t + 1) as f64 / horizon as f64);
-            !live.cancelled() && io_error.is_none()
-        },
-    );
+    let result = run_one(brain, grid, &map, truth, key, &spec.settings, &state.device, &mut |step| {
+        let json = serde_json::to_string(step).expect("a step serializes");
+        if let Err(e) = writeln!(steps_file, "{json}")
+            .map_err(anyhow::Error::from)
+            .and_then(|_| recorder.step(step))
+        {
+            io_error.get_or_insert(e);
+        }
+        live.push_step(json);
+        live.set_progress((step.t + 1) as f64 / horizon as f64);
+        !live.cancelled() && io_error.is_none()
+    });
     steps_file.flush()?;
     recorder.finish()?;
     if let Some(e) = io_error {
         return Err(e.context("writing the mission's recording"));
     }
     let name = |k: usize| spec.class_names.get(k).cloned().unwrap_or_else(|| k.to_string());
+    let steps = result.steps;
     let outcome = MissionOutcome {
-        steps: result.steps,
         prediction_name: name(result.prediction),
         truth_name: truth.map(name),
-        correct: truth.map(|_| result.correct),
-        robot_accuracy: truth.map(|_| result.robot_accuracy),
-        truth,
-        final_beliefs: result.final_beliefs,
-        active: result.active,
-        predictions: result.predictions,
-        team_belief: result.team_belief,
-        prediction: result.prediction,
+        result,
     };
-    Ok((serde_json::to_value(&outcome)?, result.steps))
+    Ok((serde_json::to_value(&outcome)?, steps))
 }
 
 fn run_evaluation(

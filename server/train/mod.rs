@@ -207,6 +207,18 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
         FusionKind::Star => Comm::Star,
         FusionKind::Complete => Comm::Complete,
     };
+    let base = MissionSettings {
+        robots: opts.robots,
+        horizon: opts.horizon,
+        delta: opts.delta,
+        range: opts.range,
+        speed: opts.speed,
+        view,
+        policy: Policy::Sample,
+        comm: Comm::Off,
+        removals: vec![],
+        seed: opts.seed,
+    };
     for epoch in record.epochs_done..opts.epochs {
         let started = Instant::now();
         let phase = if epoch < opts.phase1_epochs { 1 } else { 2 };
@@ -225,16 +237,9 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
                 })
                 .collect();
             let s = MissionSettings {
-                robots: opts.robots,
-                horizon: opts.horizon,
-                delta: opts.delta,
-                range: opts.range,
-                speed: opts.speed,
-                view,
                 policy: Policy::Sample,
                 comm,
-                removals: vec![],
-                seed: opts.seed,
+                ..base.clone()
             };
             let (loss, acc, hist) = train_step(&mut brain, &mut optim, opts, &maps, &s, &ad);
             if phase == 2 {
@@ -254,16 +259,9 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
             );
         }
         let val_settings = MissionSettings {
-            robots: opts.robots,
-            horizon: opts.horizon,
-            delta: opts.delta,
-            range: opts.range,
-            speed: opts.speed,
-            view,
             policy: Policy::Learned,
             comm,
-            removals: vec![],
-            seed: opts.seed,
+            ..base.clone()
         };
         let valid = brain.valid();
         let val_acc = team_accuracy(&valid, opts.goal_grid, &val_maps, &val_settings, &device);

@@ -1,0 +1,133 @@
+//! The `mapswarm` command line as a user runs it.
+
+use std::process::Command;
+
+fn mapswarm(args: &[&str]) -> std::process::Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_mapswarm"))
+        .args(args)
+        .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "mapswarm {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+#[test]
+fn dataset_preview_writes_the_same_1024x768_png_for_the_same_index() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |n: &str| dir.path().join(n).display().to_string();
+    mapswarm(&[
+        "dataset",
+        "preview",
+        "--dataset",
+        "campus",
+        "--split",
+        "test",
+        "--index",
+        "0",
+        "--out",
+        &path("a.png"),
+    ]);
+    mapswarm(&[
+        "dataset",
+        "preview",
+        "--dataset",
+        "campus",
+        "--split",
+        "test",
+        "--index",
+        "0",
+        "--out",
+        &path("b.png"),
+    ]);
+    mapswarm(&[
+        "dataset",
+        "preview",
+        "--dataset",
+        "campus",
+        "--split",
+        "test",
+        "--index",
+        "1",
+        "--out",
+        &path("c.png"),
+    ]);
+    mapswarm(&[
+        "dataset",
+        "preview",
+        "--dataset",
+        "campus",
+        "--split",
+        "test",
+        "--index",
+        "0",
+        "--no-clouds",
+        "--out",
+        &path("d.png"),
+    ]);
+    let a = std::fs::read(path("a.png")).unwrap();
+    assert_eq!(a, std::fs::read(path("b.png")).unwrap(), "same index, same bytes");
+    assert_ne!(a, std::fs::read(path("c.png")).unwrap(), "another class");
+    assert_ne!(a, std::fs::read(path("d.png")).unwrap(), "clouds change the map");
+    let img = image::load_from_memory(&a).unwrap();
+    assert_eq!((img.width(), img.height()), (1024, 768));
+}
+
+#[test]
+fn dataset_stats_counts_maps_per_class() {
+    let out = mapswarm(&["dataset", "stats", "--dataset", "mnist", "--split", "test"]);
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(text.contains("10000 maps of 28x28x1"), "{text}");
+    assert!(text.contains("1\t1135"), "{text}");
+}
+
+#[test]
+fn a_mission_prints_beliefs_and_writes_a_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let rrd = dir.path().join("run.rrd");
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/mnist-star4");
+    let out = mapswarm(&[
+        "mission",
+        "--model",
+        model,
+        "--dataset",
+        "mnist",
+        "--split",
+        "test",
+        "--index",
+        "3",
+        "--robots",
+        "10",
+        "--record",
+        rrd.to_str().unwrap(),
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["result"]["truth"], 0);
+    assert_eq!(v["result"]["final_beliefs"].as_array().unwrap().len(), 10);
+    assert_eq!(v["settings"]["robots"], 10);
+    let summary = mapswarm::record::read_rrd(&rrd).unwrap();
+    assert!(summary.entities.contains("beliefs/9"));
+    assert_eq!(summary.steps.len(), 12);
+    // The same seed gives the same mission.
+    let again = mapswarm(&[
+        "mission",
+        "--model",
+        model,
+        "--dataset",
+        "mnist",
+        "--split",
+        "test",
+        "--index",
+        "3",
+        "--robots",
+        "10",
+        "--json",
+    ]);
+    let w: serde_json::Value = serde_json::from_slice(&again.stdout).unwrap();
+    assert_eq!(v["result"], w["result"]);
+}
