@@ -90,7 +90,7 @@ fn a_mission_prints_beliefs_and_writes_a_recording() {
     let dir = tempfile::tempdir().unwrap();
     let rrd = dir.path().join("run.rrd");
     let model = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/mnist-star4");
-    let out = mapswarm(&[
+    let base = [
         "mission",
         "--model",
         model,
@@ -102,10 +102,11 @@ fn a_mission_prints_beliefs_and_writes_a_recording() {
         "3",
         "--robots",
         "10",
-        "--record",
-        rrd.to_str().unwrap(),
         "--json",
-    ]);
+    ];
+    let mut with_record = base.to_vec();
+    with_record.extend(["--record", rrd.to_str().unwrap()]);
+    let out = mapswarm(&with_record);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["result"]["truth"], 0);
     assert_eq!(v["result"]["final_beliefs"].as_array().unwrap().len(), 10);
@@ -114,20 +115,7 @@ fn a_mission_prints_beliefs_and_writes_a_recording() {
     assert!(summary.entities.contains("beliefs/9"));
     assert_eq!(summary.steps.len(), 12);
     // The same seed gives the same mission.
-    let again = mapswarm(&[
-        "mission",
-        "--model",
-        model,
-        "--dataset",
-        "mnist",
-        "--split",
-        "test",
-        "--index",
-        "3",
-        "--robots",
-        "10",
-        "--json",
-    ]);
+    let again = mapswarm(&base);
     let w: serde_json::Value = serde_json::from_slice(&again.stdout).unwrap();
     assert_eq!(v["result"], w["result"]);
 }
