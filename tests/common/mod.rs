@@ -18,9 +18,13 @@ pub fn models_dir() -> PathBuf {
 
 impl Server {
     pub fn start(data: &Path, workers: usize, queue: usize, token: Option<&str>) -> Self {
+        Self::start_with_models(data, &models_dir(), workers, queue, token)
+    }
+
+    pub fn start_with_models(data: &Path, models: &Path, workers: usize, queue: usize, token: Option<&str>) -> Self {
         let state = AppState::new(&StateOptions {
             data: data.to_path_buf(),
-            models: models_dir(),
+            models: models.to_path_buf(),
             assets: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets"),
             token: token.map(str::to_string),
             workers,
