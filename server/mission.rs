@@ -220,8 +220,15 @@ pub fn run_batch(
                 locs[r * 2 + 1] = 2.0 * (p[1] - by0) / (by1 - by0).max(1.0) - 1.0;
             }
         }
-        let view_t = Tensor::<4>::from_data(TensorData::new(views.clone(), [rows, ch, e, e]), device);
-        let loc_t = Tensor::<2>::from_data(TensorData::new(locs.clone(), [rows, 2]), device);
+        // every element of `views` and `locs` is rewritten each step: hand the buffers over, no copy
+        let view_t = Tensor::<4>::from_data(
+            TensorData::new(std::mem::replace(&mut views, vec![0.0; rows * patch]), [rows, ch, e, e]),
+            device,
+        );
+        let loc_t = Tensor::<2>::from_data(
+            TensorData::new(std::mem::replace(&mut locs, vec![0.0; rows * 2]), [rows, 2]),
+            device,
+        );
         let (m_obs, w_obs) = brain.observe(view_t, loc_t, m, w); // [rows, hidden] each
 
         // Communicate: capped graph, star decomposition, fusion.

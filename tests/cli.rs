@@ -16,63 +16,36 @@ fn mapswarm(args: &[&str]) -> std::process::Output {
     out
 }
 
+/// `mapswarm dataset preview` of campus test map `index`; returns the PNG's bytes.
+fn preview(dir: &std::path::Path, index: &str, clouds: bool) -> Vec<u8> {
+    let out = dir.join(format!("{index}-{clouds}-{}.png", std::fs::read_dir(dir).unwrap().count()));
+    let out_arg = out.display().to_string();
+    let mut args = vec![
+        "dataset",
+        "preview",
+        "--dataset",
+        "campus",
+        "--split",
+        "test",
+        "--index",
+        index,
+        "--out",
+        &out_arg,
+    ];
+    if !clouds {
+        args.push("--no-clouds");
+    }
+    mapswarm(&args);
+    std::fs::read(&out).unwrap()
+}
+
 #[test]
 fn dataset_preview_writes_the_same_1024x768_png_for_the_same_index() {
     let dir = tempfile::tempdir().unwrap();
-    let path = |n: &str| dir.path().join(n).display().to_string();
-    mapswarm(&[
-        "dataset",
-        "preview",
-        "--dataset",
-        "campus",
-        "--split",
-        "test",
-        "--index",
-        "0",
-        "--out",
-        &path("a.png"),
-    ]);
-    mapswarm(&[
-        "dataset",
-        "preview",
-        "--dataset",
-        "campus",
-        "--split",
-        "test",
-        "--index",
-        "0",
-        "--out",
-        &path("b.png"),
-    ]);
-    mapswarm(&[
-        "dataset",
-        "preview",
-        "--dataset",
-        "campus",
-        "--split",
-        "test",
-        "--index",
-        "1",
-        "--out",
-        &path("c.png"),
-    ]);
-    mapswarm(&[
-        "dataset",
-        "preview",
-        "--dataset",
-        "campus",
-        "--split",
-        "test",
-        "--index",
-        "0",
-        "--no-clouds",
-        "--out",
-        &path("d.png"),
-    ]);
-    let a = std::fs::read(path("a.png")).unwrap();
-    assert_eq!(a, std::fs::read(path("b.png")).unwrap(), "same index, same bytes");
-    assert_ne!(a, std::fs::read(path("c.png")).unwrap(), "another class");
-    assert_ne!(a, std::fs::read(path("d.png")).unwrap(), "clouds change the map");
+    let a = preview(dir.path(), "0", true);
+    assert_eq!(a, preview(dir.path(), "0", true), "same index, same bytes");
+    assert_ne!(a, preview(dir.path(), "1", true), "another class");
+    assert_ne!(a, preview(dir.path(), "0", false), "clouds change the map");
     let img = image::load_from_memory(&a).unwrap();
     assert_eq!((img.width(), img.height()), (1024, 768));
 }

@@ -62,7 +62,7 @@ impl LiveJob {
     pub fn finish(&self, end: String) {
         *self.end.lock().unwrap_or_else(|p| p.into_inner()) = Some(end);
         self.done.store(true, Ordering::SeqCst);
-        self.tx.send_modify(|n| *n += 0);
+        self.tx.send_modify(|_| {}); // wake the event streams: the count is unchanged, `done` is new
     }
     pub fn cancelled(&self) -> bool {
         self.cancel.load(Ordering::Relaxed) != CANCEL_NONE
