@@ -12,10 +12,10 @@ use burn::prelude::*;
 use serde::Serialize;
 
 use crate::brain::{BrainConfig, LoadedModel, load_model};
-use crate::eval::team_accuracy;
+use crate::eval::{Parallelism, team_accuracy, team_accuracy_with};
 use crate::mission::{Comm, MissionMap, MissionSettings, Policy, run_batch, run_one};
 use crate::train::{TrainOptions, adam, train_step};
-use crate::world::{Dataset, DatasetSpec, MapImage, MnistDataset, Split};
+use crate::world::{Dataset, DatasetSpec, MapImage, MnistDataset, SensedMap, Split};
 
 /// Resets the kernel's peak-RSS mark for this process (Linux ≥ 4.0).
 fn reset_peak() {
@@ -69,6 +69,7 @@ pub fn model_flops(cfg: &BrainConfig) -> (f64, f64) {
 pub struct BenchReport {
     pub machine: String,
     pub model: String,
+    pub backend: String,
     pub eval_robot_steps_per_s: std::collections::BTreeMap<String, f64>,
     pub eval_rows_per_batch: std::collections::BTreeMap<String, usize>,
     pub eval_full_test_n10_t12_s: f64,
@@ -85,6 +86,10 @@ pub struct BenchReport {
     pub eval_n80_fraction_of_matmul: f64,
     pub peak_rss_mb: std::collections::BTreeMap<String, f64>,
     pub threads: usize,
+    /// Evaluation N = 10 robot-steps/s by robot rows per batch (all cores).
+    pub eval_n10_by_rows_per_batch: std::collections::BTreeMap<String, f64>,
+    /// Evaluation N = 10 robot-steps/s by evaluation threads (1,024 rows a batch).
+    pub eval_n10_by_threads: std::collections::BTreeMap<String, f64>,
 }
 
 fn matmul_gflops(n: usize, k: usize, m: usize, device: &Device) -> f64 {
@@ -116,8 +121,20 @@ fn settings(model: &LoadedModel, robots: usize, horizon: usize) -> MissionSettin
     }
 }
 
-pub fn run_bench(model_dir: Option<&Path>, quick: bool, out: &Path) -> anyhow::Result<()> {
-    let device = Device::flex();
+/// The burn backend a bench runs on: `flex` (what mapswarm uses), or `ndarray` when built
+/// with `--features ndarray` (deprecated in burn 0.22; kept here only to compare).
+pub fn bench_device(backend: &str) -> anyhow::Result<Device> {
+    match backend {
+        "flex" => Ok(Device::flex()),
+        #[cfg(feature = "ndarray")]
+        #[allow(deprecated)]
+        "ndarray" => Ok(Device::ndarray()),
+        other => anyhow::bail!("backend '{other}' is not available in this build (flex; ndarray with --features ndarray)"),
+    }
+}
+
+pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, out: &Path) -> anyhow::Result<()> {
+    let device = bench_device(backend)?;
     let dir = model_dir
         .map(Path::to_path_buf)
         .unwrap_or_else(|| crate::assets::models_dir().join("mnist-star4"));
@@ -129,6 +146,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, out: &Path) -> anyhow::R
     let maps: Vec<(MapImage, usize)> = (0..ds.len())
         .map(|i| ds.get(i).map(|s| (s.image, s.label)))
         .collect::<Result<_, _>>()?;
+    let sensed: Vec<(SensedMap, usize)> = maps.iter().map(|(m, l)| (SensedMap::new(m, model.card.team.view), *l)).collect();
     let mut r = BenchReport {
         machine: format!(
             "{} ({} threads)",
@@ -136,6 +154,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, out: &Path) -> anyhow::R
             std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
         ),
         model: model.name.clone(),
+        backend: backend.to_string(),
         threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         ..Default::default()
     };
@@ -161,7 +180,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, out: &Path) -> anyhow::R
         // full batches of ~1024 robot rows, through the evaluation's own path (all cores)
         let count = ((if quick { 100_000 } else { 600_000 }) / (n * 12)).clamp(1, maps.len());
         let started = Instant::now();
-        team_accuracy(brain, grid, &maps[..count], &s, &device);
+        team_accuracy(brain, grid, &sensed[..count], &s, &device);
         let rate = (count * n * 12) as f64 / started.elapsed().as_secs_f64();
         r.eval_robot_steps_per_s.insert(n.to_string(), rate);
         r.eval_rows_per_batch.insert(n.to_string(), (1024 / n).max(1) * n);
@@ -169,8 +188,8 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, out: &Path) -> anyhow::R
         if n == 80 {
             let batch: Vec<MissionMap> = (0..12)
                 .map(|i| MissionMap {
-                    image: &maps[i].0,
-                    label: maps[i].1,
+                    sensed: &sensed[i].0,
+                    label: sensed[i].1,
                     key: i as u64,
                 })
                 .collect();
@@ -183,8 +202,33 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, out: &Path) -> anyhow::R
         eprintln!("eval N={n}: {rate:.0} robot-steps/s ({count} maps)");
     }
 
+    // the alternatives: batch size and thread count, on the evaluation's own path
+    let sweep_maps = &sensed[..if quick { 500 } else { 3000 }];
+    let s10 = settings(&model, 10, 12);
+    let rate_of = |par: Parallelism| {
+        let started = Instant::now();
+        team_accuracy_with(brain, grid, sweep_maps, &s10, &device, par);
+        (sweep_maps.len() * 10 * 12) as f64 / started.elapsed().as_secs_f64()
+    };
+    for rows in [128usize, 512, 1024, 4096] {
+        let rate = rate_of(Parallelism {
+            rows_per_batch: rows,
+            ..Parallelism::default()
+        });
+        eprintln!("eval N=10, {rows} rows a batch: {rate:.0} robot-steps/s");
+        r.eval_n10_by_rows_per_batch.insert(rows.to_string(), rate);
+    }
+    for threads in 1..=r.threads.max(2) {
+        let rate = rate_of(Parallelism {
+            threads,
+            ..Parallelism::default()
+        });
+        eprintln!("eval N=10, {threads} thread(s): {rate:.0} robot-steps/s");
+        r.eval_n10_by_threads.insert(threads.to_string(), rate);
+    }
+
     reset_peak();
-    let full = if quick { &maps[..2000] } else { &maps[..] };
+    let full = if quick { &sensed[..2000] } else { &sensed[..] };
     let started = Instant::now();
     r.eval_full_test_n10_t12_accuracy = team_accuracy(brain, grid, full, &settings(&model, 10, 12), &device);
     r.eval_full_test_n10_t12_s = started.elapsed().as_secs_f64();
@@ -242,11 +286,11 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, out: &Path) -> anyhow::R
     };
     let mut ts = settings(&model, 5, 12);
     ts.policy = Policy::Sample;
-    let batch: Vec<MissionMap> = maps[..64]
+    let batch: Vec<MissionMap> = sensed[..64]
         .iter()
         .enumerate()
-        .map(|(k, (img, l))| MissionMap {
-            image: img,
+        .map(|(k, (map, l))| MissionMap {
+            sensed: map,
             label: *l,
             key: k as u64,
         })

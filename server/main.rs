@@ -239,6 +239,9 @@ struct BenchArgs {
     /// Smaller workloads (a quick look, not the reported figures).
     #[arg(long)]
     quick: bool,
+    /// burn backend: flex, or ndarray in a build with `--features ndarray`.
+    #[arg(long, default_value = "flex")]
+    backend: String,
 }
 
 struct BarProgress {
@@ -543,6 +546,6 @@ fn main() -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&s)?);
             Ok(())
         }
-        Command::Bench(a) => mapswarm::bench::run_bench(a.model.as_deref(), a.quick, &a.out),
+        Command::Bench(a) => mapswarm::bench::run_bench(a.model.as_deref(), a.quick, &a.backend, &a.out),
     }
 }

@@ -16,7 +16,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::brain::{Brain, DegreeGroup};
-use crate::world::{CommGraph, MapImage, ViewSpec, complete_slots, crop_into, decompose, move_toward, start_positions, valid_box};
+use crate::world::{
+    CommGraph, MapImage, SensedMap, ViewSpec, complete_slots, crop_into, decompose, move_toward, start_positions, valid_box,
+};
 
 /// How robots choose their goals.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -90,10 +92,11 @@ pub struct MissionSettings {
     pub seed: u64,
 }
 
-/// One map of a batch: its image, its true label, and the key of its random stream.
+/// One map of a batch: the map as the cameras sample it, its true label, and the key of its
+/// random stream.
 #[derive(Clone, Copy)]
 pub struct MissionMap<'a> {
-    pub image: &'a MapImage,
+    pub sensed: &'a SensedMap,
     pub label: usize,
     pub key: u64,
 }
@@ -172,17 +175,20 @@ pub fn run_batch(
     let rows = b * n;
     let hidden = brain.hidden;
     let e = s.view.encoder_size;
-    let ch = maps.first().map(|m| m.image.channels).unwrap_or(1);
+    let ch = maps.first().map(|m| m.sensed.image.channels).unwrap_or(1);
     let cells = goal_grid[0] * goal_grid[1];
     let mut rngs: Vec<ChaCha8Rng> = maps
         .iter()
         .map(|m| ChaCha8Rng::seed_from_u64(crate::mix_seed(s.seed, m.key)))
         .collect();
-    let bounds: Vec<_> = maps.iter().map(|m| valid_box(m.image.width, m.image.height, s.view.size)).collect();
+    let bounds: Vec<_> = maps
+        .iter()
+        .map(|m| valid_box(m.sensed.width, m.sensed.height, s.view.size))
+        .collect();
     let mut pos: Vec<Vec<[f32; 2]>> = maps
         .iter()
         .zip(rngs.iter_mut())
-        .map(|(m, rng)| start_positions(n, m.image.width, m.image.height, s.view.size, rng))
+        .map(|(m, rng)| start_positions(n, m.sensed.width, m.sensed.height, s.view.size, rng))
         .collect();
     let mut active = vec![vec![true; n]; b];
     let mut m = Tensor::<2>::zeros([rows, hidden], device);
@@ -215,7 +221,7 @@ pub fn run_batch(
             let (bx0, by0, bx1, by1) = bounds[bi];
             for (i, p) in pos[bi].iter().enumerate() {
                 let r = bi * n + i;
-                crop_into(map.image, *p, s.view, &mut views[r * patch..(r + 1) * patch]);
+                crop_into(map.sensed, *p, s.view, &mut views[r * patch..(r + 1) * patch]);
                 locs[r * 2] = 2.0 * (p[0] - bx0) / (bx1 - bx0).max(1.0) - 1.0;
                 locs[r * 2 + 1] = 2.0 * (p[1] - by0) / (by1 - by0).max(1.0) - 1.0;
             }
@@ -442,8 +448,9 @@ pub fn run_one(
     device: &Device,
     observer: &mut dyn FnMut(&Step) -> bool,
 ) -> MissionResult {
+    let sensed = SensedMap::new(map, s.view);
     let maps = [MissionMap {
-        image: map,
+        sensed: &sensed,
         label: truth.unwrap_or(0),
         key,
     }];

@@ -356,39 +356,23 @@ fn an_80_robot_15_step_recording_stays_under_5_mb() {
 
 #[test]
 fn a_campus_model_mission_runs_in_the_service() {
-    // A toy campus model trained here (the shipped campus model is still to come): the
-    // path from 1024×768 RGB maps through the CNN encoders to SSE and the recording.
-    let dir = tempfile::tempdir().unwrap();
-    let models = dir.path().join("models");
-    let opts = mapswarm::train::TrainOptions {
-        dataset: mapswarm::world::DatasetSpec::Campus { clouds: true },
-        out: models.join("campus-tiny"),
-        robots: 2,
-        delta: 2,
-        horizon: 3,
-        obs: 64,
-        encoder_size: 16,
-        range: 480.0,
-        speed: 96.0,
-        goal_grid: [8, 6],
-        fusion: mapswarm::brain::FusionKind::Star,
-        epochs: 1,
-        phase1_epochs: 1,
-        batch: 16,
-        lr: 1e-3,
-        seed: 0,
-        limit: Some(40),
-        validation: 8,
-        resume: false,
-        command: "test".into(),
-    };
-    mapswarm::train::train_team(&opts, &mut mapswarm::train::Quiet).unwrap();
-    let data = dir.path().join("data");
-    let s = Server::start_with_models(&data, &models, 1, 4, None);
+    // The shipped campus model, offered like any other: listed, a mission from 1024×768 RGB
+    // maps through the CNN encoders to SSE, the map and the recording, and an evaluation
+    // that must beat chance (10 %) by far.
+    let data = tempfile::tempdir().unwrap();
+    let s = Server::start(data.path(), 1, 4, None);
+    let models = get_json(&s, "/api/models");
+    let campus = models
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["name"] == "campus-star4")
+        .unwrap_or_else(|| panic!("campus-star4 is listed: {models}"));
+    assert_eq!(campus["dataset"], "campus");
     let (code, acc) = post_json(
         &s,
         "/api/missions",
-        &json!({"model": "campus-tiny", "index": 1, "robots": 4, "horizon": 3}),
+        &json!({"model": "campus-star4", "index": 1, "robots": 5, "horizon": 4}),
     );
     assert_eq!(code, 202, "{acc}");
     let id = acc["id"].as_str().unwrap();
@@ -397,13 +381,28 @@ fn a_campus_model_mission_runs_in_the_service() {
     assert_eq!(m["result"]["truth"], 1);
     assert_eq!(m["spec"]["dataset"], "campus");
     let (_, text) = call(agent().get(&s.url(&format!("/api/missions/{id}/events"))), None);
-    assert_eq!(sse_events(&text).iter().filter(|(e, _)| e == "step").count(), 3);
+    assert_eq!(sse_events(&text).iter().filter(|(e, _)| e == "step").count(), 4);
     let resp = agent().get(&s.url(&format!("/api/missions/{id}/map.png"))).call().unwrap();
     let mut png = Vec::new();
     std::io::Read::read_to_end(&mut resp.into_reader(), &mut png).unwrap();
     let img = image::load_from_memory(&png).unwrap();
     assert_eq!((img.width(), img.height()), (1024, 768));
-    let summary = mapswarm::record::read_rrd(&data.join("recordings").join(format!("{id}.rrd"))).unwrap();
+    let summary = mapswarm::record::read_rrd(&data.path().join("recordings").join(format!("{id}.rrd"))).unwrap();
     assert!(summary.entities.contains("robots/footprints"));
+
+    let (code, acc) = post_json(
+        &s,
+        "/api/evaluations",
+        &json!({"model": "campus-star4", "dataset": "campus", "robots": [5], "horizon": 15, "samples": 40, "seeds": 1}),
+    );
+    assert_eq!(code, 202, "{acc}");
+    let ev = wait_job(
+        &s,
+        &format!("/api/evaluations/{}", acc["id"].as_str().unwrap()),
+        Duration::from_secs(120),
+    );
+    assert_eq!(ev["status"], "done", "{ev}");
+    let accuracy = ev["report"]["rows"][0]["accuracy"].as_f64().unwrap();
+    assert!(accuracy > 60.0, "5 robots on 40 campus test maps: {accuracy} %");
     s.stop();
 }

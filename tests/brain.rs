@@ -7,6 +7,9 @@ use mapswarm::mission::{Comm, MissionMap, MissionSettings, Policy, run_batch};
 use mapswarm::train::{Quiet, TrainOptions, train_team};
 use mapswarm::world::*;
 
+/// MNIST's 4×4 views.
+const VIEW: ViewSpec = ViewSpec { size: 4, encoder_size: 4 };
+
 fn tiny_brain(device: &Device, fusion: FusionKind) -> Brain {
     device.seed(7);
     BrainConfig::new(4, 1, 10, 4, [7, 7], fusion)
@@ -90,7 +93,7 @@ fn card(brain_cfg: BrainConfig) -> ModelCard {
             robots: 3,
             delta: 4,
             horizon: 4,
-            view: ViewSpec { size: 4, encoder_size: 4 },
+            view: VIEW,
             range: 10.0,
             speed: 6.0,
             map_size: [28, 28],
@@ -114,13 +117,14 @@ fn save_then_load_gives_identical_outputs() {
     save_model(dir.path(), &card(cfg), &Net::Team(brain.clone())).unwrap();
     let loaded = load_model(dir.path(), &device).unwrap();
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
-    let maps: Vec<_> = (0..4).map(|i| ds.get(i).unwrap()).collect();
+    let maps: Vec<_> = (0..4).map(|i| SensedMap::new(&ds.get(i).unwrap().image, VIEW)).collect();
+    let labels: Vec<usize> = (0..4).map(|i| ds.get(i).unwrap().label).collect();
     let mm: Vec<MissionMap> = maps
         .iter()
         .enumerate()
-        .map(|(k, s)| MissionMap {
-            image: &s.image,
-            label: s.label,
+        .map(|(k, m)| MissionMap {
+            sensed: m,
+            label: labels[k],
             key: k as u64,
         })
         .collect();
@@ -130,7 +134,7 @@ fn save_then_load_gives_identical_outputs() {
         delta: 4,
         range: 10.0,
         speed: 6.0,
-        view: ViewSpec { size: 4, encoder_size: 4 },
+        view: VIEW,
         policy: Policy::Learned,
         comm: Comm::Star,
         removals: vec![],
@@ -244,4 +248,99 @@ fn resume_continues_from_the_checkpoint() {
     assert_eq!(card.training.epochs_done, 2);
     let csv = std::fs::read_to_string(dir.path().join("training.csv")).unwrap();
     assert_eq!(csv.lines().count(), 3, "one header and two epochs, the first not repeated:\n{csv}");
+}
+
+/// Gate pre-activations over the range the gates meet (and past it), with exact zeros.
+fn gate_inputs(len: usize, seed: u64) -> Vec<f32> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..len)
+        .map(|k| match k % 7 {
+            0 => 0.0,
+            1 => rng.gen_range(-30.0..30.0),
+            _ => rng.gen_range(-4.0..4.0),
+        })
+        .collect()
+}
+
+#[test]
+fn the_fused_lstm_gates_equal_the_tensor_ops_bit_for_bit() {
+    let device = Device::flex();
+    let (rows, k, hidden) = (37, 3, 16);
+    let gates = gate_inputs(rows * 4 * hidden, 1);
+    let c = gate_inputs(rows * hidden, 2);
+    let g2 = Tensor::<2>::from_data(TensorData::new(gates.clone(), [rows, 4 * hidden]), &device);
+    let c2 = Tensor::<2>::from_data(TensorData::new(c.clone(), [rows, hidden]), &device);
+    let (h_ops, c_ops) = gate_ops(g2.clone(), c2.clone());
+    let (h_fused, c_fused) = gate_fused(g2, c2.clone());
+    let bits = |t: Tensor<2>| {
+        t.into_data()
+            .try_into_vec::<f32>()
+            .unwrap()
+            .iter()
+            .map(|v| v.to_bits())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(bits(h_ops), bits(h_fused));
+    assert_eq!(bits(c_ops), bits(c_fused));
+
+    let shared = gate_inputs(rows * k * 4 * hidden, 3);
+    let g3 = Tensor::<3>::from_data(TensorData::new(shared, [rows, k, 4 * hidden]), &device);
+    let bits3 = |t: Tensor<3>| {
+        t.into_data()
+            .try_into_vec::<f32>()
+            .unwrap()
+            .iter()
+            .map(|v| v.to_bits())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(bits3(shared_gate_ops(g3.clone(), c2.clone())), bits3(shared_gate_fused(g3, c2)));
+}
+
+/// Compares a vectorized activation with its scalar libm reference over every `step`-th
+/// f32 bit pattern; returns the mismatching bit patterns.
+fn mismatches(step: usize, fast: fn(&mut [f32]), reference: fn(f32) -> f32) -> Vec<u32> {
+    let mut bad = Vec::new();
+    let mut buf = Vec::with_capacity(1 << 16);
+    let mut start = 0u64;
+    while start < 1 << 32 {
+        buf.clear();
+        buf.extend(
+            (0..1u64 << 16)
+                .map(|k| start + k * step as u64)
+                .filter(|b| *b < 1 << 32)
+                .map(|b| f32::from_bits(b as u32)),
+        );
+        let want: Vec<f32> = buf.iter().map(|x| reference(*x)).collect();
+        fast(&mut buf);
+        for (k, (got, want)) in buf.iter().zip(&want).enumerate() {
+            if got.to_bits() != want.to_bits() && !(got.is_nan() && want.is_nan()) {
+                bad.push((start + k as u64 * step as u64) as u32);
+            }
+        }
+        start += (1u64 << 16) * step as u64;
+    }
+    bad
+}
+
+fn check_activations(step: usize) {
+    use mapswarm::brain::fastmath::{sigmoid_in_place, sigmoid_scalar, tanh_in_place};
+    for (name, bad) in [
+        ("tanh", mismatches(step, tanh_in_place, f32::tanh)),
+        ("sigmoid", mismatches(step, sigmoid_in_place, sigmoid_scalar)),
+    ] {
+        assert!(bad.is_empty(), "{name}: {} mismatches, first at bits {:#x}", bad.len(), bad[0]);
+    }
+}
+
+#[test]
+fn the_vectorized_activations_equal_libm_on_a_sweep_of_all_floats() {
+    check_activations(61);
+}
+
+/// All 2^32 inputs (a few minutes): `cargo test --release --test brain -- --ignored`.
+#[test]
+#[ignore]
+fn the_vectorized_activations_equal_libm_on_every_float() {
+    check_activations(1);
 }

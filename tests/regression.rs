@@ -7,6 +7,9 @@ use mapswarm::brain::load_model;
 use mapswarm::mission::{Comm, MissionMap, MissionSettings, Policy, run_batch};
 use mapswarm::world::*;
 
+/// MNIST's 4×4 views.
+const VIEW: ViewSpec = ViewSpec { size: 4, encoder_size: 4 };
+
 fn model_dir() -> std::path::PathBuf {
     std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/models/mnist-star4")
 }
@@ -18,7 +21,7 @@ fn settings(robots: usize, seed: u64) -> MissionSettings {
         delta: 4,
         range: 10.0,
         speed: 6.0,
-        view: ViewSpec { size: 4, encoder_size: 4 },
+        view: VIEW,
         policy: Policy::Learned,
         comm: Comm::Star,
         removals: vec![],
@@ -32,13 +35,16 @@ fn a_mission_does_not_depend_on_the_batch_it_runs_in() {
     let model = load_model(&model_dir(), &device).unwrap();
     let brain = model.brain().unwrap();
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
-    let samples: Vec<_> = (0..24).map(|i| ds.get(i).unwrap()).collect();
+    let samples: Vec<_> = (0..24)
+        .map(|i| ds.get(i).unwrap())
+        .map(|s| (SensedMap::new(&s.image, VIEW), s.label))
+        .collect();
     let maps: Vec<MissionMap> = samples
         .iter()
         .enumerate()
-        .map(|(i, s)| MissionMap {
-            image: &s.image,
-            label: s.label,
+        .map(|(i, (m, label))| MissionMap {
+            sensed: m,
+            label: *label,
             key: i as u64,
         })
         .collect();
@@ -60,13 +66,16 @@ fn shipped_model_results_equal_the_golden_values() {
     let model = load_model(&model_dir(), &device).unwrap();
     let brain = model.brain().unwrap();
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
-    let samples: Vec<_> = (0..200).map(|i| ds.get(i).unwrap()).collect();
+    let samples: Vec<_> = (0..200)
+        .map(|i| ds.get(i).unwrap())
+        .map(|s| (SensedMap::new(&s.image, VIEW), s.label))
+        .collect();
     let maps: Vec<MissionMap> = samples
         .iter()
         .enumerate()
-        .map(|(i, s)| MissionMap {
-            image: &s.image,
-            label: s.label,
+        .map(|(i, (m, label))| MissionMap {
+            sensed: m,
+            label: *label,
             key: i as u64,
         })
         .collect();

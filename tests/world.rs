@@ -107,11 +107,12 @@ fn crops_stay_inside_the_map_and_report_their_share() {
     let view = ViewSpec { size: 4, encoder_size: 4 };
     assert!((view.percent_of(28, 28) - 2.04).abs() < 0.01);
     let mut out = vec![0.0; 16];
-    crop_into(&map, [0.0, 0.0], view, &mut out); // clamped to the top-left corner
+    let sensed = SensedMap::new(&map, view);
+    crop_into(&sensed, [0.0, 0.0], view, &mut out); // clamped to the top-left corner
     assert_eq!(out[0], map.at(0, 0, 0));
-    crop_into(&map, [100.0, 100.0], view, &mut out); // clamped to the bottom-right corner
+    crop_into(&sensed, [100.0, 100.0], view, &mut out); // clamped to the bottom-right corner
     assert_eq!(out[15], map.at(27, 27, 0));
-    crop_into(&map, [14.0, 14.0], view, &mut out);
+    crop_into(&sensed, [14.0, 14.0], view, &mut out);
     assert_eq!(out[0], map.at(12, 12, 0));
 }
 
@@ -212,4 +213,31 @@ fn an_image_folder_is_a_dataset_with_a_seeded_split() {
     assert!(FolderDataset::open(&dir.path().join("missing"), Split::Train, 0).is_err());
     let spec: DatasetSpec = format!("folder:{}", dir.path().display()).parse().unwrap();
     assert_eq!(open_dataset(&spec, Split::Test, dir.path()).unwrap().len(), 2);
+}
+
+#[test]
+fn a_sensed_campus_view_is_the_area_average_of_its_window() {
+    let map = render_campus(2, 5, Season::Summer, 80, 9);
+    let view = ViewSpec {
+        size: 64,
+        encoder_size: 16,
+    };
+    let sensed = SensedMap::new(&map, view);
+    assert_eq!((sensed.scale, sensed.image.width, sensed.image.height), (4, 256, 192));
+    assert_eq!((sensed.width, sensed.height), (1024, 768));
+    let mut out = vec![0.0; 3 * 16 * 16];
+    // centre (300, 200): window corner (268, 168), on the 4-pixel grid
+    crop_into(&sensed, [300.0, 200.0], view, &mut out);
+    for (oy, ox, ch) in [(0, 0, 0), (7, 11, 1), (15, 15, 2)] {
+        let sum: u32 = (0..4)
+            .flat_map(|dy| (0..4).map(move |dx| (dx, dy)))
+            .map(|(dx, dy)| map.pixels[((168 + oy * 4 + dy) * 1024 + 268 + ox * 4 + dx) * 3 + ch] as u32)
+            .sum();
+        let expected = ((sum + 8) / 16) as f32 / 255.0;
+        assert_eq!(out[(ch * 16 + oy) * 16 + ox], expected, "pixel ({ox}, {oy}) channel {ch}");
+    }
+    // a view never reads past the map's edge
+    crop_into(&sensed, [1023.0, 767.0], view, &mut out);
+    let corner = (2 * 16 + 15) * 16 + 15;
+    assert_eq!(out[corner], sensed.image.at(255, 191, 2));
 }

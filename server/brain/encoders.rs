@@ -72,7 +72,9 @@ impl PatchEncoder {
     /// - extra: `[rows, extra]` or `None`
     /// - returns `[rows, features]`
     pub fn forward(&self, view: Tensor<4>, extra: Option<Tensor<2>>) -> Tensor<2> {
-        let mut x = view;
+        // Conv views (campus, folders) are centred: raw [0, 1] pixels, all positive, kept the
+        // team on a long loss plateau at chance (measured: flat for 600 steps at lr 3e-3).
+        let mut x = if self.convs.is_empty() { view } else { (view - 0.5) * 2.0 };
         for conv in &self.convs {
             x = relu(conv.forward(x)); // [rows, out, side/2, side/2]
         }

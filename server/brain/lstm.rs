@@ -6,6 +6,8 @@ use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::{sigmoid, tanh};
 
+use super::fastmath::{sigmoid_in_place, tanh_in_place};
+
 #[derive(Config, Debug)]
 pub struct LstmCellConfig {
     pub d_input: usize,
@@ -41,14 +43,13 @@ impl LstmCell {
     /// - returns `(h', c')`, each `[rows, d_hidden]`
     pub fn step(&self, x: Tensor<2>, h: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
         let gates = self.input.forward(x) + self.recurrent.forward(h); // [rows, 4·hidden]
-        let [i, f, g, o]: [Tensor<2>; 4] = gates.chunk(4, 1).try_into().expect("four gates");
-        let c = sigmoid(f) * c + sigmoid(i) * tanh(g); // [rows, hidden]
-        let h = sigmoid(o) * tanh(c.clone()); // [rows, hidden]
-        (h, c)
+        if gates.is_autodiff() {
+            gate_ops(gates, c)
+        } else {
+            gate_fused(gates, c)
+        }
     }
-}
 
-impl LstmCell {
     /// One step of `k` inputs that share one state: the recurrent projection of the state is
     /// computed once per row and broadcast over its `k` inputs (a star's neighbours).
     ///
@@ -57,8 +58,98 @@ impl LstmCell {
     /// - returns h': `[rows, k, d_hidden]`
     pub fn step_shared_state(&self, x: Tensor<3>, h: Tensor<2>, c: Tensor<2>) -> Tensor<3> {
         let gates = self.input.forward(x) + self.recurrent.forward(h).unsqueeze_dim::<3>(1); // [rows, k, 4·hidden]
-        let [i, f, g, o]: [Tensor<3>; 4] = gates.chunk(4, 2).try_into().expect("four gates");
-        let c = sigmoid(f) * c.unsqueeze_dim::<3>(1) + sigmoid(i) * tanh(g); // [rows, k, hidden]
-        sigmoid(o) * tanh(c) // [rows, k, hidden]
+        if gates.is_autodiff() {
+            shared_gate_ops(gates, c)
+        } else {
+            shared_gate_fused(gates, c)
+        }
     }
+}
+
+/// The LSTM's element-wise half as tensor ops (training: autodiff records them).
+///
+/// # Shapes
+/// - gates: `[rows, 4·hidden]` pre-activations [i, f, g, o]; c: `[rows, hidden]`
+/// - returns `(h', c')`, each `[rows, hidden]`
+pub fn gate_ops(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+    let [i, f, g, o]: [Tensor<2>; 4] = gates.chunk(4, 1).try_into().expect("four gates");
+    let c = sigmoid(f) * c + sigmoid(i) * tanh(g); // [rows, hidden]
+    let h = sigmoid(o) * tanh(c.clone()); // [rows, hidden]
+    (h, c)
+}
+
+/// [`gate_ops`] for `k` gate rows sharing one cell state. Returns h': `[rows, k, hidden]`.
+pub fn shared_gate_ops(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
+    let [i, f, g, o]: [Tensor<3>; 4] = gates.chunk(4, 2).try_into().expect("four gates");
+    let c = sigmoid(f) * c.unsqueeze_dim::<3>(1) + sigmoid(i) * tanh(g); // [rows, k, hidden]
+    sigmoid(o) * tanh(c) // [rows, k, hidden]
+}
+
+/// [`gate_ops`] over host memory, for inference: the same scalar arithmetic in the same
+/// order (vectorized `sigmoid` and `tanh` equal to burn-flex's through
+/// libm, see [`super::fastmath`]), so results are bit-identical, without the nine tensor ops, their
+/// buffers and passes.
+pub fn gate_fused(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+    let device = gates.device();
+    let [rows, four] = gates.dims();
+    let hidden = four / 4;
+    let mut g = host(gates);
+    let c = host(c);
+    let (h_out, c_out) = cell_rows(&mut g, &c, rows, 1, hidden, true);
+    (
+        Tensor::from_data(TensorData::new(h_out, [rows, hidden]), &device),
+        Tensor::from_data(TensorData::new(c_out, [rows, hidden]), &device),
+    )
+}
+
+/// [`shared_gate_ops`] over host memory (see [`gate_fused`]).
+pub fn shared_gate_fused(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
+    let device = gates.device();
+    let [rows, k, four] = gates.dims();
+    let hidden = four / 4;
+    let mut g = host(gates);
+    let c = host(c);
+    let (h_out, _) = cell_rows(&mut g, &c, rows, k, hidden, false);
+    Tensor::from_data(TensorData::new(h_out, [rows, k, hidden]), &device)
+}
+
+/// The cell update of `rows × k` gate rows `[i, f, g, o]` (each `4·hidden`), row r's `k`
+/// rows sharing cell state `c[r]`: `c' = σ(f)·c + σ(i)·tanh(g)`, `h' = σ(o)·tanh(c')`.
+/// The gates are activated in place. Returns (h', c') as `[rows·k, hidden]` (c' empty
+/// unless `keep_c`).
+fn cell_rows(g: &mut [f32], c: &[f32], rows: usize, k: usize, hidden: usize, keep_c: bool) -> (Vec<f32>, Vec<f32>) {
+    let n = rows * k;
+    let four = 4 * hidden;
+    for row in g.chunks_exact_mut(four) {
+        let (ifg, o) = row.split_at_mut(3 * hidden);
+        let (i_f, g_gate) = ifg.split_at_mut(2 * hidden);
+        sigmoid_in_place(i_f);
+        tanh_in_place(g_gate);
+        sigmoid_in_place(o);
+    }
+    let mut c_new = vec![0.0f32; n * hidden];
+    for (j, (row, out)) in g.chunks_exact(four).zip(c_new.chunks_exact_mut(hidden)).enumerate() {
+        let c_row = &c[(j / k) * hidden..(j / k + 1) * hidden];
+        let (si, rest) = row.split_at(hidden);
+        let (sf, rest) = rest.split_at(hidden);
+        let tg = &rest[..hidden];
+        for q in 0..hidden {
+            out[q] = sf[q] * c_row[q] + si[q] * tg[q];
+        }
+    }
+    let mut h = c_new.clone();
+    tanh_in_place(&mut h);
+    for (row, hv) in g.chunks_exact(four).zip(h.chunks_exact_mut(hidden)) {
+        for (h, o) in hv.iter_mut().zip(&row[3 * hidden..]) {
+            *h = *o * *h;
+        }
+    }
+    if !keep_c {
+        c_new = Vec::new();
+    }
+    (h, c_new)
+}
+
+fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().expect("f32 tensor")
 }

@@ -8,6 +8,7 @@
 
 mod central;
 mod encoders;
+pub mod fastmath;
 mod fusion;
 mod lstm;
 mod model_dir;
@@ -15,7 +16,7 @@ mod model_dir;
 pub use central::{CentralCnn, CentralCnnConfig};
 pub use encoders::{PatchEncoder, PatchEncoderConfig};
 pub use fusion::{CompleteFusion, CompleteFusionConfig, DegreeGroup, StarLibrary, StarLibraryConfig, StarProcessor};
-pub use lstm::{LstmCell, LstmCellConfig};
+pub use lstm::{LstmCell, LstmCellConfig, gate_fused, gate_ops, shared_gate_fused, shared_gate_ops};
 pub use model_dir::{LoadedModel, ModelCard, ModelError, ModelKind, Net, TeamSettings, TrainingRecord, load_model, read_card, save_model};
 
 use burn::nn::{Linear, LinearConfig};

@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::brain::{Brain, FusionKind, LoadedModel, ModelKind, Net};
 use crate::mission::{Comm, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch, team_belief};
-use crate::train::central_predict;
-use crate::world::{Dataset, MapImage, Split};
+use crate::train::{central_predict, central_scale};
+use crate::world::{Dataset, MapImage, SensedMap, Split, load_maps_with};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -161,56 +161,50 @@ pub struct EvalControl<'a> {
     pub cancel: &'a (dyn Fn() -> bool + Sync),
 }
 
-/// Maps of a split, loaded once when they are small (MNIST), rendered chunk by chunk when
-/// they are not (campus maps are 2.4 MB each).
+/// The maps of an evaluation, rendered once and kept as each model's cameras (or the central
+/// CNN) sample them: one copy per scale (a campus map at scale 4 is 147 KB, not 2.4 MB).
 struct MapSource<'a> {
-    ds: Option<&'a dyn Dataset>,
     offset: usize,
     count: usize,
-    cached: Option<std::borrow::Cow<'a, [(MapImage, usize)]>>,
+    by_scale: Vec<(usize, std::borrow::Cow<'a, [(SensedMap, usize)]>)>,
 }
 
 impl<'a> MapSource<'a> {
-    fn new(ds: &'a dyn Dataset, offset: usize, count: usize) -> anyhow::Result<Self> {
-        let (w, h) = ds.map_size();
-        let bytes = count * w * h * ds.channels();
-        let cached = if bytes <= 512 << 20 {
-            let maps = (offset..offset + count)
-                .map(|i| ds.get(i).map(|s| (s.image, s.label)))
-                .collect::<Result<Vec<_>, _>>()?;
-            Some(std::borrow::Cow::Owned(maps))
-        } else {
-            None
-        };
-        Ok(Self {
-            ds: Some(ds),
-            offset,
-            count,
-            cached,
-        })
+    fn new(ds: &dyn Dataset, offset: usize, count: usize, scales: &[usize]) -> anyhow::Result<Self> {
+        let mut scales = scales.to_vec();
+        scales.sort_unstable();
+        scales.dedup();
+        let keep = |img: MapImage| scales.iter().map(|&f| SensedMap::at_scale(&img, f)).collect::<Vec<_>>();
+        let maps = load_maps_with(ds, offset..offset + count, &keep)?;
+        let by_scale = scales
+            .iter()
+            .enumerate()
+            .map(|(k, &f)| {
+                let v: Vec<(SensedMap, usize)> = maps.iter().map(|(m, l)| (m[k].clone(), *l)).collect();
+                (f, std::borrow::Cow::Owned(v))
+            })
+            .collect();
+        Ok(Self { offset, count, by_scale })
     }
 
     /// Maps already in memory; their keys are their positions in the slice.
-    fn borrowed(maps: &'a [(MapImage, usize)]) -> Self {
+    fn borrowed(maps: &'a [(SensedMap, usize)]) -> Self {
+        let scale = maps.first().map(|m| m.0.scale).unwrap_or(1);
         Self {
-            ds: None,
             offset: 0,
             count: maps.len(),
-            cached: Some(std::borrow::Cow::Borrowed(maps)),
+            by_scale: vec![(scale, std::borrow::Cow::Borrowed(maps))],
         }
     }
 
-    fn chunk(&self, start: usize, len: usize) -> anyhow::Result<std::borrow::Cow<'_, [(MapImage, usize)]>> {
+    fn chunk(&self, scale: usize, start: usize, len: usize) -> anyhow::Result<&[(SensedMap, usize)]> {
         let end = (start + len).min(self.count);
-        Ok(match (&self.cached, self.ds) {
-            (Some(all), _) => std::borrow::Cow::Borrowed(&all[start..end]),
-            (None, Some(ds)) => std::borrow::Cow::Owned(
-                (start..end)
-                    .map(|i| ds.get(self.offset + i).map(|s| (s.image, s.label)))
-                    .collect::<Result<Vec<_>, _>>()?,
-            ),
-            (None, None) => unreachable!("a source has maps in memory or a dataset"),
-        })
+        let (_, maps) = self
+            .by_scale
+            .iter()
+            .find(|(f, _)| *f == scale)
+            .ok_or_else(|| anyhow::anyhow!("no maps at scale {scale} were prepared"))?;
+        Ok(&maps[start..end])
     }
 }
 
@@ -247,6 +241,24 @@ pub fn settings_for(model: &LoadedModel, req: &EvalRequest, robots: usize, horiz
     }
 }
 
+/// How an evaluation spreads over the machine: robot rows per batch of the mission loop
+/// (whole maps, at least one) and threads running batches. The default, ~1,024 rows on
+/// every core, is the fastest measured (`mapswarm bench`'s sweep, docs/PERFORMANCE.md).
+#[derive(Clone, Copy, Debug)]
+pub struct Parallelism {
+    pub rows_per_batch: usize,
+    pub threads: usize,
+}
+
+impl Default for Parallelism {
+    fn default() -> Self {
+        Self {
+            rows_per_batch: 1024,
+            threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        }
+    }
+}
+
 /// Runs every chunk of maps through the mission loop, on all cores: chunks are independent
 /// (each map has its own random stream), so the tallies do not depend on the order.
 #[allow(clippy::too_many_arguments)]
@@ -259,15 +271,12 @@ fn run_team(
     ctl: &EvalControl,
     device: &Device,
     tick: &(dyn Fn() + Sync),
+    par: Parallelism,
 ) -> anyhow::Result<Tally> {
-    let chunk = (1024 / s.robots.max(1)).max(1);
+    let chunk = (par.rows_per_batch / s.robots.max(1)).max(1);
     let chunks = src.count.div_ceil(chunk);
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
-        .min(chunks)
-        .max(1);
+    let threads = par.threads.min(chunks).max(1);
     let run_chunks = || -> anyhow::Result<Tally> {
         let mut tally = Tally {
             curve: vec![(0, 0); s.horizon],
@@ -282,12 +291,12 @@ fn run_team(
                 bail!("cancelled");
             }
             let start = c * chunk;
-            let maps = src.chunk(start, chunk)?;
+            let maps = src.chunk(s.view.scale(), start, chunk)?;
             let mm: Vec<MissionMap> = maps
                 .iter()
                 .enumerate()
-                .map(|(k, (img, label))| MissionMap {
-                    image: img,
+                .map(|(k, (sensed, label))| MissionMap {
+                    sensed,
                     label: *label,
                     key: (src.offset + start + k) as u64,
                 })
@@ -350,13 +359,25 @@ fn run_team(
 
 /// Accuracy (%) of a team on maps in memory, every active robot's final prediction
 /// counted: the parallel path of `run_eval`, used by training's validation and the bench.
-pub fn team_accuracy(brain: &Brain, grid: [usize; 2], maps: &[(MapImage, usize)], s: &MissionSettings, device: &Device) -> f64 {
+pub fn team_accuracy(brain: &Brain, grid: [usize; 2], maps: &[(SensedMap, usize)], s: &MissionSettings, device: &Device) -> f64 {
+    team_accuracy_with(brain, grid, maps, s, device, Parallelism::default())
+}
+
+/// [`team_accuracy`] with a given batch size and thread count (the bench's sweep).
+pub fn team_accuracy_with(
+    brain: &Brain,
+    grid: [usize; 2],
+    maps: &[(SensedMap, usize)],
+    s: &MissionSettings,
+    device: &Device,
+    par: Parallelism,
+) -> f64 {
     let ctl = EvalControl {
         progress: &|_| {},
         cancel: &|| false,
     };
     let tally =
-        run_team(brain, grid, &MapSource::borrowed(maps), s, false, &ctl, device, &|| {}).expect("maps in memory cannot fail to load");
+        run_team(brain, grid, &MapSource::borrowed(maps), s, false, &ctl, device, &|| {}, par).expect("maps in memory cannot fail to load");
     pct(tally.correct, tally.total)
 }
 
@@ -399,7 +420,11 @@ pub fn run_eval(
     if count == 0 {
         bail!("no maps to evaluate");
     }
-    let src = MapSource::new(ds, req.offset, count)?;
+    let mut scales: Vec<usize> = std::iter::once(model).chain(compare).map(|m| m.card.team.view.scale()).collect();
+    if let Some(c) = central {
+        scales.push(central_scale(c.card.team.map_size[0]));
+    }
+    let src = MapSource::new(ds, req.offset, count, &scales)?;
     let chunks_of = |robots: usize| count.div_ceil((1024 / robots.max(1)).max(1));
     let mut models: Vec<&LoadedModel> = vec![model];
     models.extend(compare.iter());
@@ -448,7 +473,7 @@ pub fn run_eval(
             };
             let brain = m.brain().context("not a team model")?;
             let grid = m.card.brain.as_ref().expect("team model").goal_grid;
-            let tally = run_team(brain, grid, &src, &s, want_curve, ctl, &device, &tick)?;
+            let tally = run_team(brain, grid, &src, &s, want_curve, ctl, &device, &tick, Parallelism::default())?;
             per_seed.push(pct(tally.correct, tally.total));
             team.push(pct(tally.team_correct, tally.maps));
             for (c, (k, t)) in curve_sum.iter_mut().zip(&tally.curve) {
@@ -521,8 +546,8 @@ fn central_accuracy(model: &LoadedModel, src: &MapSource, device: &Device) -> an
     let mut correct = 0;
     let mut start = 0;
     while start < src.count {
-        let maps = src.chunk(start, 256)?;
-        let refs: Vec<&(MapImage, usize)> = maps.iter().collect();
+        let maps = src.chunk(central_scale(model.card.team.map_size[0]), start, 256)?;
+        let refs: Vec<&(SensedMap, usize)> = maps.iter().collect();
         correct += central_predict(cnn, cfg, &refs, device)
             .iter()
             .zip(maps.iter())

@@ -10,28 +10,34 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
-use super::{EpochStats, TrainOptions, TrainProgress, adam, load_maps};
+use super::{EpochStats, TrainOptions, TrainProgress, adam};
 use crate::brain::{CentralCnn, CentralCnnConfig, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_model};
 use crate::mission::argmax;
-use crate::world::{MapImage, Split, ViewSpec, open_dataset};
+use crate::world::{MapImage, SensedMap, Split, ViewSpec, load_maps_with, open_dataset};
 
-/// The input size of the central CNN for a map: the map itself up to 64 px a side, else
-/// area-downsampled by a whole factor to at most 64 wide.
+/// The whole factor a map of width `w` is box-downsampled by for the central CNN: the map
+/// itself up to 64 px wide, else at most 64 wide.
+pub fn central_scale(w: usize) -> usize {
+    w.div_ceil(64).max(1)
+}
+
+/// The input size of the central CNN for a `w × h` map.
 pub fn central_input(w: usize, h: usize) -> (usize, usize) {
-    let f = w.div_ceil(64).max(1);
+    let f = central_scale(w);
     (w / f, h / f)
 }
 
-fn batch_tensor(maps: &[&(MapImage, usize)], cfg: &CentralCnnConfig, device: &Device) -> Tensor<4> {
+/// `maps` must be at [`central_scale`] (a [`SensedMap`] of that scale).
+fn batch_tensor(maps: &[&(SensedMap, usize)], cfg: &CentralCnnConfig, device: &Device) -> Tensor<4> {
     let mut data = Vec::with_capacity(maps.len() * cfg.channels * cfg.width * cfg.height);
-    for (img, _) in maps {
-        data.extend(img.to_chw(cfg.width, cfg.height));
+    for (map, _) in maps {
+        data.extend(map.image.to_chw(cfg.width, cfg.height));
     }
     Tensor::from_data(TensorData::new(data, [maps.len(), cfg.channels, cfg.height, cfg.width]), device)
 }
 
-/// Class predictions of the central CNN.
-pub fn central_predict(cnn: &CentralCnn, cfg: &CentralCnnConfig, maps: &[&(MapImage, usize)], device: &Device) -> Vec<usize> {
+/// Class predictions of the central CNN on maps at [`central_scale`].
+pub fn central_predict(cnn: &CentralCnn, cfg: &CentralCnnConfig, maps: &[&(SensedMap, usize)], device: &Device) -> Vec<usize> {
     let logits = cnn.forward(batch_tensor(maps, cfg, device));
     let classes = cfg.classes;
     let v: Vec<f32> = logits.into_data().convert::<f32>().try_to_vec().expect("f32");
@@ -44,9 +50,10 @@ pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> a
     if n_total <= opts.validation {
         bail!("{n_total} training maps leave none for validation");
     }
-    let train = load_maps(ds.as_ref(), &(0..n_total - opts.validation).collect::<Vec<_>>())?;
-    let val = load_maps(ds.as_ref(), &(n_total - opts.validation..n_total).collect::<Vec<_>>())?;
     let (mw, mh) = ds.map_size();
+    let reduce = |img: MapImage| SensedMap::at_scale(&img, central_scale(mw));
+    let train = load_maps_with(ds.as_ref(), 0..n_total - opts.validation, &reduce)?;
+    let val = load_maps_with(ds.as_ref(), n_total - opts.validation..n_total, &reduce)?;
     let (iw, ih) = central_input(mw, mh);
     let cfg = CentralCnnConfig::new(ds.channels(), iw, ih, ds.class_names().len());
     let device = Device::flex();
@@ -96,7 +103,7 @@ pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> a
         let batches = order.len().div_ceil(opts.batch);
         let (mut loss_sum, mut correct, mut seen) = (0.0, 0usize, 0usize);
         for (k, chunk) in order.chunks(opts.batch).enumerate() {
-            let maps: Vec<&(MapImage, usize)> = chunk.iter().map(|&i| &train[i]).collect();
+            let maps: Vec<&(SensedMap, usize)> = chunk.iter().map(|&i| &train[i]).collect();
             let x = batch_tensor(&maps, &cfg, &ad);
             let labels: Vec<i64> = maps.iter().map(|m| m.1 as i64).collect();
             let targets = Tensor::<2, Int>::from_data(TensorData::new(labels, [maps.len(), 1]), &ad);
@@ -113,7 +120,7 @@ pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> a
         let valid = cnn.valid();
         let mut vc = 0;
         for chunk in val.chunks(256) {
-            let refs: Vec<&(MapImage, usize)> = chunk.iter().collect();
+            let refs: Vec<&(SensedMap, usize)> = chunk.iter().collect();
             vc += central_predict(&valid, &cfg, &refs, &device)
                 .iter()
                 .zip(chunk)

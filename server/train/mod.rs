@@ -11,7 +11,7 @@
 
 mod central;
 
-pub use central::{central_input, central_predict, train_central};
+pub use central::{central_input, central_predict, central_scale, train_central};
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -29,7 +29,7 @@ use serde::Serialize;
 
 use crate::brain::{Brain, BrainConfig, FusionKind, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_model};
 use crate::mission::{Comm, MissionMap, MissionSettings, Policy, argmax, run_batch};
-use crate::world::{Dataset, DatasetSpec, MapImage, Split, ViewSpec, open_dataset};
+use crate::world::{DatasetSpec, MapImage, SensedMap, Split, ViewSpec, load_maps_with, open_dataset};
 
 /// Everything `mapswarm train` takes.
 #[derive(Clone, Debug)]
@@ -97,14 +97,6 @@ pub trait TrainProgress {
 pub struct Quiet;
 impl TrainProgress for Quiet {}
 
-/// Loads maps `indices` of a dataset into memory.
-pub fn load_maps(ds: &dyn Dataset, indices: &[usize]) -> anyhow::Result<Vec<(MapImage, usize)>> {
-    indices
-        .iter()
-        .map(|&i| ds.get(i).map(|s| (s.image, s.label)).map_err(anyhow::Error::from))
-        .collect()
-}
-
 pub fn adam(lr_clip: f32) -> ModuleOptimizer {
     AdamConfig::new()
         .with_grad_clipping(Some(GradientClippingConfig::Norm(lr_clip)))
@@ -128,21 +120,19 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
             opts.validation
         );
     }
-    let train_idx: Vec<usize> = (0..n_total - opts.validation).collect();
-    let val_idx: Vec<usize> = (n_total - opts.validation..n_total).collect();
-    eprintln!(
-        "loading {} training and {} validation maps of {}",
-        train_idx.len(),
-        val_idx.len(),
-        ds.name()
-    );
-    let train_maps = load_maps(ds.as_ref(), &train_idx)?;
-    let val_maps = load_maps(ds.as_ref(), &val_idx)?;
-
     let view = ViewSpec {
         size: opts.obs,
         encoder_size: opts.encoder_size,
     };
+    eprintln!(
+        "loading {} training and {} validation maps of {}",
+        n_total - opts.validation,
+        opts.validation,
+        ds.name()
+    );
+    let sense = |img: MapImage| SensedMap::new(&img, view);
+    let train_maps = load_maps_with(ds.as_ref(), 0..n_total - opts.validation, &sense)?;
+    let val_maps = load_maps_with(ds.as_ref(), n_total - opts.validation..n_total, &sense)?;
     let brain_cfg = BrainConfig::new(
         opts.encoder_size,
         ds.channels(),
@@ -231,7 +221,7 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
             let maps: Vec<MissionMap> = chunk
                 .iter()
                 .map(|&i| MissionMap {
-                    image: &train_maps[i].0,
+                    sensed: &train_maps[i].0,
                     label: train_maps[i].1,
                     key: (epoch * 10_000_000 + i) as u64,
                 })

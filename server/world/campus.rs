@@ -2,7 +2,9 @@
 //!
 //! Each of the 10 classes ("campuses") is a fixed layout grown from its own seed: a road
 //! grid, blocks of buildings with shadows, lawns and sports fields, trees, parking lots with
-//! cars, ponds and footpaths. Every element has the years it exists in, so a sample's *year*
+//! cars, ponds and footpaths, in the campus's own style (roof materials, paving, lawn and
+//! tree colours, building sizes: without it a 64 px view said almost nothing about the
+//! campus, and a team stayed at chance). Every element has the years it exists in, so a sample's *year*
 //! (0..40) adds and removes buildings and paths; its *season* repaints grass, trees and
 //! ground (spring, summer, autumn, snow); then, unless disabled, 80 random clouds cover about
 //! 40 % of the map. Nothing is stored: map `index` of a split is rendered from
@@ -104,6 +106,9 @@ struct Tree {
 
 struct Layout {
     ground: Rgb,
+    asphalt: Rgb,
+    lawn: Rgb,
+    tree: Rgb,
     roads: Vec<(bool, f32, f32)>, // (vertical, position, width)
     lawns: Vec<Rect>,
     fields: Vec<Rect>,
@@ -134,17 +139,25 @@ fn class_layout(class: usize) -> Layout {
     for &y in &ys {
         roads.push((false, y, rng.gen_range(14.0..24.0)));
     }
-    let roof_palette: Vec<Rgb> = (0..3)
-        .map(|_| match rng.gen_range(0..5) {
-            0 => [0.55, 0.30, 0.24],
-            1 => [0.42, 0.44, 0.47],
-            2 => [0.80, 0.80, 0.78],
-            3 => [0.30, 0.32, 0.36],
-            _ => [0.62, 0.52, 0.40],
-        })
+    // Each campus has its own style, as real ones do: roof materials, paving, ground and
+    // how large its buildings are. A single view can then hint at the campus, but views
+    // overlap between campuses and clouds hide them; the layout (where roads, fields and
+    // ponds are) tells the rest.
+    let hue = rng.gen_range(0.0..1.0f32);
+    let roof_palette: Vec<Rgb> = (0..2)
+        .map(|k| hsv(hue + 0.08 * k as f32, rng.gen_range(0.30..0.65), rng.gen_range(0.45..0.85)))
         .collect();
+    let building_scale = rng.gen_range(0.6..1.4f32);
+    let asphalt = hsv(rng.gen_range(0.0..1.0), rng.gen_range(0.0..0.25), rng.gen_range(0.22..0.45));
+    let ground = hsv(rng.gen_range(0.05..0.30), rng.gen_range(0.25..0.55), rng.gen_range(0.45..0.70));
+    // what grows there: the lawn's grass mix and the tree species, blended with the season
+    let lawn = hsv(rng.gen_range(0.12..0.45), rng.gen_range(0.25..0.75), rng.gen_range(0.35..0.75));
+    let tree = hsv(rng.gen_range(0.0..0.45), rng.gen_range(0.3..0.8), rng.gen_range(0.15..0.55));
     let mut layout = Layout {
-        ground: [rng.gen_range(0.50..0.62), rng.gen_range(0.48..0.56), rng.gen_range(0.36..0.44)],
+        ground,
+        asphalt,
+        lawn,
+        tree,
         roads,
         lawns: Vec::new(),
         fields: Vec::new(),
@@ -185,8 +198,8 @@ fn class_layout(class: usize) -> Layout {
                     let roof = roof_palette[rng.gen_range(0..roof_palette.len())];
                     let n = rng.gen_range(2..=6);
                     for _ in 0..n {
-                        let bw = rng.gen_range(30.0..(block.w() * 0.6).max(31.0));
-                        let bh = rng.gen_range(30.0..(block.h() * 0.6).max(31.0));
+                        let bw = rng.gen_range(30.0..(block.w() * 0.6).max(31.0)) * building_scale;
+                        let bh = rng.gen_range(30.0..(block.h() * 0.6).max(31.0)) * building_scale;
                         let x0 = rng.gen_range(block.x0..(block.x1 - bw).max(block.x0 + 1.0));
                         let y0 = rng.gen_range(block.y0..(block.y1 - bh).max(block.y0 + 1.0));
                         let tint = rng.gen_range(0.85..1.15);
@@ -313,6 +326,30 @@ impl Canvas {
     }
 }
 
+/// `a·(1 − t) + b·t`.
+fn mix(a: Rgb, b: Rgb, t: f32) -> Rgb {
+    [
+        a[0] * (1.0 - t) + b[0] * t,
+        a[1] * (1.0 - t) + b[1] * t,
+        a[2] * (1.0 - t) + b[2] * t,
+    ]
+}
+
+/// A colour from hue (turns, wrapping), saturation and value in [0, 1].
+fn hsv(h: f32, s: f32, v: f32) -> Rgb {
+    let h = h.rem_euclid(1.0) * 6.0;
+    let f = h - h.floor();
+    let (p, q, t) = (v * (1.0 - s), v * (1.0 - s * f), v * (1.0 - s * (1.0 - f)));
+    match h as usize % 6 {
+        0 => [v, t, p],
+        1 => [q, v, p],
+        2 => [p, v, t],
+        3 => [p, q, v],
+        4 => [t, p, v],
+        _ => [v, p, q],
+    }
+}
+
 fn hash2(x: i64, y: i64, seed: u64) -> f32 {
     let h = crate::mix_seed(seed, (x as u64).wrapping_mul(0x1_0000_0001) ^ (y as u64).wrapping_mul(0x9E37_79B9));
     (h >> 40) as f32 / (1u64 << 24) as f32
@@ -340,19 +377,19 @@ fn palette(season: Season) -> Palette {
         Season::Spring => Palette {
             grass: [0.42, 0.60, 0.30],
             tree: [0.25, 0.45, 0.20],
-            ground_mix: 0.3,
+            ground_mix: 0.5,
             snow: false,
         },
         Season::Summer => Palette {
             grass: [0.33, 0.50, 0.22],
             tree: [0.14, 0.32, 0.12],
-            ground_mix: 0.2,
+            ground_mix: 0.45,
             snow: false,
         },
         Season::Autumn => Palette {
             grass: [0.55, 0.52, 0.28],
             tree: [0.62, 0.36, 0.12],
-            ground_mix: 0.5,
+            ground_mix: 0.65,
             snow: false,
         },
         Season::Snow => Palette {
@@ -389,7 +426,11 @@ pub fn render_campus(class: usize, year: u32, season: Season, clouds: usize, see
         }
     }
     for lawn in &layout.lawns {
-        let c = if pal.snow { [0.95, 0.96, 0.98] } else { pal.grass };
+        let c = if pal.snow {
+            [0.95, 0.96, 0.98]
+        } else {
+            mix(pal.grass, layout.lawn, 0.5)
+        };
         cv.rect(*lawn, c, 0.55);
     }
     for &(cx, cy, rx, ry) in &layout.ponds {
@@ -434,7 +475,7 @@ pub fn render_campus(class: usize, year: u32, season: Season, clouds: usize, see
             y += 22.0;
         }
     }
-    let road_c = if pal.snow { [0.55, 0.55, 0.57] } else { [0.28, 0.28, 0.30] };
+    let road_c = if pal.snow { [0.55, 0.55, 0.57] } else { layout.asphalt };
     for &(vertical, pos, width) in &layout.roads {
         let (a, b) = if vertical {
             ([pos, 0.0], [pos, h as f32])
@@ -490,8 +531,9 @@ pub fn render_campus(class: usize, year: u32, season: Season, clouds: usize, see
     }
     for t in layout.trees.iter().filter(|t| t.span.alive(year)) {
         cv.ellipse(t.x + t.r * 0.5, t.y + t.r * 0.5, t.r, t.r, [0.05, 0.06, 0.04], 0.35);
-        cv.ellipse(t.x, t.y, t.r, t.r, pal.tree, 1.0);
-        let hi = [pal.tree[0] * 1.35, pal.tree[1] * 1.35, pal.tree[2] * 1.35];
+        let tree = mix(pal.tree, layout.tree, 0.4);
+        cv.ellipse(t.x, t.y, t.r, t.r, tree, 1.0);
+        let hi = [tree[0] * 1.35, tree[1] * 1.35, tree[2] * 1.35];
         cv.ellipse(t.x - t.r * 0.3, t.y - t.r * 0.3, t.r * 0.45, t.r * 0.45, hi, 0.5);
     }
     if clouds > 0 {

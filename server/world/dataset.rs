@@ -23,6 +23,41 @@ pub enum WorldError {
     Image(String),
 }
 
+/// Maps `range` of a dataset, each passed through `keep` as it is made (so that only what
+/// is kept stays in memory: a campus map is reduced to what the cameras sample), rendered
+/// on all cores. Results are in index order.
+pub fn load_maps_with<T: Send>(
+    ds: &dyn Dataset,
+    range: std::ops::Range<usize>,
+    keep: &(dyn Fn(MapImage) -> T + Sync),
+) -> Result<Vec<(T, usize)>, WorldError> {
+    let indices: Vec<usize> = range.collect();
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(indices.len())
+        .max(1);
+    let per = indices.len().div_ceil(threads).max(1);
+    let parts: Vec<Result<Vec<(T, usize)>, WorldError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = indices
+            .chunks(per)
+            .map(|part| scope.spawn(move || part.iter().map(|&i| ds.get(i).map(|s| (keep(s.image), s.label))).collect()))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(WorldError::Io("a map-loading thread panicked".into())))
+            })
+            .collect()
+    });
+    let mut out = Vec::with_capacity(indices.len());
+    for part in parts {
+        out.extend(part?);
+    }
+    Ok(out)
+}
+
 /// Train or test.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]

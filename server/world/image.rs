@@ -86,6 +86,32 @@ impl MapImage {
         Self::from_dynamic(&out, self.channels)
     }
 
+    /// The mean of each `factor × factor` block, rounded to 8 bits (`width / factor` ×
+    /// `height / factor`; a copy at factor 1).
+    pub fn box_downsampled(&self, factor: usize) -> Self {
+        if factor <= 1 {
+            return self.clone();
+        }
+        let (w, h, c) = (self.width / factor, self.height / factor, self.channels);
+        let n = (factor * factor) as u32;
+        let mut sums = vec![0u32; w * c];
+        let mut out = Vec::with_capacity(w * h * c);
+        for oy in 0..h {
+            sums.iter_mut().for_each(|s| *s = 0);
+            for y in oy * factor..(oy + 1) * factor {
+                let row = &self.pixels[y * self.width * c..(y * self.width + w * factor) * c];
+                for (x, px) in row.chunks_exact(c).enumerate() {
+                    let o = (x / factor) * c;
+                    for ch in 0..c {
+                        sums[o + ch] += px[ch] as u32;
+                    }
+                }
+            }
+            out.extend(sums.iter().map(|s| ((s + n / 2) / n) as u8));
+        }
+        Self::new(w, h, c, out)
+    }
+
     /// Area-averaged downsample to `width x height` as f32 in [0,1], channels-first (CHW):
     /// the input layout of the centralized full-image model.
     pub fn to_chw(&self, width: usize, height: usize) -> Vec<f32> {

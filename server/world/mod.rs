@@ -14,9 +14,9 @@ mod mnist;
 mod robots;
 
 pub use campus::{CAMPUS_HEIGHT, CAMPUS_WIDTH, CampusDataset, Season, cloud_cover, render_campus};
-pub use dataset::{Dataset, DatasetSpec, Sample, Split, WorldError, open_dataset};
+pub use dataset::{Dataset, DatasetSpec, Sample, Split, WorldError, load_maps_with, open_dataset};
 pub use folder::FolderDataset;
 pub use graph::{CappedGraph, CommGraph, Star, complete_slots, decompose};
 pub use image::MapImage;
 pub use mnist::{MnistDataset, read_idx_images, read_idx_labels};
-pub use robots::{ViewSpec, crop_into, move_toward, start_positions, valid_box};
+pub use robots::{SensedMap, ViewSpec, crop_into, move_toward, start_positions, valid_box};

@@ -18,6 +18,47 @@ impl ViewSpec {
     pub fn percent_of(&self, map_w: usize, map_h: usize) -> f64 {
         100.0 * (self.size * self.size) as f64 / (map_w * map_h) as f64
     }
+
+    /// Map pixels per encoder pixel when the view shrinks by a whole factor (campus 64 → 16:
+    /// 4), else 1 (the view is area-resized from the full map).
+    pub fn scale(&self) -> usize {
+        if self.size > self.encoder_size && self.size % self.encoder_size == 0 {
+            self.size / self.encoder_size
+        } else {
+            1
+        }
+    }
+}
+
+/// A map as the robots' cameras sample it: box-filtered once by the view's
+/// [`ViewSpec::scale`], so that a view is an `e × e` copy whose corner is snapped to that
+/// grid. Positions, range and speed stay in map pixels (`width × height`). Why: a campus
+/// map is 2.4 MB and its 64 → 16 views are all the robots ever see of it; at scale 4 it is
+/// 147 KB, so the 20,000 training maps fit in memory and a crop is a copy.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SensedMap {
+    /// The map downsampled by `scale` (the map itself at scale 1).
+    pub image: MapImage,
+    pub scale: usize,
+    /// Size of the full map, pixels.
+    pub width: usize,
+    pub height: usize,
+}
+
+impl SensedMap {
+    pub fn new(map: &MapImage, view: ViewSpec) -> Self {
+        Self::at_scale(map, view.scale())
+    }
+
+    pub fn at_scale(map: &MapImage, scale: usize) -> Self {
+        let scale = scale.max(1);
+        Self {
+            image: map.box_downsampled(scale),
+            scale,
+            width: map.width,
+            height: map.height,
+        }
+    }
 }
 
 /// The box a robot's centre may occupy so that its view stays inside the map:
@@ -45,12 +86,16 @@ pub fn move_toward(pos: [f32; 2], goal: [f32; 2], speed: f32, bounds: (f32, f32,
 }
 
 /// Writes the robot's observation at `center` into `out` as `channels × e × e` floats in
-/// [0,1] (channels-first), e = `view.encoder_size`.
-pub fn crop_into(map: &MapImage, center: [f32; 2], view: ViewSpec, out: &mut [f32]) {
+/// [0,1] (channels-first), e = `view.encoder_size`: the `p × p` window around `center`,
+/// its corner snapped down to the map's sensing grid.
+pub fn crop_into(map: &SensedMap, center: [f32; 2], view: ViewSpec, out: &mut [f32]) {
     let p = view.size.min(map.width).min(map.height);
     let x0 = ((center[0] - p as f32 / 2.0).round().max(0.0) as usize).min(map.width - p);
     let y0 = ((center[1] - p as f32 / 2.0).round().max(0.0) as usize).min(map.height - p);
-    area_resize(map, x0, y0, p, p, view.encoder_size, view.encoder_size, out);
+    let s = map.scale;
+    let side = (p / s).max(1);
+    let (x0, y0) = ((x0 / s).min(map.image.width - side), (y0 / s).min(map.image.height - side));
+    area_resize(&map.image, x0, y0, side, side, view.encoder_size, view.encoder_size, out);
 }
 
 /// Area-average of the `w × h` window at (x0, y0) into `ow × oh` (CHW floats).
