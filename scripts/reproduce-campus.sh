@@ -25,7 +25,7 @@ $B eval --model $M/campus-star4 --dataset campus --split test --robots 1,5,10 --
 $B eval --model $M/campus-star4 --dataset campus-clear --split test --robots 1,5,10 --horizon 15 --seeds 3 \
    --central $M/campus-central --out $R/campus-clear-accuracy.json
 for ds in campus campus-clear; do
-  $B eval --model $M/campus-star4-obs128 --dataset $ds --split test --robots 1,5,10 --horizon 15 --seeds 3 \
+  $B eval --model $M/campus-star4-obs128 --dataset $ds --split test --robots 1,5,10 --horizon 15 --seeds 1 \
      --out $R/$ds-obs128-accuracy.json
 done
 # Table II, the removal curve (first 1,000 test maps: session time) and the horizon needed for 97 %.

@@ -88,7 +88,7 @@ pub struct BenchReport {
     pub threads: usize,
     /// Evaluation N = 10 robot-steps/s by robot rows per batch (all cores).
     pub eval_n10_by_rows_per_batch: std::collections::BTreeMap<String, f64>,
-    /// Evaluation N = 10 robot-steps/s by evaluation threads (1,024 rows a batch).
+    /// Evaluation N = 10 robot-steps/s by evaluation threads (the default rows a batch).
     pub eval_n10_by_threads: std::collections::BTreeMap<String, f64>,
 }
 
@@ -177,13 +177,14 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, out: &Pat
     for n in [1usize, 10, 80] {
         reset_peak();
         let s = settings(&model, n, 12);
-        // full batches of ~1024 robot rows, through the evaluation's own path (all cores)
+        // full batches of the default ~256 robot rows, through the evaluation's own path (all cores)
         let count = ((if quick { 100_000 } else { 600_000 }) / (n * 12)).clamp(1, maps.len());
         let started = Instant::now();
         team_accuracy(brain, grid, &sensed[..count], &s, &device);
         let rate = (count * n * 12) as f64 / started.elapsed().as_secs_f64();
         r.eval_robot_steps_per_s.insert(n.to_string(), rate);
-        r.eval_rows_per_batch.insert(n.to_string(), (1024 / n).max(1) * n);
+        let rows = Parallelism::default().rows_per_batch;
+        r.eval_rows_per_batch.insert(n.to_string(), (rows / n).max(1) * n);
         r.peak_rss_mb.insert(format!("eval_n{n}"), peak_rss_mb());
         if n == 80 {
             let batch: Vec<MissionMap> = (0..12)
@@ -210,7 +211,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, out: &Pat
         team_accuracy_with(brain, grid, sweep_maps, &s10, &device, par);
         (sweep_maps.len() * 10 * 12) as f64 / started.elapsed().as_secs_f64()
     };
-    for rows in [128usize, 512, 1024, 4096] {
+    for rows in [128usize, 256, 512, 1024, 4096] {
         let rate = rate_of(Parallelism {
             rows_per_batch: rows,
             ..Parallelism::default()

@@ -17,6 +17,20 @@ pub mod record;
 pub mod train;
 pub mod world;
 
+/// Keeps freed buffers in the process heap. burn allocates a fresh buffer for most tensor
+/// ops; glibc hands large ones back to the kernel when they are freed (and trims the heap),
+/// so every step of a mission paid the page faults again: ~15 % of an evaluation
+/// (docs/PERFORMANCE.md). Called first thing by the `mapswarm` binary; results do not
+/// depend on it.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; it is called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
+    }
+}
+
 /// Mixes a seed with a stream key (SplitMix64), so that every map of every mission gets its
 /// own independent random stream whatever batch it runs in.
 pub fn mix_seed(seed: u64, key: u64) -> u64 {

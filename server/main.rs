@@ -280,6 +280,7 @@ fn command_line() -> String {
 }
 
 fn main() -> anyhow::Result<()> {
+    mapswarm::keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {
         Command::Serve(a) => {

@@ -102,3 +102,41 @@ fn shipped_model_results_equal_the_golden_values() {
     assert_eq!(current["accuracy"], golden["accuracy"]);
     assert_eq!(current["predictions"], golden["predictions"]);
 }
+
+#[test]
+fn the_full_test_evaluation_equals_the_committed_report_after_the_speed_ups() {
+    // assets/models/mnist-star4/report.json was measured before the fused LSTM gates, the
+    // vectorized activations, sensed maps and the allocator setting; seed 1 of its
+    // 10-robot row over all 10,000 test maps must come out the same to the last digit.
+    let device = Device::flex();
+    let model = load_model(&model_dir(), &device).unwrap();
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(model_dir().join("report.json")).unwrap()).unwrap();
+    let row = report["rows"].as_array().unwrap().iter().find(|r| r["robots"] == 10).unwrap();
+    let seeds: Vec<u64> = report["seeds"].as_array().unwrap().iter().map(|s| s.as_u64().unwrap()).collect();
+    let k = seeds.iter().position(|s| *s == 1).unwrap();
+    let committed = row["per_seed"][k].as_f64().unwrap();
+    let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
+    let req = mapswarm::eval::EvalRequest {
+        experiment: mapswarm::eval::Experiment::Accuracy,
+        dataset: "mnist".into(),
+        split: Split::Test,
+        robots: vec![10],
+        horizon: report["request"]["horizon"].as_u64().unwrap() as usize,
+        seeds: vec![1],
+        samples: None,
+        offset: 0,
+        policy: Policy::Learned,
+        delta: None,
+        range: None,
+        speed: None,
+        removed: vec![],
+        removal_step: None,
+        target: 97.0,
+    };
+    let ctl = mapswarm::eval::EvalControl {
+        progress: &|_| {},
+        cancel: &|| false,
+    };
+    let now = mapswarm::eval::run_eval(&model, &[], None, &ds, &req, &ctl).unwrap();
+    assert_eq!(now.rows[0].per_seed[0], committed, "10 robots, seed 1, all 10,000 test maps");
+}

@@ -11,14 +11,14 @@
 //! `tests/brain.rs` compares both with libm over a dense sweep of all floats (and, ignored
 //! by default, over every float).
 
-const LN2_HI: f32 = 6.931_381_225_6e-1; // 0x3f317180
-const LN2_LO: f32 = 9.058_000_614_5e-6; // 0x3717f7d1
-const INV_LN2: f32 = 1.442_695_021_6; // 0x3fb8aa3b
-const Q1: f32 = -3.333_333_507_2e-2;
-const Q2: f32 = 1.587_301_609_1e-3;
-const Q3: f32 = -7.936_507_609_0e-5;
-const Q4: f32 = 4.008_217_729_3e-6;
-const Q5: f32 = -2.010_992_119_5e-7;
+const LN2_HI: f32 = f32::from_bits(0x3f31_7180); // 6.9313812256e-1
+const LN2_LO: f32 = f32::from_bits(0x3717_f7d1); // 9.0580006145e-6
+const INV_LN2: f32 = f32::from_bits(0x3fb8_aa3b); // 1.4426950216
+const Q1: f32 = f32::from_bits(0xbd08_8889); // -3.3333335072e-2
+const Q2: f32 = f32::from_bits(0x3ad0_0d01); // 1.5873016091e-3
+const Q3: f32 = f32::from_bits(0xb8a6_70cd); // -7.9365076090e-5
+const Q4: f32 = f32::from_bits(0x3686_7e54); // 4.0082177293e-6
+const Q5: f32 = f32::from_bits(0xb457_edbb); // -2.0109921195e-7
 
 /// fdlibm's `expm1f` for the arguments `tanhf` passes it: `|a| < 44`, not NaN.
 #[inline(always)]

@@ -141,7 +141,7 @@ fn cell_rows(g: &mut [f32], c: &[f32], rows: usize, k: usize, hidden: usize, kee
     tanh_in_place(&mut h);
     for (row, hv) in g.chunks_exact(four).zip(h.chunks_exact_mut(hidden)) {
         for (h, o) in hv.iter_mut().zip(&row[3 * hidden..]) {
-            *h = *o * *h;
+            *h *= *o; // o·h = h·o exactly
         }
     }
     if !keep_c {

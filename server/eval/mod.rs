@@ -161,12 +161,15 @@ pub struct EvalControl<'a> {
     pub cancel: &'a (dyn Fn() -> bool + Sync),
 }
 
+/// Maps with their labels, owned or borrowed.
+type LabelledMaps<'a> = std::borrow::Cow<'a, [(SensedMap, usize)]>;
+
 /// The maps of an evaluation, rendered once and kept as each model's cameras (or the central
 /// CNN) sample them: one copy per scale (a campus map at scale 4 is 147 KB, not 2.4 MB).
 struct MapSource<'a> {
     offset: usize,
     count: usize,
-    by_scale: Vec<(usize, std::borrow::Cow<'a, [(SensedMap, usize)]>)>,
+    by_scale: Vec<(usize, LabelledMaps<'a>)>,
 }
 
 impl<'a> MapSource<'a> {
@@ -242,7 +245,7 @@ pub fn settings_for(model: &LoadedModel, req: &EvalRequest, robots: usize, horiz
 }
 
 /// How an evaluation spreads over the machine: robot rows per batch of the mission loop
-/// (whole maps, at least one) and threads running batches. The default, ~1,024 rows on
+/// (whole maps, at least one) and threads running batches. The default, ~256 rows on
 /// every core, is the fastest measured (`mapswarm bench`'s sweep, docs/PERFORMANCE.md).
 #[derive(Clone, Copy, Debug)]
 pub struct Parallelism {
@@ -253,7 +256,7 @@ pub struct Parallelism {
 impl Default for Parallelism {
     fn default() -> Self {
         Self {
-            rows_per_batch: 1024,
+            rows_per_batch: 256,
             threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         }
     }
@@ -425,7 +428,8 @@ pub fn run_eval(
         scales.push(central_scale(c.card.team.map_size[0]));
     }
     let src = MapSource::new(ds, req.offset, count, &scales)?;
-    let chunks_of = |robots: usize| count.div_ceil((1024 / robots.max(1)).max(1));
+    let rows = Parallelism::default().rows_per_batch;
+    let chunks_of = |robots: usize| count.div_ceil((rows / robots.max(1)).max(1));
     let mut models: Vec<&LoadedModel> = vec![model];
     models.extend(compare.iter());
     // Plan the runs: (model, robots, removed) × seeds.

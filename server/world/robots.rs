@@ -22,7 +22,7 @@ impl ViewSpec {
     /// Map pixels per encoder pixel when the view shrinks by a whole factor (campus 64 → 16:
     /// 4), else 1 (the view is area-resized from the full map).
     pub fn scale(&self) -> usize {
-        if self.size > self.encoder_size && self.size % self.encoder_size == 0 {
+        if self.size > self.encoder_size && self.size.is_multiple_of(self.encoder_size) {
             self.size / self.encoder_size
         } else {
             1
