@@ -263,38 +263,27 @@ fn gate_inputs(len: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
+/// The bit patterns of a tensor's values.
+fn bits<const D: usize>(t: Tensor<D>) -> Vec<u32> {
+    t.into_data().try_into_vec::<f32>().unwrap().iter().map(|v| v.to_bits()).collect()
+}
+
 #[test]
 fn the_fused_lstm_gates_equal_the_tensor_ops_bit_for_bit() {
     let device = Device::flex();
     let (rows, k, hidden) = (37, 3, 16);
     let gates = gate_inputs(rows * 4 * hidden, 1);
     let c = gate_inputs(rows * hidden, 2);
-    let g2 = Tensor::<2>::from_data(TensorData::new(gates.clone(), [rows, 4 * hidden]), &device);
-    let c2 = Tensor::<2>::from_data(TensorData::new(c.clone(), [rows, hidden]), &device);
+    let g2 = Tensor::<2>::from_data(TensorData::new(gates, [rows, 4 * hidden]), &device);
+    let c2 = Tensor::<2>::from_data(TensorData::new(c, [rows, hidden]), &device);
     let (h_ops, c_ops) = gate_ops(g2.clone(), c2.clone());
     let (h_fused, c_fused) = gate_fused(g2, c2.clone());
-    let bits = |t: Tensor<2>| {
-        t.into_data()
-            .try_into_vec::<f32>()
-            .unwrap()
-            .iter()
-            .map(|v| v.to_bits())
-            .collect::<Vec<_>>()
-    };
     assert_eq!(bits(h_ops), bits(h_fused));
     assert_eq!(bits(c_ops), bits(c_fused));
 
     let shared = gate_inputs(rows * k * 4 * hidden, 3);
     let g3 = Tensor::<3>::from_data(TensorData::new(shared, [rows, k, 4 * hidden]), &device);
-    let bits3 = |t: Tensor<3>| {
-        t.into_data()
-            .try_into_vec::<f32>()
-            .unwrap()
-            .iter()
-            .map(|v| v.to_bits())
-            .collect::<Vec<_>>()
-    };
-    assert_eq!(bits3(shared_gate_ops(g3.clone(), c2.clone())), bits3(shared_gate_fused(g3, c2)));
+    assert_eq!(bits(shared_gate_ops(g3.clone(), c2.clone())), bits(shared_gate_fused(g3, c2)));
 }
 
 /// Compares a vectorized activation with its scalar libm reference over every `step`-th
