@@ -178,14 +178,16 @@ impl<'a> MapSource<'a> {
         scales.sort_unstable();
         scales.dedup();
         let keep = |img: MapImage| scales.iter().map(|&f| SensedMap::at_scale(&img, f)).collect::<Vec<_>>();
-        let maps = load_maps_with(ds, offset..offset + count, &keep)?;
+        let mut per_scale: Vec<Vec<(SensedMap, usize)>> = scales.iter().map(|_| Vec::with_capacity(count)).collect();
+        for (sensed, label) in load_maps_with(ds, offset..offset + count, &keep)? {
+            for (maps, map) in per_scale.iter_mut().zip(sensed) {
+                maps.push((map, label));
+            }
+        }
         let by_scale = scales
-            .iter()
-            .enumerate()
-            .map(|(k, &f)| {
-                let v: Vec<(SensedMap, usize)> = maps.iter().map(|(m, l)| (m[k].clone(), *l)).collect();
-                (f, std::borrow::Cow::Owned(v))
-            })
+            .into_iter()
+            .zip(per_scale)
+            .map(|(f, maps)| (f, std::borrow::Cow::Owned(maps)))
             .collect();
         Ok(Self { offset, count, by_scale })
     }
