@@ -11,6 +11,38 @@
 //! `tests/brain.rs` compares both with libm over a dense sweep of all floats (and, ignored
 //! by default, over every float).
 
+/// `pub fn NAME(v: &mut [f32])` running the `#[inline(always)]` body `CHUNKS` compiled for
+/// AVX-512 or AVX2 (each with FMA), whichever the CPU has, else `FALLBACK`. The results do
+/// not depend on the path: every path does the same IEEE operations.
+macro_rules! simd_dispatch {
+    ($(#[$doc:meta])* pub fn $name:ident => $chunks:ident, else $fallback:ident) => {
+        $(#[$doc])*
+        pub fn $name(v: &mut [f32]) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,fma")]
+                unsafe fn avx512(v: &mut [f32]) {
+                    $chunks(v)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2(v: &mut [f32]) {
+                    $chunks(v)
+                }
+                let fma = std::arch::is_x86_feature_detected!("fma");
+                if fma && std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has AVX-512F and FMA (checked just above).
+                    return unsafe { avx512(v) };
+                }
+                if fma && std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2 and FMA (checked just above).
+                    return unsafe { avx2(v) };
+                }
+            }
+            $fallback(v)
+        }
+    };
+}
+
 const LN2_HI: f32 = f32::from_bits(0x3f31_7180); // 6.9313812256e-1
 const LN2_LO: f32 = f32::from_bits(0x3717_f7d1); // 9.0580006145e-6
 const INV_LN2: f32 = f32::from_bits(0x3fb8_aa3b); // 1.4426950216
@@ -94,20 +126,9 @@ fn tanh_lane(x: f32) -> f32 {
     if ix < 0x2400_0000 { x * (1.0f32 + x) } else { z } // |x| < 2^-55, and ±0
 }
 
-/// `v[i] = tanh(v[i])`, as `f32::tanh` computes it on glibc 2.36.
-pub fn tanh_in_place(v: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F (checked just above).
-            return unsafe { tanh_avx512(v) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { tanh_avx2(v) };
-        }
-    }
-    tanh_portable(v)
+simd_dispatch! {
+    /// `v[i] = tanh(v[i])`, as `f32::tanh` computes it on glibc 2.36.
+    pub fn tanh_in_place => tanh_chunks, else tanh_portable
 }
 
 #[inline(always)]
@@ -115,18 +136,6 @@ fn tanh_portable(v: &mut [f32]) {
     for x in v.iter_mut() {
         *x = if x.is_finite() { tanh_lane(*x) } else { x.tanh() };
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn tanh_avx512(v: &mut [f32]) {
-    tanh_chunks(v)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn tanh_avx2(v: &mut [f32]) {
-    tanh_chunks(v)
 }
 
 /// Chunks of 16 lanes with no branch inside (vectorized); a chunk holding a NaN or an
@@ -230,33 +239,14 @@ pub fn sigmoid_scalar(x: f32) -> f32 {
     }
 }
 
-/// `v[i] = sigmoid(v[i])`, as burn-flex computes it with glibc 2.36's `expf`.
-pub fn sigmoid_in_place(v: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU has AVX-512F and FMA (checked just above).
-            return unsafe { sigmoid_avx512(v) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU has AVX2 and FMA (checked just above).
-            return unsafe { sigmoid_avx2(v) };
-        }
-    }
-    // no FMA unit: `mul_add` would be a libm call; libm's own expf is then the faster way
+simd_dispatch! {
+    /// `v[i] = sigmoid(v[i])`, as burn-flex computes it with glibc 2.36's `expf`.
+    pub fn sigmoid_in_place => sigmoid_chunks, else sigmoid_portable
+}
+
+/// Without an FMA unit `mul_add` would be a libm call; libm's own `expf` is then faster.
+fn sigmoid_portable(v: &mut [f32]) {
     v.iter_mut().for_each(|x| *x = sigmoid_scalar(*x));
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn sigmoid_avx512(v: &mut [f32]) {
-    sigmoid_chunks(v)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn sigmoid_avx2(v: &mut [f32]) {
-    sigmoid_chunks(v)
 }
 
 /// Chunks of 16 lanes, vectorized; a chunk with a lane off the fast path goes through libm.
