@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
 # Rebuilds the shipped campus models and their reports from scratch, exactly as committed.
+# `--shards 1`: these models were trained before `train --shards` (default 2) existed;
+# one shard is the computation they were trained with.
 # About 2 h on a 2-core machine (the two 64 px team models train in parallel).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,13 +12,13 @@ R=docs/reports
 # 64×64 views of 1024×768 clouded maps (0.52 %), seen at 16×16; range 480 px, speed 96 px.
 # The first 12,000 of the 20,000 training maps: 11,000 to train on, 1,000 held out.
 $B train --dataset campus --robots 5 --delta 4 --horizon 15 --fusion star --epochs 6 --phase1 2 --batch 64 \
-   --lr 3e-3 --seed 0 --limit 12000 --validation 1000 --out $M/campus-star4 &
+   --lr 3e-3 --seed 0 --shards 1 --limit 12000 --validation 1000 --out $M/campus-star4 &
 $B train --dataset campus --robots 5 --delta 4 --horizon 15 --fusion complete --epochs 6 --phase1 2 --batch 64 \
-   --lr 3e-3 --seed 0 --limit 12000 --validation 1000 --out $M/campus-complete5 &
+   --lr 3e-3 --seed 0 --shards 1 --limit 12000 --validation 1000 --out $M/campus-complete5 &
 wait
 # 128×128 views (2.08 %), also seen at 16×16: fewer maps and epochs (session time).
 $B train --dataset campus --robots 5 --delta 4 --horizon 15 --obs 128 --fusion star --epochs 4 --phase1 1 --batch 64 \
-   --lr 3e-3 --seed 0 --limit 8000 --validation 500 --out $M/campus-star4-obs128
+   --lr 3e-3 --seed 0 --shards 1 --limit 8000 --validation 500 --out $M/campus-star4-obs128
 $B train --dataset campus --central --epochs 4 --batch 64 --lr 1e-3 --seed 0 --limit 5000 --validation 500 \
    --out $M/campus-central
 # Table I on the test split (2,000 maps): clouded and clear maps.

@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Rebuilds the shipped MNIST models and their reports from scratch, exactly as committed.
+# `--shards 1`: these models were trained before `train --shards` (default 2) existed;
+# one shard is the computation they were trained with.
 # About 1 h 20 min on a 2-core machine (the two team models train in parallel, one core each).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release
 B=${CARGO_TARGET_DIR:-target}/release/mapswarm
 M=assets/models
-$B train --dataset mnist --robots 5 --delta 4 --horizon 12 --obs 4 --epochs 5 --phase1 2 --batch 64 --lr 3e-3 --seed 0 --out $M/mnist-star4 &
-$B train --dataset mnist --robots 5 --delta 4 --horizon 12 --obs 4 --fusion complete --epochs 5 --phase1 2 --batch 64 --lr 3e-3 --seed 0 --out $M/mnist-complete5 &
+$B train --dataset mnist --robots 5 --delta 4 --horizon 12 --obs 4 --epochs 5 --phase1 2 --batch 64 --lr 3e-3 --seed 0 --shards 1 --out $M/mnist-star4 &
+$B train --dataset mnist --robots 5 --delta 4 --horizon 12 --obs 4 --fusion complete --epochs 5 --phase1 2 --batch 64 --lr 3e-3 --seed 0 --shards 1 --out $M/mnist-complete5 &
 wait
 $B train --dataset mnist --central --epochs 3 --batch 64 --lr 1e-3 --seed 0 --out $M/mnist-central
 # Goal policy choice, on the training split's held-out validation maps (never the test split):

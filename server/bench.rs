@@ -13,7 +13,7 @@ use serde::Serialize;
 
 use crate::brain::{BrainConfig, LoadedModel, load_model};
 use crate::eval::{Parallelism, team_accuracy, team_accuracy_with};
-use crate::mission::{Comm, MissionMap, MissionSettings, Policy, run_batch, run_one};
+use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch, run_one};
 use crate::train::{TrainOptions, adam, train_step};
 use crate::world::{Dataset, DatasetSpec, MapImage, MnistDataset, SensedMap, Split};
 
@@ -78,19 +78,34 @@ pub struct BenchReport {
     pub train_steps_per_s: f64,
     pub matmul_gflops: f64,
     pub matmul_gflops_model_shape: f64,
+    /// The 1024³ product on one core (how the binary runs every product, see
+    /// [`crate::one_core_matmuls`]).
+    pub matmul_gflops_one_core: f64,
     pub model_flops_per_robot_step: f64,
     pub model_flops_per_neighbour: f64,
     /// Mean star degree seen at N = 80 (to read the N = 80 figure against FLOPs).
     pub mean_degree_n80: f64,
     pub eval_n80_gflops: f64,
     pub eval_n80_fraction_of_matmul: f64,
+    /// FLOPs the inference path executes per robot-step at N = 80 (each neighbour's input
+    /// projection is shared by the robots that hear it): at most this.
+    pub model_flops_executed_per_robot_step_n80: f64,
+    pub eval_n80_executed_gflops: f64,
+    pub eval_n80_executed_fraction_of_matmul: f64,
     pub peak_rss_mb: std::collections::BTreeMap<String, f64>,
     pub threads: usize,
     /// Evaluation N = 10 robot-steps/s by robot rows per batch (all cores).
     pub eval_n10_by_rows_per_batch: std::collections::BTreeMap<String, f64>,
     /// Evaluation N = 10 robot-steps/s by evaluation threads (the default rows a batch).
     pub eval_n10_by_threads: std::collections::BTreeMap<String, f64>,
+    /// Training steps/s by `train --shards` (the default is 2).
+    pub train_steps_per_s_by_shards: std::collections::BTreeMap<String, f64>,
+    /// The sections run (`--only`); empty = all.
+    pub only: Vec<String>,
 }
+
+/// The sections of the bench, in the order they run.
+pub const SECTIONS: [&str; 6] = ["matmul", "eval", "sweeps", "full", "mission", "train"];
 
 fn matmul_gflops(n: usize, k: usize, m: usize, device: &Device) -> f64 {
     let a = Tensor::<2>::random([n, k], burn::tensor::Distribution::Normal(0.0, 1.0), device);
@@ -133,7 +148,11 @@ pub fn bench_device(backend: &str) -> anyhow::Result<Device> {
     }
 }
 
-pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, out: &Path) -> anyhow::Result<()> {
+pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[String], out: &Path) -> anyhow::Result<()> {
+    if let Some(bad) = only.iter().find(|o| !SECTIONS.contains(&o.as_str())) {
+        anyhow::bail!("--only: '{bad}' is not one of {}", SECTIONS.join(", "));
+    }
+    let want = |section: &str| only.is_empty() || only.iter().any(|o| o == section);
     let device = bench_device(backend)?;
     let dir = model_dir
         .map(Path::to_path_buf)
@@ -156,155 +175,190 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, out: &Pat
         model: model.name.clone(),
         backend: backend.to_string(),
         threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        only: only.to_vec(),
         ..Default::default()
     };
     let (base, per_nb) = model_flops(&cfg);
     r.model_flops_per_robot_step = base;
     r.model_flops_per_neighbour = per_nb;
 
-    reset_peak();
-    r.matmul_gflops = matmul_gflops(1024, 1024, 1024, &device);
-    r.matmul_gflops_model_shape = matmul_gflops(1024, cfg.hidden, 4 * cfg.hidden, &device);
-    r.peak_rss_mb.insert("matmul".into(), peak_rss_mb());
-    eprintln!(
-        "matmul: {:.1} GFLOP/s (1024³), {:.1} GFLOP/s (1024×{}×{})",
-        r.matmul_gflops,
-        r.matmul_gflops_model_shape,
-        cfg.hidden,
-        4 * cfg.hidden
-    );
-
-    for n in [1usize, 10, 80] {
+    if want("matmul") {
         reset_peak();
-        let s = settings(&model, n, 12);
-        // full batches of the default ~256 robot rows, through the evaluation's own path (all cores)
-        let count = ((if quick { 100_000 } else { 600_000 }) / (n * 12)).clamp(1, maps.len());
-        let started = Instant::now();
-        team_accuracy(brain, grid, &sensed[..count], &s, &device);
-        let rate = (count * n * 12) as f64 / started.elapsed().as_secs_f64();
-        r.eval_robot_steps_per_s.insert(n.to_string(), rate);
-        let rows = Parallelism::default().rows_per_batch;
-        r.eval_rows_per_batch.insert(n.to_string(), (rows / n).max(1) * n);
-        r.peak_rss_mb.insert(format!("eval_n{n}"), peak_rss_mb());
-        if n == 80 {
-            let batch: Vec<MissionMap> = (0..12)
-                .map(|i| MissionMap {
-                    sensed: &sensed[i].0,
-                    label: sensed[i].1,
-                    key: i as u64,
-                })
-                .collect();
-            let hist = run_batch(brain, grid, &batch, &s, &device, false, None).degree_histogram;
-            let total: u64 = hist.iter().sum();
-            r.mean_degree_n80 = hist.iter().enumerate().map(|(d, c)| d as f64 * *c as f64).sum::<f64>() / total.max(1) as f64;
-            r.eval_n80_gflops = rate * (base + per_nb * r.mean_degree_n80) / 1e9;
-            r.eval_n80_fraction_of_matmul = r.eval_n80_gflops / r.matmul_gflops;
+        // gemm's own multi-core peak (its default threading), then one core as the binary runs it
+        let kept = gemm_common::gemm::get_threading_threshold();
+        gemm_common::gemm::set_threading_threshold(gemm_common::gemm::DEFAULT_THREADING_THRESHOLD);
+        r.matmul_gflops = matmul_gflops(1024, 1024, 1024, &device);
+        r.matmul_gflops_model_shape = matmul_gflops(1024, cfg.hidden, 4 * cfg.hidden, &device);
+        gemm_common::gemm::set_threading_threshold(usize::MAX);
+        r.matmul_gflops_one_core = matmul_gflops(1024, 1024, 1024, &device);
+        gemm_common::gemm::set_threading_threshold(kept);
+        r.peak_rss_mb.insert("matmul".into(), peak_rss_mb());
+        eprintln!(
+            "matmul: {:.1} GFLOP/s (1024³, all cores), {:.1} GFLOP/s (1024×{}×{}), {:.1} GFLOP/s (1024³, one core)",
+            r.matmul_gflops,
+            r.matmul_gflops_model_shape,
+            cfg.hidden,
+            4 * cfg.hidden,
+            r.matmul_gflops_one_core
+        );
+    }
+
+    if want("eval") {
+        for n in [1usize, 10, 80] {
+            reset_peak();
+            let s = settings(&model, n, 12);
+            // full batches of the default ~256 robot rows, through the evaluation's own path (all cores)
+            let count = ((if quick { 100_000 } else { 600_000 }) / (n * 12)).clamp(1, maps.len());
+            let started = Instant::now();
+            team_accuracy(brain, grid, &sensed[..count], &s, &device);
+            let rate = (count * n * 12) as f64 / started.elapsed().as_secs_f64();
+            r.eval_robot_steps_per_s.insert(n.to_string(), rate);
+            let rows = Parallelism::default().rows_per_batch;
+            r.eval_rows_per_batch.insert(n.to_string(), (rows / n).max(1) * n);
+            r.peak_rss_mb.insert(format!("eval_n{n}"), peak_rss_mb());
+            if n == 80 {
+                let batch: Vec<MissionMap> = (0..12)
+                    .map(|i| MissionMap {
+                        sensed: &sensed[i].0,
+                        label: sensed[i].1,
+                        key: i as u64,
+                    })
+                    .collect();
+                let hist = run_batch(brain, grid, &batch, &s, &device, Exec::INFER, None).degree_histogram;
+                let total: u64 = hist.iter().sum();
+                r.mean_degree_n80 = hist.iter().enumerate().map(|(d, c)| d as f64 * *c as f64).sum::<f64>() / total.max(1) as f64;
+                r.eval_n80_gflops = rate * (base + per_nb * r.mean_degree_n80) / 1e9;
+                r.eval_n80_fraction_of_matmul = r.eval_n80_gflops / r.matmul_gflops;
+                // What inference really multiplies there: the own-state projection and H̄_k once a
+                // robot, H_k's input projection once a distinct neighbour (at most once a robot
+                // when, as here, every robot hears δ) — an upper bound.
+                let h = cfg.hidden as f64;
+                r.model_flops_executed_per_robot_step_n80 = base + 2.0 * (h * 4.0 * h * 2.0) + 2.0 * h * h;
+                r.eval_n80_executed_gflops = rate * r.model_flops_executed_per_robot_step_n80 / 1e9;
+                r.eval_n80_executed_fraction_of_matmul = r.eval_n80_executed_gflops / r.matmul_gflops;
+            }
+            eprintln!("eval N={n}: {rate:.0} robot-steps/s ({count} maps)");
         }
-        eprintln!("eval N={n}: {rate:.0} robot-steps/s ({count} maps)");
     }
 
-    // the alternatives: batch size and thread count, on the evaluation's own path
-    let sweep_maps = &sensed[..if quick { 500 } else { 3000 }];
-    let s10 = settings(&model, 10, 12);
-    let rate_of = |par: Parallelism| {
+    if want("sweeps") {
+        // the alternatives: batch size and thread count, on the evaluation's own path
+        let sweep_maps = &sensed[..if quick { 500 } else { 3000 }];
+        let s10 = settings(&model, 10, 12);
+        let rate_of = |par: Parallelism| {
+            let started = Instant::now();
+            team_accuracy_with(brain, grid, sweep_maps, &s10, &device, par);
+            (sweep_maps.len() * 10 * 12) as f64 / started.elapsed().as_secs_f64()
+        };
+        for rows in [128usize, 256, 512, 1024, 4096] {
+            let rate = rate_of(Parallelism {
+                rows_per_batch: rows,
+                ..Parallelism::default()
+            });
+            eprintln!("eval N=10, {rows} rows a batch: {rate:.0} robot-steps/s");
+            r.eval_n10_by_rows_per_batch.insert(rows.to_string(), rate);
+        }
+        for threads in 1..=r.threads.max(2) {
+            let rate = rate_of(Parallelism {
+                threads,
+                ..Parallelism::default()
+            });
+            eprintln!("eval N=10, {threads} thread(s): {rate:.0} robot-steps/s");
+            r.eval_n10_by_threads.insert(threads.to_string(), rate);
+        }
+    }
+
+    if want("full") {
+        reset_peak();
+        let full = if quick { &sensed[..2000] } else { &sensed[..] };
         let started = Instant::now();
-        team_accuracy_with(brain, grid, sweep_maps, &s10, &device, par);
-        (sweep_maps.len() * 10 * 12) as f64 / started.elapsed().as_secs_f64()
-    };
-    for rows in [128usize, 256, 512, 1024, 4096] {
-        let rate = rate_of(Parallelism {
-            rows_per_batch: rows,
-            ..Parallelism::default()
-        });
-        eprintln!("eval N=10, {rows} rows a batch: {rate:.0} robot-steps/s");
-        r.eval_n10_by_rows_per_batch.insert(rows.to_string(), rate);
-    }
-    for threads in 1..=r.threads.max(2) {
-        let rate = rate_of(Parallelism {
-            threads,
-            ..Parallelism::default()
-        });
-        eprintln!("eval N=10, {threads} thread(s): {rate:.0} robot-steps/s");
-        r.eval_n10_by_threads.insert(threads.to_string(), rate);
+        r.eval_full_test_n10_t12_accuracy = team_accuracy(brain, grid, full, &settings(&model, 10, 12), &device);
+        r.eval_full_test_n10_t12_s = started.elapsed().as_secs_f64();
+        r.peak_rss_mb.insert("eval_full_test_n10".into(), peak_rss_mb());
+        eprintln!(
+            "full test N=10 T=12 ({} maps): {:.2} s, accuracy {:.2}%",
+            full.len(),
+            r.eval_full_test_n10_t12_s,
+            r.eval_full_test_n10_t12_accuracy
+        );
     }
 
-    reset_peak();
-    let full = if quick { &sensed[..2000] } else { &sensed[..] };
-    let started = Instant::now();
-    r.eval_full_test_n10_t12_accuracy = team_accuracy(brain, grid, full, &settings(&model, 10, 12), &device);
-    r.eval_full_test_n10_t12_s = started.elapsed().as_secs_f64();
-    r.peak_rss_mb.insert("eval_full_test_n10".into(), peak_rss_mb());
-    eprintln!(
-        "full test N=10 T=12 ({} maps): {:.2} s, accuracy {:.2}%",
-        full.len(),
-        r.eval_full_test_n10_t12_s,
-        r.eval_full_test_n10_t12_accuracy
-    );
-
-    reset_peak();
-    let s = settings(&model, 80, 15);
-    let mut times = Vec::new();
-    for (k, (img, label)) in maps.iter().enumerate().take(if quick { 5 } else { 21 }) {
-        let started = Instant::now();
-        let mut steps_json = 0usize;
-        run_one(brain, grid, img, Some(*label), k as u64, &s, &device, &mut |step| {
-            steps_json += serde_json::to_string(step).map(|j| j.len()).unwrap_or(0);
-            true
-        });
-        times.push(started.elapsed().as_secs_f64() * 1000.0);
+    if want("mission") {
+        reset_peak();
+        let s = settings(&model, 80, 15);
+        let mut times = Vec::new();
+        for (k, (img, label)) in maps.iter().enumerate().take(if quick { 5 } else { 21 }) {
+            let started = Instant::now();
+            let mut steps_json = 0usize;
+            run_one(brain, grid, img, Some(*label), k as u64, &s, &device, &mut |step| {
+                steps_json += serde_json::to_string(step).map(|j| j.len()).unwrap_or(0);
+                true
+            });
+            times.push(started.elapsed().as_secs_f64() * 1000.0);
+        }
+        times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        r.mission_n80_t15_ms = times[times.len() / 2];
+        r.peak_rss_mb.insert("mission_n80_t15".into(), peak_rss_mb());
+        eprintln!("mission N=80 T=15 (median of {}): {:.1} ms", times.len(), r.mission_n80_t15_ms);
     }
-    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    r.mission_n80_t15_ms = times[times.len() / 2];
-    r.peak_rss_mb.insert("mission_n80_t15".into(), peak_rss_mb());
-    eprintln!("mission N=80 T=15 (median of {}): {:.1} ms", times.len(), r.mission_n80_t15_ms);
 
-    reset_peak();
-    let ad = device.clone().autodiff();
-    let mut train_brain = cfg.init(&ad);
-    let mut optim = adam(5.0);
-    let (obs, enc, range, speed, grid) = DatasetSpec::Mnist.world_defaults();
-    let opts = TrainOptions {
-        dataset: DatasetSpec::Mnist,
-        out: std::env::temp_dir(),
-        robots: 5,
-        delta: cfg.delta,
-        horizon: 12,
-        obs,
-        encoder_size: enc,
-        range,
-        speed,
-        goal_grid: grid,
-        fusion: cfg.fusion,
-        epochs: 1,
-        phase1_epochs: 0,
-        batch: 64,
-        lr: 1e-3,
-        seed: 0,
-        limit: None,
-        validation: 0,
-        resume: false,
-        command: String::new(),
-    };
-    let mut ts = settings(&model, 5, 12);
-    ts.policy = Policy::Sample;
-    let batch: Vec<MissionMap> = sensed[..64]
-        .iter()
-        .enumerate()
-        .map(|(k, (map, l))| MissionMap {
-            sensed: map,
-            label: *l,
-            key: k as u64,
-        })
-        .collect();
-    train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad); // warm-up
-    let n_steps = if quick { 3 } else { 10 };
-    let started = Instant::now();
-    for _ in 0..n_steps {
-        train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad);
+    if want("train") {
+        reset_peak();
+        let ad = device.clone().autodiff();
+        let mut train_brain = cfg.init(&ad);
+        let mut optim = adam(5.0);
+        let (obs, enc, range, speed, grid) = DatasetSpec::Mnist.world_defaults();
+        let opts = TrainOptions {
+            dataset: DatasetSpec::Mnist,
+            out: std::env::temp_dir(),
+            robots: 5,
+            delta: cfg.delta,
+            horizon: 12,
+            obs,
+            encoder_size: enc,
+            range,
+            speed,
+            goal_grid: grid,
+            fusion: cfg.fusion,
+            epochs: 1,
+            phase1_epochs: 0,
+            batch: 64,
+            lr: 1e-3,
+            seed: 0,
+            limit: None,
+            validation: 0,
+            resume: false,
+            shards: 2,
+            command: String::new(),
+        };
+        let mut ts = settings(&model, 5, 12);
+        ts.policy = Policy::Sample;
+        let batch: Vec<MissionMap> = sensed[..64]
+            .iter()
+            .enumerate()
+            .map(|(k, (map, l))| MissionMap {
+                sensed: map,
+                label: *l,
+                key: k as u64,
+            })
+            .collect();
+        let n_steps = if quick { 3 } else { 10 };
+        // the default (2 shards) last, so the peak memory is its own
+        for shards in [1usize, 2] {
+            reset_peak();
+            let opts = TrainOptions { shards, ..opts.clone() };
+            train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad); // warm-up
+            let started = Instant::now();
+            for _ in 0..n_steps {
+                train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad);
+            }
+            let rate = n_steps as f64 / started.elapsed().as_secs_f64();
+            eprintln!("training (N=5, B=64, T=12), {shards} shard(s): {rate:.2} steps/s");
+            r.train_steps_per_s_by_shards.insert(shards.to_string(), rate);
+            r.train_steps_per_s = rate;
+        }
+        r.peak_rss_mb.insert("train".into(), peak_rss_mb());
     }
-    r.train_steps_per_s = n_steps as f64 / started.elapsed().as_secs_f64();
-    r.peak_rss_mb.insert("train".into(), peak_rss_mb());
-    eprintln!("training (N=5, B=64, T=12): {:.2} steps/s", r.train_steps_per_s);
 
     let json = serde_json::to_string_pretty(&r)? + "\n";
     std::fs::write(out, &json).with_context(|| format!("writing {}", out.display()))?;

@@ -31,6 +31,18 @@ pub fn keep_freed_memory() {
     }
 }
 
+/// Keeps each matrix multiply on the thread that calls it. gemm (burn-flex's matmul) splits
+/// a product over rayon's threads from 48·48·256 multiply-adds, with a barrier per depth
+/// block; at our sizes (≤ ~1,300 rows × 512) that costs more than it gains, and it competes
+/// with mapswarm's own parallelism (evaluation threads, training shards). Measured on the
+/// 2-core machine (docs/PERFORMANCE.md): a mission N = 80 41 → 35 ms, training 2.7 → 5.0
+/// steps/s on one shard, evaluation +20 %. Results do not depend on it (a product's rows are
+/// computed the same way on one thread or several). Called first thing by the binary; the
+/// bench's matmul microbenchmark lifts it to measure gemm's own multi-core peak.
+pub fn one_core_matmuls() {
+    gemm_common::gemm::set_threading_threshold(usize::MAX);
+}
+
 /// Mixes a seed with a stream key (SplitMix64), so that every map of every mission gets its
 /// own independent random stream whatever batch it runs in.
 pub fn mix_seed(seed: u64, key: u64) -> u64 {

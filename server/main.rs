@@ -102,6 +102,10 @@ struct TrainArgs {
     validation: usize,
     #[arg(long)]
     resume: bool,
+    /// Parts each batch's gradient is computed in, one thread each; the result depends on
+    /// this number (float rounding), not on the cores (the models trained before it existed used 1).
+    #[arg(long, default_value_t = 2)]
+    shards: usize,
     #[arg(long)]
     out: PathBuf,
 }
@@ -242,6 +246,9 @@ struct BenchArgs {
     /// burn backend: flex, or ndarray in a build with `--features ndarray`.
     #[arg(long, default_value = "flex")]
     backend: String,
+    /// Run only these sections (matmul, eval, sweeps, full, mission, train), comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
 }
 
 struct BarProgress {
@@ -281,6 +288,7 @@ fn command_line() -> String {
 
 fn main() -> anyhow::Result<()> {
     mapswarm::keep_freed_memory();
+    mapswarm::one_core_matmuls();
     let cli = Cli::parse();
     match cli.command {
         Command::Serve(a) => {
@@ -320,6 +328,7 @@ fn main() -> anyhow::Result<()> {
                 limit: a.limit,
                 validation: a.validation,
                 resume: a.resume,
+                shards: a.shards.max(1),
                 command: command_line(),
             };
             let mut progress = BarProgress { bar: None };
@@ -547,6 +556,6 @@ fn main() -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&s)?);
             Ok(())
         }
-        Command::Bench(a) => mapswarm::bench::run_bench(a.model.as_deref(), a.quick, &a.backend, &a.out),
+        Command::Bench(a) => mapswarm::bench::run_bench(a.model.as_deref(), a.quick, &a.backend, &a.only, &a.out),
     }
 }

@@ -14,6 +14,7 @@ use burn::tensor::activation::{log_softmax, softmax};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use std::ops::Range;
 
 use crate::brain::{Brain, DegreeGroup};
 use crate::world::{
@@ -148,6 +149,88 @@ pub struct TrainTensors {
 /// Observer of the step stream: `(map index in the batch, step)`; return `false` to stop.
 pub type Observer<'o> = &'o mut dyn FnMut(usize, &Step) -> bool;
 
+/// How [`run_batch`] runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Exec {
+    /// Keep the tensors the losses need (the brain must be on an autodiff device).
+    Train,
+    /// Inference, each step's rows split over up to `threads` threads (never fewer than
+    /// [`Exec::MIN_ROWS_PER_THREAD`] rows each). Every row's arithmetic is the same
+    /// whatever the split, so the results are too.
+    Infer { threads: usize },
+}
+
+impl Exec {
+    /// Inference on the calling thread: the evaluation runs one batch per core itself.
+    pub const INFER: Exec = Exec::Infer { threads: 1 };
+    /// Below this a thread costs more than its rows.
+    pub const MIN_ROWS_PER_THREAD: usize = 32;
+
+    /// One mission on all cores (the server, the CLI).
+    pub fn all_cores() -> Exec {
+        Exec::Infer {
+            threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        }
+    }
+
+    /// Consecutive row ranges, one a thread.
+    fn parts(self, rows: usize) -> Vec<Range<usize>> {
+        let threads = match self {
+            Exec::Train => 1,
+            Exec::Infer { threads } => threads.min(rows / Self::MIN_ROWS_PER_THREAD).max(1),
+        };
+        let per = rows.div_ceil(threads).max(1);
+        (0..threads).map(|k| (k * per).min(rows)..((k + 1) * per).min(rows)).collect()
+    }
+}
+
+/// Runs `f` on each item — the first on this thread, the others on rayon's (persistent)
+/// threads, so a step pays neither a thread start nor a second wake-up — and returns the
+/// results in order.
+fn on_threads<I: Send, R: Send>(items: Vec<I>, f: impl Fn(I) -> R + Sync + Send) -> Vec<R> {
+    let mut items = items.into_iter();
+    let Some(first) = items.next() else { return Vec::new() };
+    let rest: Vec<I> = items.collect();
+    let slots: Vec<std::sync::Mutex<Option<R>>> = rest.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    let f = &f;
+    let mut out = Vec::with_capacity(rest.len() + 1);
+    rayon::in_place_scope(|scope| {
+        for (item, slot) in rest.into_iter().zip(&slots) {
+            scope.spawn(move |_| *slot.lock().expect("slot") = Some(f(item)));
+        }
+        out.push(f(first));
+    });
+    out.extend(slots.into_iter().map(|s| s.into_inner().expect("slot").expect("ran")));
+    out
+}
+
+/// Runs `a` on this thread and `b` on one of rayon's; returns both results.
+fn alongside<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
+    let mut out_b = None;
+    let out_a = rayon::in_place_scope(|scope| {
+        scope.spawn(|_| out_b = Some(b()));
+        a()
+    });
+    (out_a, out_b.expect("ran"))
+}
+
+/// Who each robot of a part of the rows hears this step.
+enum Hearing {
+    Off,
+    Star(Vec<DegreeGroup>),
+    /// `slots` neighbour rows a row, `-1` empty.
+    Complete(Vec<i64>),
+}
+
+/// A part's fused states and what the heads made of them.
+struct Thought {
+    m_hat: Tensor<2>,
+    class_logits: Option<Tensor<2>>,
+    q: Option<Vec<f32>>,
+    logp: Option<Tensor<2>>,
+    probs: Option<Vec<f32>>,
+}
+
 fn goal_of_cell(cell: usize, grid: [usize; 2], bounds: (f32, f32, f32, f32)) -> [f32; 2] {
     let (cx, cy) = (cell % grid[0], cell / grid[0]);
     [
@@ -160,17 +243,18 @@ fn to_vec(t: Tensor<2>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 tensor")
 }
 
-/// Runs the missions of a batch. `train` keeps the tensors for the losses (the brain must
-/// then be on an autodiff device).
+/// Runs the missions of a batch: [`Exec::Train`] keeps the tensors for the losses,
+/// [`Exec::Infer`] may split each step's rows over threads.
 pub fn run_batch(
     brain: &Brain,
     goal_grid: [usize; 2],
     maps: &[MissionMap],
     s: &MissionSettings,
     device: &Device,
-    train: bool,
+    exec: Exec,
     mut observer: Option<Observer>,
 ) -> BatchOutcome {
+    let train = exec == Exec::Train;
     let (b, n, t_max) = (maps.len(), s.robots, s.horizon);
     let rows = b * n;
     let hidden = brain.hidden;
@@ -226,6 +310,7 @@ pub fn run_batch(
                 locs[r * 2 + 1] = 2.0 * (p[1] - by0) / (by1 - by0).max(1.0) - 1.0;
             }
         }
+        let parts = exec.parts(rows);
         // every element of `views` and `locs` is rewritten each step: hand the buffers over, no copy
         let view_t = Tensor::<4>::from_data(
             TensorData::new(std::mem::replace(&mut views, vec![0.0; rows * patch]), [rows, ch, e, e]),
@@ -235,78 +320,129 @@ pub fn run_batch(
             TensorData::new(std::mem::replace(&mut locs, vec![0.0; rows * 2]), [rows, 2]),
             device,
         );
-        let (m_obs, w_obs) = brain.observe(view_t, loc_t, m, w); // [rows, hidden] each
-
-        // Communicate: capped graph, star decomposition, fusion.
-        let mut star_lists: Vec<Vec<Vec<usize>>> = vec![vec![Vec::new(); n]; b];
-        let m_hat = match s.comm {
-            Comm::Off => m_obs,
-            Comm::Star => {
-                let mut groups: Vec<DegreeGroup> = (1..=s.delta)
-                    .map(|degree| DegreeGroup {
-                        degree,
-                        rows: Vec::new(),
-                        neighbours: Vec::new(),
-                    })
-                    .collect();
-                for bi in 0..b {
-                    let graph = CommGraph::within_range(&pos[bi], &active[bi], s.range).cap_degree(s.delta, &mut rngs[bi]);
-                    for star in decompose(&graph) {
-                        if active[bi][star.center] {
-                            hist[star.degree().min(s.delta)] += 1;
-                        }
-                        let k = star.degree();
-                        if k > 0 {
-                            let g = &mut groups[k - 1];
-                            g.rows.push((bi * n + star.center) as i64);
-                            g.neighbours.extend(star.leaves.iter().map(|&j| (bi * n + j) as i64));
-                        }
-                        star_lists[bi][star.center] = star.leaves;
-                    }
+        // Observe (eqs. 2–4) while the graph is built (Algorithm 1's stars: positions only).
+        // Observe runs on one thread: its networks are small per row, and split over two
+        // threads an 80-robot mission's observe step was slower (measured 5.7 → 7.9 ms a
+        // mission); the fusion below, every robot hearing up to δ, is where the work is.
+        let observe = || brain.observe(view_t, loc_t, m, w); // [rows, hidden] each
+        let part_of = |row: usize| parts.iter().position(|p| p.contains(&row)).unwrap_or(0);
+        let mut listen = || {
+            let mut star_lists: Vec<Vec<Vec<usize>>> = vec![vec![Vec::new(); n]; b];
+            let hearings: Vec<Hearing> = match s.comm {
+                Comm::Off => {
+                    hist[0] += active.iter().flatten().filter(|a| **a).count() as u64;
+                    parts.iter().map(|_| Hearing::Off).collect()
                 }
-                groups.retain(|g| !g.rows.is_empty());
-                brain.stars.fuse(m_obs, w_obs.clone(), &groups)
-            }
-            Comm::Complete => {
-                let fusion = brain.complete.as_ref().expect("Comm::Complete needs a Complete-⟨N⟩ model");
-                let mut slots = Vec::with_capacity(rows * fusion.slots);
-                for bi in 0..b {
-                    for (i, list) in complete_slots(&active[bi], fusion.slots).into_iter().enumerate() {
-                        star_lists[bi][i] = list.iter().flatten().copied().collect();
-                        hist[star_lists[bi][i].len().min(s.delta)] += 1;
-                        slots.extend(list.iter().map(|j| j.map(|j| (bi * n + j) as i64).unwrap_or(-1)));
+                Comm::Star => {
+                    let mut groups: Vec<Vec<DegreeGroup>> = parts
+                        .iter()
+                        .map(|_| {
+                            (1..=s.delta)
+                                .map(|degree| DegreeGroup {
+                                    degree,
+                                    rows: Vec::new(),
+                                    neighbours: Vec::new(),
+                                })
+                                .collect()
+                        })
+                        .collect();
+                    for bi in 0..b {
+                        let graph = CommGraph::within_range(&pos[bi], &active[bi], s.range).cap_degree(s.delta, &mut rngs[bi]);
+                        for star in decompose(&graph) {
+                            if active[bi][star.center] {
+                                hist[star.degree().min(s.delta)] += 1;
+                            }
+                            let k = star.degree();
+                            if k > 0 {
+                                let row = bi * n + star.center;
+                                let g = &mut groups[part_of(row)][k - 1];
+                                g.rows.push(row as i64);
+                                g.neighbours.extend(star.leaves.iter().map(|&j| (bi * n + j) as i64));
+                            }
+                            star_lists[bi][star.center] = star.leaves;
+                        }
                     }
+                    groups
+                        .into_iter()
+                        .map(|mut g| {
+                            g.retain(|g| !g.rows.is_empty());
+                            Hearing::Star(g)
+                        })
+                        .collect()
                 }
-                fusion.fuse(m_obs, w_obs.clone(), &slots)
-            }
+                Comm::Complete => {
+                    let fusion = brain.complete.as_ref().expect("Comm::Complete needs a Complete-⟨N⟩ model");
+                    let mut slots = Vec::with_capacity(rows * fusion.slots);
+                    for bi in 0..b {
+                        for (i, list) in complete_slots(&active[bi], fusion.slots).into_iter().enumerate() {
+                            star_lists[bi][i] = list.iter().flatten().copied().collect();
+                            hist[star_lists[bi][i].len().min(s.delta)] += 1;
+                            slots.extend(list.iter().map(|j| j.map(|j| (bi * n + j) as i64).unwrap_or(-1)));
+                        }
+                    }
+                    let per_row = fusion.slots;
+                    parts
+                        .iter()
+                        .map(|p| Hearing::Complete(slots[p.start * per_row..p.end * per_row].to_vec()))
+                        .collect()
+                }
+            };
+            (hearings, star_lists)
         };
-        if s.comm == Comm::Off {
-            hist[0] += active.iter().flatten().filter(|a| **a).count() as u64;
-        }
-        m = m_hat.clone();
-        w = w_obs;
-
-        // Belief q(i,t): every step when someone watches or learns from it, else only at T.
-        let last = t + 1 == t_max;
-        let beliefs: Option<Vec<f32>> = if last || observer.is_some() || train {
-            let logits = brain.class_logits(m_hat.clone()); // [rows, classes]
-            let q = to_vec(softmax(logits.clone().detach(), 1));
-            if let Some(tt) = tensors.as_mut() {
-                tt.class_logits.push(logits);
-            }
-            Some(q)
+        let ((m_obs, w_obs), (hearings, star_lists)) = if parts.len() > 1 {
+            alongside(observe, listen)
         } else {
-            None
+            (observe(), listen())
         };
 
-        // Goals g(i,t) = G2(û(i,t)).
+        // Fuse (Algorithm 1), then the belief q(i,t) — every step when someone watches or
+        // learns from it, else only at T — and G2's goal distribution, part by part.
+        let last = t + 1 == t_max;
+        let want_beliefs = last || observer.is_some() || train;
         let policy = s.policy.resolved();
-        let chosen: Vec<usize> = match policy {
-            Policy::Random => (0..rows).map(|r| rngs[r / n].gen_range(0..cells)).collect(),
-            Policy::Greedy | Policy::Sample | Policy::Learned => {
-                let logits = brain.goal_logits(m_hat); // [rows, cells]
-                let logp = log_softmax(logits, 1); // [rows, cells]
-                let probs = to_vec(logp.clone().detach().exp());
+        let want_goals = policy != Policy::Random;
+        let think = |(part, hearing): (Range<usize>, Hearing)| {
+            let m_hat = match hearing {
+                Hearing::Off => m_obs.clone().narrow(0, part.start, part.len()),
+                Hearing::Star(groups) => brain.stars.fuse_rows(m_obs.clone(), w_obs.clone(), &groups, part),
+                Hearing::Complete(slots) => {
+                    let fusion = brain.complete.as_ref().expect("Comm::Complete needs a Complete-⟨N⟩ model");
+                    fusion.fuse_rows(m_obs.clone(), w_obs.clone(), &slots, part)
+                }
+            };
+            let class_logits = want_beliefs.then(|| brain.class_logits(m_hat.clone())); // [part, classes]
+            let q = class_logits.as_ref().map(|l| to_vec(softmax(l.clone().detach(), 1)));
+            let logp = want_goals.then(|| log_softmax(brain.goal_logits(m_hat.clone()), 1)); // [part, cells]
+            let probs = logp.as_ref().map(|l| to_vec(l.clone().detach().exp()));
+            Thought {
+                m_hat,
+                class_logits,
+                q,
+                logp,
+                probs,
+            }
+        };
+        let single = parts.len() == 1;
+        let thoughts: Vec<Thought> = on_threads(parts.iter().cloned().zip(hearings).collect(), think);
+        let join = |v: Vec<Option<Vec<f32>>>| -> Option<Vec<f32>> { v.into_iter().collect::<Option<Vec<_>>>().map(|v| v.concat()) };
+        let beliefs = join(thoughts.iter().map(|th| th.q.clone()).collect());
+        let probs = join(thoughts.iter().map(|th| th.probs.clone()).collect());
+        let mut thoughts = thoughts.into_iter();
+        let (m_hat, class_logits, logp) = if single {
+            let th = thoughts.next().expect("one part");
+            (th.m_hat, th.class_logits, th.logp)
+        } else {
+            (Tensor::cat(thoughts.map(|th| th.m_hat).collect(), 0), None, None)
+        };
+        m = m_hat;
+        w = w_obs;
+        if let (Some(tt), Some(logits)) = (tensors.as_mut(), class_logits) {
+            tt.class_logits.push(logits);
+        }
+
+        let chosen: Vec<usize> = match probs {
+            None => (0..rows).map(|r| rngs[r / n].gen_range(0..cells)).collect(),
+            Some(probs) => {
                 let chosen: Vec<usize> = (0..rows)
                     .map(|r| {
                         let p = &probs[r * cells..(r + 1) * cells];
@@ -323,7 +459,7 @@ pub fn run_batch(
                         }
                     })
                     .collect();
-                if let (Some(tt), false) = (tensors.as_mut(), last) {
+                if let (Some(tt), false, Some(logp)) = (tensors.as_mut(), last, logp) {
                     let idx: Vec<i64> = chosen.iter().map(|&c| c as i64).collect();
                     let idx = Tensor::<2, Int>::from_data(TensorData::new(idx, [rows, 1]), device);
                     tt.log_probs.push(logp.clone().gather(1, idx).reshape([rows]));
@@ -455,7 +591,7 @@ pub fn run_one(
         key,
     }];
     let mut obs = |_: usize, step: &Step| observer(step);
-    let out = run_batch(brain, goal_grid, &maps, s, device, false, Some(&mut obs));
+    let out = run_batch(brain, goal_grid, &maps, s, device, Exec::all_cores(), Some(&mut obs));
     let beliefs = out.final_beliefs.into_iter().next().unwrap_or_default();
     let active = out.active.into_iter().next().unwrap_or_default();
     let predictions: Vec<Option<usize>> = beliefs

@@ -3,7 +3,7 @@
 use burn::prelude::*;
 use mapswarm::brain::*;
 use mapswarm::eval::{EvalControl, EvalRequest, Experiment, run_eval};
-use mapswarm::mission::{Comm, MissionMap, MissionSettings, Policy, run_batch};
+use mapswarm::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch};
 use mapswarm::train::{Quiet, TrainOptions, train_team};
 use mapswarm::world::*;
 
@@ -65,6 +65,42 @@ fn star_fusion_is_invariant_to_the_order_of_neighbours() {
     let m_host = host(m);
     assert_eq!(&outs[0][32..64], &m_host[32..64]);
     assert!(outs[0][..32].iter().zip(&m_host[..32]).any(|(a, b)| (a - b).abs() > 1e-4));
+}
+
+/// At inference the star fusion projects each distinct neighbour once and gathers; on an
+/// autodiff device (training) it projects every (robot, neighbour) pair. Same bits.
+#[test]
+fn projecting_each_neighbour_once_equals_projecting_every_pair() {
+    use rand::{Rng, SeedableRng};
+    let device = Device::flex();
+    let mut brain = tiny_brain(&device, FusionKind::Star);
+    for p in brain.stars.processors.iter_mut() {
+        p.fuse = burn::nn::LinearConfig::new(32, 32).init(&device);
+    }
+    let rows = 40;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let groups: Vec<DegreeGroup> = (1..=4)
+        .map(|degree| {
+            let centres: Vec<i64> = (0..rows as i64).filter(|r| r % 4 == degree as i64 - 1).collect();
+            let neighbours = centres
+                .iter()
+                .flat_map(|_| (0..degree).map(|_| rng.gen_range(0..rows as i64)).collect::<Vec<_>>())
+                .collect();
+            DegreeGroup {
+                degree,
+                rows: centres,
+                neighbours,
+            }
+        })
+        .collect();
+    let m = randn(rows, 32, &device);
+    let w = randn(rows, 32, &device);
+    let inference = bits(brain.stars.fuse(m.clone(), w.clone(), &groups));
+    let ad = device.autodiff();
+    let trained = brain.stars.clone().fork(&ad);
+    let on_ad = |t: &Tensor<2>| Tensor::<2>::from_data(t.to_data(), &ad);
+    let training = bits(trained.fuse(on_ad(&m), on_ad(&w), &groups));
+    assert_eq!(inference, training);
 }
 
 #[test]
@@ -140,8 +176,8 @@ fn save_then_load_gives_identical_outputs() {
         removals: vec![],
         seed: 1,
     };
-    let a = run_batch(&brain, [7, 7], &mm, &s, &device, false, None);
-    let b = run_batch(loaded.brain().unwrap(), [7, 7], &mm, &s, &device, false, None);
+    let a = run_batch(&brain, [7, 7], &mm, &s, &device, Exec::INFER, None);
+    let b = run_batch(loaded.brain().unwrap(), [7, 7], &mm, &s, &device, Exec::INFER, None);
     assert_eq!(a.final_beliefs, b.final_beliefs);
 }
 
@@ -187,6 +223,7 @@ fn small_training_opts(out: &std::path::Path, epochs: usize, resume: bool) -> Mo
         limit: Some(6500),
         validation: 500,
         resume,
+        shards: 2,
         command: "test".into(),
     };
     train_team(&opts, &mut Quiet).unwrap()
@@ -268,22 +305,106 @@ fn bits<const D: usize>(t: Tensor<D>) -> Vec<u32> {
     t.into_data().try_into_vec::<f32>().unwrap().iter().map(|v| v.to_bits()).collect()
 }
 
+/// The LSTM cell written with burn's own activations (libm through burn-flex): the
+/// reference both our inference kernel and our training ops must equal.
+fn burn_cell(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+    use burn::tensor::activation::{sigmoid, tanh};
+    let [i, f, g, o]: [Tensor<2>; 4] = gates.chunk(4, 1).try_into().unwrap();
+    let c = sigmoid(f) * c + sigmoid(i) * tanh(g);
+    (sigmoid(o) * tanh(c.clone()), c)
+}
+
+fn burn_shared_cell(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
+    use burn::tensor::activation::{sigmoid, tanh};
+    let [i, f, g, o]: [Tensor<3>; 4] = gates.chunk(4, 2).try_into().unwrap();
+    let c = sigmoid(f) * c.unsqueeze_dim::<3>(1) + sigmoid(i) * tanh(g);
+    sigmoid(o) * tanh(c)
+}
+
+fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
 #[test]
 fn the_fused_lstm_gates_equal_the_tensor_ops_bit_for_bit() {
     let device = Device::flex();
     let (rows, k, hidden) = (37, 3, 16);
-    let gates = gate_inputs(rows * 4 * hidden, 1);
-    let c = gate_inputs(rows * hidden, 2);
-    let g2 = Tensor::<2>::from_data(TensorData::new(gates, [rows, 4 * hidden]), &device);
-    let c2 = Tensor::<2>::from_data(TensorData::new(c, [rows, hidden]), &device);
+    let g2 = tensor(gate_inputs(rows * 4 * hidden, 1), [rows, 4 * hidden], &device);
+    let c2 = tensor(gate_inputs(rows * hidden, 2), [rows, hidden], &device);
+    let (h_ref, c_ref) = burn_cell(g2.clone(), c2.clone());
     let (h_ops, c_ops) = gate_ops(g2.clone(), c2.clone());
     let (h_fused, c_fused) = gate_fused(g2, c2.clone());
-    assert_eq!(bits(h_ops), bits(h_fused));
-    assert_eq!(bits(c_ops), bits(c_fused));
+    assert_eq!(bits(h_ref.clone()), bits(h_ops));
+    assert_eq!(bits(c_ref.clone()), bits(c_ops));
+    assert_eq!(bits(h_ref), bits(h_fused));
+    assert_eq!(bits(c_ref), bits(c_fused));
 
-    let shared = gate_inputs(rows * k * 4 * hidden, 3);
-    let g3 = Tensor::<3>::from_data(TensorData::new(shared, [rows, k, 4 * hidden]), &device);
-    assert_eq!(bits(shared_gate_ops(g3.clone(), c2.clone())), bits(shared_gate_fused(g3, c2)));
+    let g3 = tensor(gate_inputs(rows * k * 4 * hidden, 3), [rows, k, 4 * hidden], &device);
+    let reference = bits(burn_shared_cell(g3.clone(), c2.clone()));
+    assert_eq!(reference, bits(shared_gate_ops(g3.clone(), c2.clone())));
+    assert_eq!(reference, bits(shared_gate_fused(g3, c2)));
+}
+
+/// Equal bit patterns, except that a zero may differ in sign: the two graphs add a
+/// gradient's zero contributions in another order, and a zero gradient moves no weight.
+fn same_bits(a: &[Vec<u32>], b: &[Vec<u32>], names: &[&str]) {
+    let same = |p: &u32, q: &u32| p == q || (p << 1 == 0 && q << 1 == 0);
+    for ((x, y), name) in a.iter().zip(b).zip(names) {
+        assert_eq!(x.len(), y.len(), "{name}: lengths");
+        if let Some(k) = x.iter().zip(y).position(|(p, q)| !same(p, q)) {
+            let n = x.iter().zip(y).filter(|(p, q)| !same(p, q)).count();
+            panic!(
+                "{name}: {n} of {} differ, first at {k}: {} vs {}",
+                x.len(),
+                f32::from_bits(x[k]),
+                f32::from_bits(y[k])
+            );
+        }
+    }
+}
+
+/// Training's gates (the `exact_ops` backend extension: vectorized activations, our own
+/// backward) give burn's values *and gradients*, to the bit, so a training run is the same
+/// as with burn's ops.
+#[test]
+fn the_training_gates_have_burns_values_and_gradients_bit_for_bit() {
+    let device = Device::flex().autodiff();
+    let (rows, k, hidden) = (29, 3, 16);
+    let leaf = |v: Vec<f32>, shape: [usize; 2]| tensor(v, shape, &device).require_grad();
+    let weights = |len: usize, seed: u64| gate_inputs(len, seed).into_iter().map(|v| v * 0.1).collect::<Vec<f32>>();
+
+    // one state per row: loss = Σ h·a + Σ c'·b
+    let run2 = |cell: fn(Tensor<2>, Tensor<2>) -> (Tensor<2>, Tensor<2>)| {
+        let gates = leaf(gate_inputs(rows * 4 * hidden, 4), [rows, 4 * hidden]);
+        let c = leaf(gate_inputs(rows * hidden, 5), [rows, hidden]);
+        let (h, c_new) = cell(gates.clone(), c.clone());
+        let a = tensor(weights(rows * hidden, 6), [rows, hidden], &device);
+        let b = tensor(weights(rows * hidden, 7), [rows, hidden], &device);
+        let loss = (h.clone() * a).sum() + (c_new.clone() * b).sum();
+        let grads = loss.backward();
+        [
+            bits(h),
+            bits(c_new),
+            bits(gates.grad(&grads).expect("gates grad")),
+            bits(c.grad(&grads).expect("c grad")),
+        ]
+    };
+    same_bits(&run2(gate_ops), &run2(burn_cell), &["h'", "c'", "∂gates", "∂c"]);
+
+    // k rows sharing a state: loss = Σ h·a
+    let run3 = |cell: fn(Tensor<3>, Tensor<2>) -> Tensor<3>| {
+        let gates = tensor(gate_inputs(rows * k * 4 * hidden, 8), [rows, k, 4 * hidden], &device).require_grad();
+        let c = leaf(gate_inputs(rows * hidden, 9), [rows, hidden]);
+        let h = cell(gates.clone(), c.clone());
+        let a = tensor(weights(rows * k * hidden, 10), [rows, k, hidden], &device);
+        let grads = (h.clone() * a).sum().backward();
+        [
+            bits(h),
+            bits(gates.grad(&grads).expect("gates grad")),
+            bits(c.grad(&grads).expect("c grad")),
+        ]
+    };
+    same_bits(&run3(shared_gate_ops), &run3(burn_shared_cell), &["h'", "∂gates", "∂c"]);
 }
 
 /// Compares a vectorized activation with its scalar libm reference over every `step`-th
@@ -332,4 +453,82 @@ fn the_vectorized_activations_equal_libm_on_a_sweep_of_all_floats() {
 #[ignore]
 fn the_vectorized_activations_equal_libm_on_every_float() {
     check_activations(1);
+}
+
+/// `train --shards 2` computes a batch's gradient in two halves on two threads: the same
+/// gradient as one shard up to float rounding (the loss is the same function of the batch),
+/// and exactly the same on every run.
+#[test]
+fn gradients_in_two_shards_equal_one_shard_up_to_rounding_and_repeat_exactly() {
+    use mapswarm::train::batch_gradients;
+    let ad = Device::flex().autodiff();
+    let brain = tiny_brain(&ad, FusionKind::Star);
+    let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
+    let samples: Vec<_> = (0..12)
+        .map(|i| ds.get(i).unwrap())
+        .map(|s| (SensedMap::new(&s.image, VIEW), s.label))
+        .collect();
+    let maps: Vec<MissionMap> = samples
+        .iter()
+        .enumerate()
+        .map(|(i, (m, label))| MissionMap {
+            sensed: m,
+            label: *label,
+            key: i as u64,
+        })
+        .collect();
+    let s = MissionSettings {
+        robots: 4,
+        horizon: 5,
+        delta: 4,
+        range: 10.0,
+        speed: 6.0,
+        view: VIEW,
+        policy: Policy::Sample,
+        comm: Comm::Star,
+        removals: vec![],
+        seed: 3,
+    };
+    let opts = |shards| TrainOptions {
+        dataset: DatasetSpec::Mnist,
+        out: std::env::temp_dir(),
+        robots: 4,
+        delta: 4,
+        horizon: 5,
+        obs: 4,
+        encoder_size: 4,
+        range: 10.0,
+        speed: 6.0,
+        goal_grid: [7, 7],
+        fusion: FusionKind::Star,
+        epochs: 1,
+        phase1_epochs: 0,
+        batch: maps.len(),
+        lr: 1e-3,
+        seed: 3,
+        limit: None,
+        validation: 0,
+        resume: false,
+        shards,
+        command: String::new(),
+    };
+    let grad = |shards| {
+        let g = batch_gradients(&brain, &opts(shards), &maps, &s, &ad);
+        let of = |p: &burn::module::Param<Tensor<2>>| host(g.grads.get::<2>(p.id).expect("a gradient"));
+        (
+            of(&brain.memory.input.weight),
+            of(&brain.stars.processors[1].fuse.weight),
+            of(&brain.g2.fc1.weight),
+            g.loss,
+        )
+    };
+    let (one, two, again) = (grad(1), grad(2), grad(2));
+    assert_eq!(two, again, "two shards, twice: the same bits");
+    assert!((one.3 - two.3).abs() < 1e-5, "loss {} vs {}", one.3, two.3);
+    for (name, a, b) in [("F", &one.0, &two.0), ("H̄_2", &one.1, &two.1), ("G2", &one.2, &two.2)] {
+        let scale = a.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert!(scale > 0.0, "{name}: a gradient flows");
+        let worst = a.iter().zip(b.iter()).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(worst <= 1e-4 * scale, "{name}: one shard vs two differ by {worst} (scale {scale})");
+    }
 }

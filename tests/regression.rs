@@ -4,7 +4,7 @@
 
 use burn::prelude::Device;
 use mapswarm::brain::load_model;
-use mapswarm::mission::{Comm, MissionMap, MissionSettings, Policy, run_batch};
+use mapswarm::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Step, run_batch};
 use mapswarm::world::*;
 
 /// MNIST's 4×4 views.
@@ -49,14 +49,67 @@ fn a_mission_does_not_depend_on_the_batch_it_runs_in() {
         })
         .collect();
     let s = settings(10, 3);
-    let together = run_batch(brain, [7, 7], &maps, &s, &device, false, None);
+    let together = run_batch(brain, [7, 7], &maps, &s, &device, Exec::INFER, None);
     for (i, m) in maps.iter().enumerate().step_by(5) {
-        let alone = run_batch(brain, [7, 7], std::slice::from_ref(m), &s, &device, false, None);
+        let alone = run_batch(brain, [7, 7], std::slice::from_ref(m), &s, &device, Exec::INFER, None);
         for (a, b) in alone.final_beliefs[0].iter().zip(&together.final_beliefs[i]) {
             for (x, y) in a.iter().zip(b) {
                 assert!((x - y).abs() <= 1e-5, "map {i}: {x} alone vs {y} in a batch");
             }
         }
+    }
+}
+
+/// Every step's beliefs and goals, as the observer sees them.
+fn stream(brain: &mapswarm::brain::Brain, maps: &[MissionMap], s: &MissionSettings, exec: Exec) -> (Vec<Step>, Vec<u64>) {
+    let mut steps = Vec::new();
+    let mut obs = |_: usize, step: &Step| {
+        steps.push(step.clone());
+        true
+    };
+    let out = run_batch(brain, [7, 7], maps, s, &Device::flex(), exec, Some(&mut obs));
+    (steps, out.degree_histogram)
+}
+
+/// A mission's rows split over threads (the server's missions: `Exec::all_cores`) give the
+/// same bits as on one thread: beliefs, goals, links, every step.
+#[test]
+fn a_mission_split_over_threads_gives_the_same_bits_as_on_one_thread() {
+    let device = Device::flex();
+    let model = load_model(&model_dir(), &device).unwrap();
+    let brain = model.brain().unwrap();
+    let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
+    let samples: Vec<_> = (0..3)
+        .map(|i| ds.get(i).unwrap())
+        .map(|s| (SensedMap::new(&s.image, VIEW), s.label))
+        .collect();
+    let maps: Vec<MissionMap> = samples
+        .iter()
+        .enumerate()
+        .map(|(i, (m, label))| MissionMap {
+            sensed: m,
+            label: *label,
+            key: i as u64,
+        })
+        .collect();
+    for (robots, batch) in [(80, 1), (40, 3)] {
+        let s = MissionSettings {
+            horizon: 6,
+            ..settings(robots, 2)
+        };
+        let one = stream(brain, &maps[..batch], &s, Exec::INFER);
+        for threads in [2, 3] {
+            let split = stream(brain, &maps[..batch], &s, Exec::Infer { threads });
+            assert_eq!(split.1, one.1, "{robots} robots, {threads} threads: degree histogram");
+            assert_eq!(split.0.len(), one.0.len());
+            for (a, b) in split.0.iter().zip(&one.0) {
+                let belief_bits = |st: &Step| st.beliefs.iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert_eq!(belief_bits(a), belief_bits(b), "{robots} robots, {threads} threads, step {}", a.t);
+                assert_eq!(a.goals, b.goals);
+                assert_eq!(a.links, b.links);
+            }
+        }
+        assert!(one.1[4] > 0, "{robots} robots: some robots heard δ = 4 (the fusion ran)");
     }
 }
 
@@ -79,7 +132,7 @@ fn shipped_model_results_equal_the_golden_values() {
             key: i as u64,
         })
         .collect();
-    let out = run_batch(brain, [7, 7], &maps, &settings(5, 0), &device, false, None);
+    let out = run_batch(brain, [7, 7], &maps, &settings(5, 0), &device, Exec::INFER, None);
     let predictions: Vec<Vec<usize>> = out
         .final_beliefs
         .iter()
@@ -106,8 +159,11 @@ fn shipped_model_results_equal_the_golden_values() {
 #[test]
 fn the_full_test_evaluation_equals_the_committed_report_after_the_speed_ups() {
     // assets/models/mnist-star4/report.json was measured before the fused LSTM gates, the
-    // vectorized activations, sensed maps and the allocator setting; seed 1 of its
-    // 10-robot row over all 10,000 test maps must come out the same to the last digit.
+    // vectorized activations, sensed maps, the allocator setting, the shared neighbour
+    // projections and one-core matmuls; seed 1 of its 10-robot row over all 10,000 test
+    // maps must come out the same to the last digit. Run as the binary runs: every product
+    // on its calling thread (results must not depend on it).
+    mapswarm::one_core_matmuls();
     let device = Device::flex();
     let model = load_model(&model_dir(), &device).unwrap();
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(model_dir().join("report.json")).unwrap()).unwrap();

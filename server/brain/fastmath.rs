@@ -119,8 +119,16 @@ fn tanh_lane(x: f32) -> f32 {
     let ix = jx & 0x7fff_ffff;
     let ax = f32::from_bits(ix);
     let big = ix >= 0x3f80_0000; // |x| >= 1
-    let t = expm1_lane(if big { 2.0f32 * ax } else { -2.0f32 * ax });
-    let z = if big { 1.0f32 - 2.0f32 / (t + 2.0f32) } else { -t / (t + 2.0f32) };
+    // ±2|x| as a sign bit on 2|x| (−2·|x| is exactly −(2·|x|)): written as a select of two
+    // products, LLVM pushed the select down through expm1 and computed it twice
+    let a = f32::from_bits((2.0f32 * ax).to_bits() | ((!big as u32) << 31));
+    let t = expm1_lane(a);
+    // one division for both branches (a vector divide is the costliest instruction here);
+    // the numerator is blended with a bit mask, or LLVM splits the division in two again
+    let keep = (big as u32).wrapping_neg();
+    let num = f32::from_bits((2.0f32.to_bits() & keep) | ((-t).to_bits() & !keep));
+    let q = num / (t + 2.0f32);
+    let z = if big { 1.0f32 - q } else { q };
     let z = if ix >= 0x41b0_0000 { 1.0f32 } else { z }; // |x| >= 22
     let z = if jx >> 31 != 0 { -z } else { z };
     if ix < 0x2400_0000 { x * (1.0f32 + x) } else { z } // |x| < 2^-55, and ±0
@@ -225,7 +233,7 @@ fn exp_fast_path(x: f32) -> bool {
 #[inline(always)]
 fn sigmoid_lane(x: f32) -> f32 {
     let e = exp_lane(-x.abs());
-    if x >= 0.0 { 1.0 / (1.0 + e) } else { e / (1.0 + e) }
+    (if x >= 0.0 { 1.0 } else { e }) / (1.0 + e) // one division for both branches
 }
 
 /// The scalar reference: burn-flex's sigmoid through libm.

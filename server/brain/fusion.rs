@@ -12,6 +12,7 @@
 use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::IndexingUpdateOp;
+use std::ops::Range;
 
 use super::lstm::{LstmCell, LstmCellConfig};
 
@@ -60,6 +61,16 @@ pub struct DegreeGroup {
     pub neighbours: Vec<i64>,
 }
 
+/// The distinct values of `rows` (ascending) and, for each entry of `rows`, its position
+/// among them.
+fn distinct_rows(rows: &[i64]) -> (Vec<i64>, Vec<i64>) {
+    let mut distinct = rows.to_vec();
+    distinct.sort_unstable();
+    distinct.dedup();
+    let slot = rows.iter().map(|r| distinct.binary_search(r).expect("present") as i64).collect();
+    (distinct, slot)
+}
+
 fn index(values: &[i64], device: &Device) -> Tensor<1, Int> {
     Tensor::from_data(TensorData::new(values.to_vec(), [values.len()]), device)
 }
@@ -76,11 +87,23 @@ impl StarLibrary {
     /// # Shapes
     /// - m, w: `[rows, hidden]`; returns m̂ `[rows, hidden]`
     pub fn fuse(&self, m: Tensor<2>, w: Tensor<2>, groups: &[DegreeGroup]) -> Tensor<2> {
-        if groups.is_empty() {
-            return m;
-        }
+        let rows = m.dims()[0];
+        self.fuse_rows(m, w, groups, 0..rows)
+    }
+
+    /// [`Self::fuse`] for the robots of the rows `part` only (their neighbours may be any
+    /// row): the groups hold only centre rows inside `part`. Each row's arithmetic is the
+    /// same as in [`Self::fuse`], so the parts of a step can run on separate threads.
+    ///
+    /// # Shapes
+    /// - m, w: `[rows, hidden]`; returns m̂ of the part `[part.len(), hidden]`
+    pub fn fuse_rows(&self, m: Tensor<2>, w: Tensor<2>, groups: &[DegreeGroup], part: Range<usize>) -> Tensor<2> {
         let device = m.device();
-        let [rows, hidden] = m.dims();
+        let hidden = m.dims()[1];
+        let own = m.clone().narrow(0, part.start, part.len()); // [part, hidden]
+        if groups.is_empty() {
+            return own;
+        }
         let mut updates = Vec::new();
         let mut updated_rows = Vec::new();
         for g in groups {
@@ -89,17 +112,27 @@ impl StarLibrary {
             let rows_t = index(&g.rows, &device);
             let m_own = m.clone().select(0, rows_t.clone()); // [rows_k, hidden]
             let w_own = w.clone().select(0, rows_t);
-            let m_nb = m.clone().select(0, index(&g.neighbours, &device)).reshape([n, k, hidden]); // [rows_k, k, hidden]
-            let h = proc.cell.step_shared_state(m_nb, m_own, w_own); // [rows_k, k, hidden]
+            let h = if m.is_autodiff() {
+                let m_nb = m.clone().select(0, index(&g.neighbours, &device)).reshape([n, k, hidden]); // [rows_k, k, hidden]
+                proc.cell.step_shared_state(m_nb, m_own, w_own) // [rows_k, k, hidden]
+            } else {
+                // H_k's input projection depends on the neighbour only: project each distinct
+                // neighbour row once (at N = 80 most robots hear 4 and are heard by 4: 4× fewer
+                // rows) and gather; a row's product is the same however many rows a matmul has.
+                let (distinct, slot) = distinct_rows(&g.neighbours);
+                let proj = proc.cell.input.forward(m.clone().select(0, index(&distinct, &device))); // [distinct, 4·hidden]
+                let x_proj = proj.select(0, index(&slot, &device)).reshape([n, k, 4 * hidden]); // [rows_k, k, 4·hidden]
+                proc.cell.step_shared_state_projected(x_proj, m_own, w_own) // [rows_k, k, hidden]
+            };
             let mean: Tensor<2> = h.mean_dim(1).reshape([n, hidden]); // [rows_k, hidden]
             updates.push(proc.fuse.forward(mean)); // [rows_k, hidden]
-            updated_rows.extend_from_slice(&g.rows);
+            updated_rows.extend(g.rows.iter().map(|r| r - part.start as i64));
         }
         // Scatter the deltas back: zeros for rows without neighbours.
         let delta = Tensor::cat(updates, 0); // [updated, hidden]
         let delta =
-            Tensor::<2>::zeros([rows, hidden], &device).select_assign(0, index(&updated_rows, &device), delta, IndexingUpdateOp::Add);
-        m + delta
+            Tensor::<2>::zeros([part.len(), hidden], &device).select_assign(0, index(&updated_rows, &device), delta, IndexingUpdateOp::Add);
+        own + delta
     }
 }
 
@@ -136,15 +169,26 @@ impl CompleteFusion {
     /// # Shapes
     /// - m, w: `[rows, hidden]`; returns m̂ `[rows, hidden]`
     pub fn fuse(&self, m: Tensor<2>, w: Tensor<2>, slots: &[i64]) -> Tensor<2> {
+        let rows = m.dims()[0];
+        self.fuse_rows(m, w, slots, 0..rows)
+    }
+
+    /// [`Self::fuse`] for the rows `part` only; `slots` are theirs (`part.len() · slots`).
+    ///
+    /// # Shapes
+    /// - m, w: `[rows, hidden]`; returns m̂ of the part `[part.len(), hidden]`
+    pub fn fuse_rows(&self, m: Tensor<2>, w: Tensor<2>, slots: &[i64], part: Range<usize>) -> Tensor<2> {
         let device = m.device();
-        let [rows, hidden] = m.dims();
-        let s = self.slots;
+        let hidden = m.dims()[1];
+        let (rows, s) = (part.len(), self.slots);
         let nb: Vec<i64> = slots.iter().map(|&j| j.max(0)).collect();
         let mask: Vec<f32> = slots.iter().map(|&j| if j >= 0 { 1.0 } else { 0.0 }).collect();
         let mask = Tensor::<3>::from_data(TensorData::new(mask, [rows, s, 1]), &device);
         let m_nb = m.clone().select(0, index(&nb, &device)).reshape([rows, s, hidden]) * mask.clone(); // [rows, s, hidden]
-        let h = self.cell.step_shared_state(m_nb, m.clone(), w); // [rows, s, hidden]
+        let own = m.narrow(0, part.start, rows); // [rows, hidden]
+        let w = w.narrow(0, part.start, rows);
+        let h = self.cell.step_shared_state(m_nb, own.clone(), w); // [rows, s, hidden]
         let h = (h * mask).reshape([rows, s * hidden]); // [rows, s·hidden]
-        m + self.fuse.forward(h)
+        own + self.fuse.forward(h)
     }
 }

@@ -4,8 +4,8 @@
 use burn::module::Param;
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::{sigmoid, tanh};
 
+use super::exact_ops::{exact_tanh, lstm_gate_activations};
 use super::fastmath::{sigmoid_in_place, tanh_in_place};
 
 #[derive(Config, Debug)]
@@ -57,7 +57,16 @@ impl LstmCell {
     /// - x: `[rows, k, d_input]`, h and c: `[rows, d_hidden]`
     /// - returns h': `[rows, k, d_hidden]`
     pub fn step_shared_state(&self, x: Tensor<3>, h: Tensor<2>, c: Tensor<2>) -> Tensor<3> {
-        let gates = self.input.forward(x) + self.recurrent.forward(h).unsqueeze_dim::<3>(1); // [rows, k, 4·hidden]
+        self.step_shared_state_projected(self.input.forward(x), h, c)
+    }
+
+    /// [`Self::step_shared_state`] from the inputs' projections `input(x)` (with its bias).
+    ///
+    /// # Shapes
+    /// - x_proj: `[rows, k, 4·d_hidden]`, h and c: `[rows, d_hidden]`
+    /// - returns h': `[rows, k, d_hidden]`
+    pub fn step_shared_state_projected(&self, x_proj: Tensor<3>, h: Tensor<2>, c: Tensor<2>) -> Tensor<3> {
+        let gates = x_proj + self.recurrent.forward(h).unsqueeze_dim::<3>(1); // [rows, k, 4·hidden]
         if gates.is_autodiff() {
             shared_gate_ops(gates, c)
         } else {
@@ -66,23 +75,25 @@ impl LstmCell {
     }
 }
 
-/// The LSTM's element-wise half as tensor ops (training: autodiff records them).
+/// The LSTM's element-wise half as tensor ops (training: autodiff records them). The
+/// activations are the [`super::exact_ops`] extension ops: burn's values and gradients,
+/// vectorized.
 ///
 /// # Shapes
 /// - gates: `[rows, 4·hidden]` pre-activations [i, f, g, o]; c: `[rows, hidden]`
 /// - returns `(h', c')`, each `[rows, hidden]`
 pub fn gate_ops(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
-    let [i, f, g, o]: [Tensor<2>; 4] = gates.chunk(4, 1).try_into().expect("four gates");
-    let c = sigmoid(f) * c + sigmoid(i) * tanh(g); // [rows, hidden]
-    let h = sigmoid(o) * tanh(c.clone()); // [rows, hidden]
+    let [i, f, g, o]: [Tensor<2>; 4] = lstm_gate_activations(gates).chunk(4, 1).try_into().expect("four gates");
+    let c = f * c + i * g; // [rows, hidden]
+    let h = o * exact_tanh(c.clone()); // [rows, hidden]
     (h, c)
 }
 
 /// [`gate_ops`] for `k` gate rows sharing one cell state. Returns h': `[rows, k, hidden]`.
 pub fn shared_gate_ops(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
-    let [i, f, g, o]: [Tensor<3>; 4] = gates.chunk(4, 2).try_into().expect("four gates");
-    let c = sigmoid(f) * c.unsqueeze_dim::<3>(1) + sigmoid(i) * tanh(g); // [rows, k, hidden]
-    sigmoid(o) * tanh(c) // [rows, k, hidden]
+    let [i, f, g, o]: [Tensor<3>; 4] = lstm_gate_activations(gates).chunk(4, 2).try_into().expect("four gates");
+    let c = f * c.unsqueeze_dim::<3>(1) + i * g; // [rows, k, hidden]
+    o * exact_tanh(c) // [rows, k, hidden]
 }
 
 /// [`gate_ops`] over host memory, for inference: the same scalar arithmetic in the same

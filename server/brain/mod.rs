@@ -8,6 +8,7 @@
 
 mod central;
 mod encoders;
+pub mod exact_ops;
 pub mod fastmath;
 mod fusion;
 mod lstm;

@@ -69,6 +69,14 @@ pub struct TrainingRecord {
     pub validation_accuracy: Option<f64>,
     /// How often each star degree 0..=δ occurred in phase-2 training steps.
     pub degree_histogram: Vec<u64>,
+    /// Parts each batch's gradient was computed in (`train --shards`); absent = 1, as every
+    /// model trained before the option was.
+    #[serde(default = "one_shard")]
+    pub shards: usize,
+}
+
+fn one_shard() -> usize {
+    1
 }
 
 #[derive(Serialize, Deserialize, Clone, Debug)]

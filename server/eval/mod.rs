@@ -14,7 +14,7 @@ use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::brain::{Brain, FusionKind, LoadedModel, ModelKind, Net};
-use crate::mission::{Comm, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch, team_belief};
+use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch, team_belief};
 use crate::train::{central_predict, central_scale};
 use crate::world::{Dataset, MapImage, SensedMap, Split, load_maps_with};
 
@@ -317,7 +317,15 @@ fn run_team(
                 }
                 true
             };
-            let out = run_batch(brain, grid, &mm, s, device, false, if curve { Some(&mut observer) } else { None });
+            let out = run_batch(
+                brain,
+                grid,
+                &mm,
+                s,
+                device,
+                Exec::INFER,
+                if curve { Some(&mut observer) } else { None },
+            );
             for (k, v) in per_step.iter().enumerate() {
                 tally.curve[k].0 += v.0;
                 tally.curve[k].1 += v.1;

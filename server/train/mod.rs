@@ -19,7 +19,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use burn::grad_clipping::GradientClippingConfig;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
 use rand::SeedableRng;
@@ -28,7 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::brain::{Brain, BrainConfig, FusionKind, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_model};
-use crate::mission::{Comm, MissionMap, MissionSettings, Policy, argmax, run_batch};
+use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, argmax, run_batch};
 use crate::world::{DatasetSpec, MapImage, SensedMap, Split, ViewSpec, load_maps_with, open_dataset};
 
 /// Everything `mapswarm train` takes.
@@ -57,6 +57,8 @@ pub struct TrainOptions {
     /// Held-out maps at the end of the training split.
     pub validation: usize,
     pub resume: bool,
+    /// Parts each batch's gradient is computed in, one thread each (see [`batch_gradients`]).
+    pub shards: usize,
     /// The command line, recorded in config.json.
     pub command: String,
 }
@@ -158,6 +160,7 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
         train_maps: train_maps.len(),
         validation_maps: val_maps.len(),
         degree_histogram: vec![0; opts.delta + 1],
+        shards: opts.shards.max(1),
         ..Default::default()
     };
     if opts.resume && ckpt.join("model.bpk").is_file() {
@@ -293,6 +296,158 @@ fn cross_entropy(logits: Tensor<2>, targets: &Tensor<2, Int>) -> Tensor<1> {
     log_softmax(logits, 1).gather(1, targets.clone()).neg().reshape([rows])
 }
 
+/// What one batch's gradients came with.
+pub struct BatchGradients {
+    pub grads: GradientsParams,
+    /// The classification part of the loss (what training.csv logs).
+    pub loss: f64,
+    /// Robots whose final belief was right.
+    pub correct: usize,
+    pub degree_histogram: Vec<u64>,
+}
+
+/// One shard's rollout, on its own fork of the brain (its own autodiff graph).
+struct ShardRollout {
+    brain: Brain,
+    tensors: crate::mission::TrainTensors,
+    /// `[rows]` CE of the beliefs at each step.
+    ce: Vec<Tensor<1>>,
+    final_ce_host: Vec<f32>,
+    correct: usize,
+    degree_histogram: Vec<u64>,
+}
+
+fn rollout(brain: &Brain, opts: &TrainOptions, maps: &[MissionMap], s: &MissionSettings, device: &Device, fork: bool) -> ShardRollout {
+    let n = s.robots;
+    let rows = maps.len() * n;
+    // A fork has fresh autodiff nodes (same parameter ids): two shards never share a graph,
+    // so their rollouts and backward passes run on separate threads without one lock.
+    let brain = if fork { brain.clone().fork(device) } else { brain.clone() };
+    let out = run_batch(&brain, opts.goal_grid, maps, s, device, Exec::Train, None);
+    let mut tensors = out.train.expect("training mode keeps tensors");
+    let labels: Vec<i64> = maps.iter().flat_map(|m| std::iter::repeat_n(m.label as i64, n)).collect();
+    let targets = Tensor::<2, Int>::from_data(TensorData::new(labels, [rows, 1]), device);
+    let ce: Vec<Tensor<1>> = std::mem::take(&mut tensors.class_logits)
+        .into_iter()
+        .map(|l| cross_entropy(l, &targets))
+        .collect();
+    let final_ce_host: Vec<f32> = ce[ce.len() - 1]
+        .clone()
+        .detach()
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec()
+        .expect("f32");
+    let correct = out
+        .final_beliefs
+        .iter()
+        .zip(maps)
+        .map(|(qs, m)| qs.iter().filter(|q| argmax(q) == m.label).count())
+        .sum::<usize>();
+    ShardRollout {
+        brain,
+        tensors,
+        ce,
+        final_ce_host,
+        correct,
+        degree_histogram: out.degree_histogram,
+    }
+}
+
+/// A shard's part of the batch loss, weighted by its share `weight` of the batch's rows (so
+/// the shards' gradients add up to the batch's), and its gradients. `adv`: the advantage of
+/// each of its rows.
+fn shard_gradients(r: ShardRollout, adv: Vec<f32>, weight: f32, device: &Device) -> (GradientsParams, f64) {
+    let tt = r.tensors;
+    let rows = adv.len();
+    let steps = r.ce.len();
+    let final_ce = r.ce[steps - 1].clone();
+    let mean_ce = Tensor::stack::<2>(r.ce, 0).mean(); // over steps and rows
+    let cls_loss = (mean_ce + final_ce.mean()) * 0.5;
+    let mut loss = cls_loss.clone();
+    if !tt.log_probs.is_empty() {
+        let adv = Tensor::<1>::from_data(TensorData::new(adv, [rows]), device);
+        let lp: Tensor<1> = Tensor::stack::<2>(tt.log_probs, 0).sum_dim(0).reshape([rows]); // [rows]
+        let pg = (lp * adv).mean().neg() / (steps as f32);
+        let ent = Tensor::stack::<2>(tt.entropies, 0).mean();
+        loss = loss + pg - ent * 0.01;
+    }
+    if weight != 1.0 {
+        loss = loss * weight;
+    }
+    let value = cls_loss.into_scalar::<f32>() as f64 * weight as f64;
+    (GradientsParams::from_grads(loss.backward(), &r.brain), value)
+}
+
+/// The gradients of one batch of maps, computed in `shards` parts of consecutive maps, one
+/// thread each, then summed in shard order. The loss is the same function of the batch for
+/// any shard count (each part's means are weighted by its share of the rows, the REINFORCE
+/// baseline is the whole batch's), so the shards' sum is the batch gradient up to float
+/// rounding; for a given shard count the result is exactly reproducible, whatever the
+/// cores. One shard is the plain single-graph computation.
+pub fn batch_gradients(brain: &Brain, opts: &TrainOptions, maps: &[MissionMap], s: &MissionSettings, device: &Device) -> BatchGradients {
+    let n = s.robots;
+    let per_shard = maps.len().div_ceil(opts.shards.max(1)).max(1);
+    let parts: Vec<&[MissionMap]> = maps.chunks(per_shard).collect();
+    let fork = parts.len() > 1;
+    let rollouts: Vec<ShardRollout> = if fork {
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = parts
+                .iter()
+                .map(|part| scope.spawn(move || rollout(brain, opts, part, s, device, true)))
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("a training shard panicked")).collect()
+        })
+    } else {
+        vec![rollout(brain, opts, maps, s, device, false)]
+    };
+
+    // REINFORCE: per-map reward J_b = mean_i −CE_i(T), baseline the batch mean.
+    let final_ce: Vec<f32> = rollouts.iter().flat_map(|r| r.final_ce_host.iter().copied()).collect();
+    let rewards: Vec<f32> = final_ce.chunks(n).map(|c| -c.iter().sum::<f32>() / n as f32).collect();
+    let mean_r = rewards.iter().sum::<f32>() / rewards.len() as f32;
+    let std_r = (rewards.iter().map(|r| (r - mean_r).powi(2)).sum::<f32>() / rewards.len() as f32).sqrt() + 1e-3;
+    let mut adv = rewards.iter().map(|r| (r - mean_r) / std_r);
+
+    let total_rows = (maps.len() * n) as f32;
+    let mut correct = 0;
+    let mut hist = vec![0u64; s.delta + 1];
+    let mut jobs = Vec::new();
+    for r in rollouts {
+        let rows = r.final_ce_host.len();
+        let a: Vec<f32> = adv.by_ref().take(rows / n).flat_map(|a| std::iter::repeat_n(a, n)).collect();
+        correct += r.correct;
+        for (h, v) in hist.iter_mut().zip(&r.degree_histogram) {
+            *h += v;
+        }
+        let weight = if fork { rows as f32 / total_rows } else { 1.0 };
+        jobs.push((r, a, weight));
+    }
+    let parts: Vec<(GradientsParams, f64)> = if fork {
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = jobs
+                .into_iter()
+                .map(|(r, a, w)| scope.spawn(move || shard_gradients(r, a, w, device)))
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("a training shard panicked")).collect()
+        })
+    } else {
+        jobs.into_iter().map(|(r, a, w)| shard_gradients(r, a, w, device)).collect()
+    };
+    let mut sum = GradientsAccumulator::<Brain>::new();
+    let mut loss = 0.0;
+    for (g, v) in parts {
+        sum.accumulate(brain, g);
+        loss += v;
+    }
+    BatchGradients {
+        grads: sum.grads(),
+        loss,
+        correct,
+        degree_histogram: hist,
+    }
+}
+
 /// One optimisation step on one batch of maps; returns (loss, final accuracy, degree histogram).
 /// `brain` must live on an autodiff device.
 pub fn train_step(
@@ -303,42 +458,10 @@ pub fn train_step(
     s: &MissionSettings,
     device: &Device,
 ) -> (f64, f64, Vec<u64>) {
-    let n = s.robots;
-    let rows = maps.len() * n;
-    let out = run_batch(brain, opts.goal_grid, maps, s, device, true, None);
-    let tt = out.train.expect("training mode keeps tensors");
-    let labels: Vec<i64> = maps.iter().flat_map(|m| std::iter::repeat_n(m.label as i64, n)).collect();
-    let targets = Tensor::<2, Int>::from_data(TensorData::new(labels, [rows, 1]), device);
-    let steps = tt.class_logits.len();
-    let ce: Vec<Tensor<1>> = tt.class_logits.into_iter().map(|l| cross_entropy(l, &targets)).collect();
-    let final_ce = ce[steps - 1].clone();
-    let mean_ce = Tensor::stack::<2>(ce, 0).mean(); // over steps and rows
-    let cls_loss = (mean_ce + final_ce.clone().mean()) * 0.5;
-
-    // REINFORCE: per-map reward J_b = mean_i −CE_i(T), baseline the batch mean.
-    let final_ce_host: Vec<f32> = final_ce.detach().into_data().convert::<f32>().try_to_vec().expect("f32");
-    let rewards: Vec<f32> = final_ce_host.chunks(n).map(|c| -c.iter().sum::<f32>() / n as f32).collect();
-    let mean_r = rewards.iter().sum::<f32>() / rewards.len() as f32;
-    let std_r = (rewards.iter().map(|r| (r - mean_r).powi(2)).sum::<f32>() / rewards.len() as f32).sqrt() + 1e-3;
-    let adv: Vec<f32> = rewards.iter().flat_map(|r| std::iter::repeat_n((r - mean_r) / std_r, n)).collect();
-    let mut loss = cls_loss.clone();
-    if !tt.log_probs.is_empty() {
-        let adv = Tensor::<1>::from_data(TensorData::new(adv, [rows]), device);
-        let lp: Tensor<1> = Tensor::stack::<2>(tt.log_probs, 0).sum_dim(0).reshape([rows]); // [rows]
-        let pg = (lp * adv).mean().neg() / (steps as f32);
-        let ent = Tensor::stack::<2>(tt.entropies, 0).mean();
-        loss = loss + pg - ent * 0.01;
-    }
-    let value: f64 = cls_loss.clone().into_scalar::<f32>() as f64;
-    let grads = GradientsParams::from_grads(loss.backward(), &*brain);
-    *brain = optim.step(opts.lr, brain.clone(), grads);
-    let correct = out
-        .final_beliefs
-        .iter()
-        .zip(maps)
-        .map(|(qs, m)| qs.iter().filter(|q| argmax(q) == m.label).count())
-        .sum::<usize>();
-    (value, correct as f64 / rows as f64, out.degree_histogram)
+    let g = batch_gradients(brain, opts, maps, s, device);
+    *brain = optim.step(opts.lr, brain.clone(), g.grads);
+    let rows = maps.len() * s.robots;
+    (g.loss, g.correct as f64 / rows as f64, g.degree_histogram)
 }
 
 /// The folder training writes into for a given name under `models/`.
