@@ -17,8 +17,15 @@ use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch,
 use crate::train::{TrainOptions, adam, train_step};
 use crate::world::{Dataset, DatasetSpec, MapImage, MnistDataset, SensedMap, Split};
 
-/// Resets the kernel's peak-RSS mark for this process (Linux ≥ 4.0).
+/// Resets the kernel's peak-RSS mark for this process (Linux ≥ 4.0), after handing the heap
+/// that earlier sections freed back to the kernel (the binary keeps freed memory, see
+/// [`crate::keep_freed_memory`]), so each section's peak is its own.
 fn reset_peak() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns free heap pages to the kernel.
+    unsafe {
+        libc::malloc_trim(0);
+    }
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
@@ -217,13 +224,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
             r.eval_rows_per_batch.insert(n.to_string(), (rows / n).max(1) * n);
             r.peak_rss_mb.insert(format!("eval_n{n}"), peak_rss_mb());
             if n == 80 {
-                let batch: Vec<MissionMap> = (0..12)
-                    .map(|i| MissionMap {
-                        sensed: &sensed[i].0,
-                        label: sensed[i].1,
-                        key: i as u64,
-                    })
-                    .collect();
+                let batch = MissionMap::keyed_by_index(&sensed[..12]);
                 let hist = run_batch(brain, grid, &batch, &s, &device, Exec::INFER, None).degree_histogram;
                 let total: u64 = hist.iter().sum();
                 r.mean_degree_n80 = hist.iter().enumerate().map(|(d, c)| d as f64 * *c as f64).sum::<f64>() / total.max(1) as f64;
@@ -333,15 +334,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
         };
         let mut ts = settings(&model, 5, 12);
         ts.policy = Policy::Sample;
-        let batch: Vec<MissionMap> = sensed[..64]
-            .iter()
-            .enumerate()
-            .map(|(k, (map, l))| MissionMap {
-                sensed: map,
-                label: *l,
-                key: k as u64,
-            })
-            .collect();
+        let batch = MissionMap::keyed_by_index(&sensed[..64]);
         let n_steps = if quick { 3 } else { 10 };
         // the default (2 shards) last, so the peak memory is its own
         for shards in [1usize, 2] {

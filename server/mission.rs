@@ -102,6 +102,21 @@ pub struct MissionMap<'a> {
     pub key: u64,
 }
 
+impl<'a> MissionMap<'a> {
+    /// A batch of `(sensed map, label)` pairs, each keyed by its position in `maps` (its
+    /// dataset index when `maps` starts at the split's first map).
+    pub fn keyed_by_index(maps: &'a [(SensedMap, usize)]) -> Vec<MissionMap<'a>> {
+        maps.iter()
+            .enumerate()
+            .map(|(k, (sensed, label))| MissionMap {
+                sensed,
+                label: *label,
+                key: k as u64,
+            })
+            .collect()
+    }
+}
+
 /// What a mission looked like at one time step, on one map.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Step {
@@ -231,6 +246,84 @@ struct Thought {
     probs: Option<Vec<f32>>,
 }
 
+/// Who hears whom this step (Algorithm 1's capped graph and stars, or the Complete-⟨N⟩
+/// slots), for each part of the rows; also each robot's star and the degree tally.
+#[allow(clippy::type_complexity)]
+fn listen(
+    brain: &Brain,
+    s: &MissionSettings,
+    pos: &[Vec<[f32; 2]>],
+    active: &[Vec<bool>],
+    rngs: &mut [ChaCha8Rng],
+    hist: &mut [u64],
+    parts: &[Range<usize>],
+) -> (Vec<Hearing>, Vec<Vec<Vec<usize>>>) {
+    let (b, n) = (pos.len(), s.robots);
+    let rows = b * n;
+    let part_of = |row: usize| parts.iter().position(|p| p.contains(&row)).unwrap_or(0);
+    let mut star_lists: Vec<Vec<Vec<usize>>> = vec![vec![Vec::new(); n]; b];
+    let hearings: Vec<Hearing> = match s.comm {
+        Comm::Off => {
+            hist[0] += active.iter().flatten().filter(|a| **a).count() as u64;
+            parts.iter().map(|_| Hearing::Off).collect()
+        }
+        Comm::Star => {
+            let mut groups: Vec<Vec<DegreeGroup>> = parts
+                .iter()
+                .map(|_| {
+                    (1..=s.delta)
+                        .map(|degree| DegreeGroup {
+                            degree,
+                            rows: Vec::new(),
+                            neighbours: Vec::new(),
+                        })
+                        .collect()
+                })
+                .collect();
+            for bi in 0..b {
+                let graph = CommGraph::within_range(&pos[bi], &active[bi], s.range).cap_degree(s.delta, &mut rngs[bi]);
+                for star in decompose(&graph) {
+                    if active[bi][star.center] {
+                        hist[star.degree().min(s.delta)] += 1;
+                    }
+                    let k = star.degree();
+                    if k > 0 {
+                        let row = bi * n + star.center;
+                        let g = &mut groups[part_of(row)][k - 1];
+                        g.rows.push(row as i64);
+                        g.neighbours.extend(star.leaves.iter().map(|&j| (bi * n + j) as i64));
+                    }
+                    star_lists[bi][star.center] = star.leaves;
+                }
+            }
+            groups
+                .into_iter()
+                .map(|mut g| {
+                    g.retain(|g| !g.rows.is_empty());
+                    Hearing::Star(g)
+                })
+                .collect()
+        }
+        Comm::Complete => {
+            let fusion = brain.complete.as_ref().expect("Comm::Complete needs a Complete-⟨N⟩ model");
+            let mut slots = Vec::with_capacity(rows * fusion.slots);
+            for bi in 0..b {
+                for (i, list) in complete_slots(&active[bi], fusion.slots).into_iter().enumerate() {
+                    star_lists[bi][i] = list.iter().flatten().copied().collect();
+                    hist[star_lists[bi][i].len().min(s.delta)] += 1;
+                    slots.extend(list.iter().map(|j| j.map(|j| (bi * n + j) as i64).unwrap_or(-1)));
+                }
+            }
+            let per_row = fusion.slots;
+            parts
+                .iter()
+                .map(|p| Hearing::Complete(slots[p.start * per_row..p.end * per_row].to_vec()))
+                .collect()
+        }
+    };
+    (hearings, star_lists)
+}
+
 fn goal_of_cell(cell: usize, grid: [usize; 2], bounds: (f32, f32, f32, f32)) -> [f32; 2] {
     let (cx, cy) = (cell % grid[0], cell / grid[0]);
     [
@@ -320,79 +413,15 @@ pub fn run_batch(
             TensorData::new(std::mem::replace(&mut locs, vec![0.0; rows * 2]), [rows, 2]),
             device,
         );
-        // Observe (eqs. 2–4) while the graph is built (Algorithm 1's stars: positions only).
+        // Observe (eqs. 2–4) while the graph is built (it needs the positions only).
         // Observe runs on one thread: its networks are small per row, and split over two
         // threads an 80-robot mission's observe step was slower (measured 5.7 → 7.9 ms a
         // mission); the fusion below, every robot hearing up to δ, is where the work is.
         let observe = || brain.observe(view_t, loc_t, m, w); // [rows, hidden] each
-        let part_of = |row: usize| parts.iter().position(|p| p.contains(&row)).unwrap_or(0);
-        let mut listen = || {
-            let mut star_lists: Vec<Vec<Vec<usize>>> = vec![vec![Vec::new(); n]; b];
-            let hearings: Vec<Hearing> = match s.comm {
-                Comm::Off => {
-                    hist[0] += active.iter().flatten().filter(|a| **a).count() as u64;
-                    parts.iter().map(|_| Hearing::Off).collect()
-                }
-                Comm::Star => {
-                    let mut groups: Vec<Vec<DegreeGroup>> = parts
-                        .iter()
-                        .map(|_| {
-                            (1..=s.delta)
-                                .map(|degree| DegreeGroup {
-                                    degree,
-                                    rows: Vec::new(),
-                                    neighbours: Vec::new(),
-                                })
-                                .collect()
-                        })
-                        .collect();
-                    for bi in 0..b {
-                        let graph = CommGraph::within_range(&pos[bi], &active[bi], s.range).cap_degree(s.delta, &mut rngs[bi]);
-                        for star in decompose(&graph) {
-                            if active[bi][star.center] {
-                                hist[star.degree().min(s.delta)] += 1;
-                            }
-                            let k = star.degree();
-                            if k > 0 {
-                                let row = bi * n + star.center;
-                                let g = &mut groups[part_of(row)][k - 1];
-                                g.rows.push(row as i64);
-                                g.neighbours.extend(star.leaves.iter().map(|&j| (bi * n + j) as i64));
-                            }
-                            star_lists[bi][star.center] = star.leaves;
-                        }
-                    }
-                    groups
-                        .into_iter()
-                        .map(|mut g| {
-                            g.retain(|g| !g.rows.is_empty());
-                            Hearing::Star(g)
-                        })
-                        .collect()
-                }
-                Comm::Complete => {
-                    let fusion = brain.complete.as_ref().expect("Comm::Complete needs a Complete-⟨N⟩ model");
-                    let mut slots = Vec::with_capacity(rows * fusion.slots);
-                    for bi in 0..b {
-                        for (i, list) in complete_slots(&active[bi], fusion.slots).into_iter().enumerate() {
-                            star_lists[bi][i] = list.iter().flatten().copied().collect();
-                            hist[star_lists[bi][i].len().min(s.delta)] += 1;
-                            slots.extend(list.iter().map(|j| j.map(|j| (bi * n + j) as i64).unwrap_or(-1)));
-                        }
-                    }
-                    let per_row = fusion.slots;
-                    parts
-                        .iter()
-                        .map(|p| Hearing::Complete(slots[p.start * per_row..p.end * per_row].to_vec()))
-                        .collect()
-                }
-            };
-            (hearings, star_lists)
-        };
         let ((m_obs, w_obs), (hearings, star_lists)) = if parts.len() > 1 {
-            alongside(observe, listen)
+            alongside(observe, || listen(brain, s, &pos, &active, &mut rngs, &mut hist, &parts))
         } else {
-            (observe(), listen())
+            (observe(), listen(brain, s, &pos, &active, &mut rngs, &mut hist, &parts))
         };
 
         // Fuse (Algorithm 1), then the belief q(i,t) — every step when someone watches or

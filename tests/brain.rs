@@ -203,7 +203,12 @@ fn small_training(out: &std::path::Path, epochs: usize) -> ModelCard {
 }
 
 fn small_training_opts(out: &std::path::Path, epochs: usize, resume: bool) -> ModelCard {
-    let opts = TrainOptions {
+    train_team(&small_options(out, epochs, resume), &mut Quiet).unwrap()
+}
+
+/// The small MNIST runs of these tests: 3 robots, δ = 2, 6 steps, 6,000 maps + 500 held out.
+fn small_options(out: &std::path::Path, epochs: usize, resume: bool) -> TrainOptions {
+    TrainOptions {
         dataset: DatasetSpec::Mnist,
         out: out.to_path_buf(),
         robots: 3,
@@ -225,8 +230,7 @@ fn small_training_opts(out: &std::path::Path, epochs: usize, resume: bool) -> Mo
         resume,
         shards: 2,
         command: "test".into(),
-    };
-    train_team(&opts, &mut Quiet).unwrap()
+    }
 }
 
 #[test]
@@ -237,6 +241,9 @@ fn a_short_training_run_clearly_beats_chance_and_evaluation_is_deterministic() {
     // 10 classes: chance is 10 %. 6,000 maps, 3 epochs, 3 robots, 6 glimpses of 4×4.
     assert!(val > 30.0, "validation accuracy {val:.1}% does not beat chance clearly");
     assert_eq!(card.training.epochs_done, 3);
+    assert_eq!(card.training.shards, 2, "config.json records the shard count");
+    let shipped = read_card(&mapswarm::assets::models_dir().join("mnist-star4")).unwrap();
+    assert_eq!(shipped.training.shards, 1, "a model from before --shards reads as one shard");
     let csv = std::fs::read_to_string(dir.path().join("training.csv")).unwrap();
     assert_eq!(csv.lines().count(), 4, "{csv}");
     // Every star degree 0..=δ was met in phase 2.
@@ -464,19 +471,8 @@ fn gradients_in_two_shards_equal_one_shard_up_to_rounding_and_repeat_exactly() {
     let ad = Device::flex().autodiff();
     let brain = tiny_brain(&ad, FusionKind::Star);
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
-    let samples: Vec<_> = (0..12)
-        .map(|i| ds.get(i).unwrap())
-        .map(|s| (SensedMap::new(&s.image, VIEW), s.label))
-        .collect();
-    let maps: Vec<MissionMap> = samples
-        .iter()
-        .enumerate()
-        .map(|(i, (m, label))| MissionMap {
-            sensed: m,
-            label: *label,
-            key: i as u64,
-        })
-        .collect();
+    let samples = load_maps_with(&ds, 0..12, &|img: MapImage| SensedMap::new(&img, VIEW)).unwrap();
+    let maps = MissionMap::keyed_by_index(&samples);
     let s = MissionSettings {
         robots: 4,
         horizon: 5,
@@ -489,28 +485,10 @@ fn gradients_in_two_shards_equal_one_shard_up_to_rounding_and_repeat_exactly() {
         removals: vec![],
         seed: 3,
     };
+    // batch_gradients reads the goal grid and the shard count of the options
     let opts = |shards| TrainOptions {
-        dataset: DatasetSpec::Mnist,
-        out: std::env::temp_dir(),
-        robots: 4,
-        delta: 4,
-        horizon: 5,
-        obs: 4,
-        encoder_size: 4,
-        range: 10.0,
-        speed: 6.0,
-        goal_grid: [7, 7],
-        fusion: FusionKind::Star,
-        epochs: 1,
-        phase1_epochs: 0,
-        batch: maps.len(),
-        lr: 1e-3,
-        seed: 3,
-        limit: None,
-        validation: 0,
-        resume: false,
         shards,
-        command: String::new(),
+        ..small_options(&std::env::temp_dir(), 1, false)
     };
     let grad = |shards| {
         let g = batch_gradients(&brain, &opts(shards), &maps, &s, &ad);

@@ -92,3 +92,25 @@ fn a_mission_prints_beliefs_and_writes_a_recording() {
     let w: serde_json::Value = serde_json::from_slice(&again.stdout).unwrap();
     assert_eq!(v["result"], w["result"]);
 }
+
+/// A section name the bench does not have is an error that names the sections, before any
+/// work (and a quick real run of one section writes its JSON).
+#[test]
+fn bench_only_runs_the_named_sections_and_rejects_unknown_ones() {
+    let out = Command::new(env!("CARGO_BIN_EXE_mapswarm"))
+        .args(["bench", "--only", "mission,everything"])
+        .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("'everything' is not one of matmul, eval, sweeps, full, mission, train"), "{err}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    mapswarm(&["bench", "--quick", "--only", "mission", "--out", &json.display().to_string()]);
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(r["only"], serde_json::json!(["mission"]));
+    assert!(r["mission_n80_t15_ms"].as_f64().unwrap() > 0.0, "{r}");
+    assert_eq!(r["train_steps_per_s"].as_f64().unwrap(), 0.0, "train was not asked for");
+}

@@ -35,19 +35,8 @@ fn a_mission_does_not_depend_on_the_batch_it_runs_in() {
     let model = load_model(&model_dir(), &device).unwrap();
     let brain = model.brain().unwrap();
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
-    let samples: Vec<_> = (0..24)
-        .map(|i| ds.get(i).unwrap())
-        .map(|s| (SensedMap::new(&s.image, VIEW), s.label))
-        .collect();
-    let maps: Vec<MissionMap> = samples
-        .iter()
-        .enumerate()
-        .map(|(i, (m, label))| MissionMap {
-            sensed: m,
-            label: *label,
-            key: i as u64,
-        })
-        .collect();
+    let samples = load_maps_with(&ds, 0..24, &|img: MapImage| SensedMap::new(&img, VIEW)).unwrap();
+    let maps = MissionMap::keyed_by_index(&samples);
     let s = settings(10, 3);
     let together = run_batch(brain, [7, 7], &maps, &s, &device, Exec::INFER, None);
     for (i, m) in maps.iter().enumerate().step_by(5) {
@@ -79,19 +68,8 @@ fn a_mission_split_over_threads_gives_the_same_bits_as_on_one_thread() {
     let model = load_model(&model_dir(), &device).unwrap();
     let brain = model.brain().unwrap();
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
-    let samples: Vec<_> = (0..3)
-        .map(|i| ds.get(i).unwrap())
-        .map(|s| (SensedMap::new(&s.image, VIEW), s.label))
-        .collect();
-    let maps: Vec<MissionMap> = samples
-        .iter()
-        .enumerate()
-        .map(|(i, (m, label))| MissionMap {
-            sensed: m,
-            label: *label,
-            key: i as u64,
-        })
-        .collect();
+    let samples = load_maps_with(&ds, 0..3, &|img: MapImage| SensedMap::new(&img, VIEW)).unwrap();
+    let maps = MissionMap::keyed_by_index(&samples);
     for (robots, batch) in [(80, 1), (40, 3)] {
         let s = MissionSettings {
             horizon: 6,
@@ -119,19 +97,8 @@ fn shipped_model_results_equal_the_golden_values() {
     let model = load_model(&model_dir(), &device).unwrap();
     let brain = model.brain().unwrap();
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
-    let samples: Vec<_> = (0..200)
-        .map(|i| ds.get(i).unwrap())
-        .map(|s| (SensedMap::new(&s.image, VIEW), s.label))
-        .collect();
-    let maps: Vec<MissionMap> = samples
-        .iter()
-        .enumerate()
-        .map(|(i, (m, label))| MissionMap {
-            sensed: m,
-            label: *label,
-            key: i as u64,
-        })
-        .collect();
+    let samples = load_maps_with(&ds, 0..200, &|img: MapImage| SensedMap::new(&img, VIEW)).unwrap();
+    let maps = MissionMap::keyed_by_index(&samples);
     let out = run_batch(brain, [7, 7], &maps, &settings(5, 0), &device, Exec::INFER, None);
     let predictions: Vec<Vec<usize>> = out
         .final_beliefs
