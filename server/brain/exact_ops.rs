@@ -12,6 +12,9 @@
 //! recomputed one. So a training step gives the same bits as with burn's ops
 //! (`tests/brain.rs` compares values and gradients). Other backends get burn's ops.
 
+// burn 0.22 deprecates ndarray; it is here only for `bench --backend ndarray`
+#![cfg_attr(feature = "ndarray", allow(deprecated))]
+
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
