@@ -104,7 +104,10 @@ fn bench_only_runs_the_named_sections_and_rejects_unknown_ones() {
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("'everything' is not one of matmul, eval, sweeps, full, mission, train"), "{err}");
+    assert!(
+        err.contains("'everything' is not one of matmul, eval, sweeps, full, mission, train"),
+        "{err}"
+    );
 
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("bench.json");
