@@ -65,29 +65,39 @@ fn stream(brain: &mapswarm::brain::Brain, maps: &[MissionMap], s: &MissionSettin
 #[test]
 fn a_mission_split_over_threads_gives_the_same_bits_as_on_one_thread() {
     let device = Device::flex();
-    let model = load_model(&model_dir(), &device).unwrap();
-    let brain = model.brain().unwrap();
+    let star = load_model(&model_dir(), &device).unwrap();
+    let complete = load_model(&model_dir().with_file_name("mnist-complete5"), &device).unwrap();
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
     let samples = load_maps_with(&ds, 0..3, &|img: MapImage| SensedMap::new(&img, VIEW)).unwrap();
     let maps = MissionMap::keyed_by_index(&samples);
-    for (robots, batch) in [(80, 1), (40, 3)] {
+    for (model, comm, robots, batch) in [
+        (&star, Comm::Star, 80, 1),
+        (&star, Comm::Star, 40, 3),
+        (&star, Comm::Off, 80, 1),
+        (&complete, Comm::Complete, 80, 1),
+    ] {
+        let brain = model.brain().unwrap();
         let s = MissionSettings {
             horizon: 6,
+            comm,
             ..settings(robots, 2)
         };
+        let case = format!("{comm:?}, {robots} robots on {batch} map(s)");
         let one = stream(brain, &maps[..batch], &s, Exec::INFER);
         for threads in [2, 3] {
             let split = stream(brain, &maps[..batch], &s, Exec::Infer { threads });
-            assert_eq!(split.1, one.1, "{robots} robots, {threads} threads: degree histogram");
+            assert_eq!(split.1, one.1, "{case}, {threads} threads: degree histogram");
             assert_eq!(split.0.len(), one.0.len());
             for (a, b) in split.0.iter().zip(&one.0) {
                 let belief_bits = |st: &Step| st.beliefs.iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
-                assert_eq!(belief_bits(a), belief_bits(b), "{robots} robots, {threads} threads, step {}", a.t);
+                assert_eq!(belief_bits(a), belief_bits(b), "{case}, {threads} threads, step {}", a.t);
                 assert_eq!(a.goals, b.goals);
                 assert_eq!(a.links, b.links);
             }
         }
-        assert!(one.1[4] > 0, "{robots} robots: some robots heard δ = 4 (the fusion ran)");
+        if comm != Comm::Off {
+            assert!(one.1[4] > 0, "{case}: some robots heard 4 (the fusion ran)");
+        }
     }
 }
 
