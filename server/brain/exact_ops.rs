@@ -25,7 +25,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_e
 use burn::prelude::*;
 use burn::tensor::Slice;
 
-use super::fastmath::{sigmoid_in_place, tanh_in_place};
+use super::fastmath::{activate_lstm_gates, tanh_in_place};
 
 #[backend_extension(Flex, Autodiff, NdArray: cfg(feature = "ndarray"))]
 pub trait ExactActivations: Backend {
@@ -99,17 +99,8 @@ fn elements(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
 
 impl ExactActivations for Flex {
     fn lstm_gate_activations(gates: FlexTensor) -> FlexTensor {
-        let four = *gates.shape().last().expect("gates have a last axis");
-        let h = four / 4;
-        with_elements(gates, |v| {
-            for row in v.chunks_exact_mut(four) {
-                let (ifg, o) = row.split_at_mut(3 * h);
-                let (i_f, g) = ifg.split_at_mut(2 * h);
-                sigmoid_in_place(i_f);
-                tanh_in_place(g);
-                sigmoid_in_place(o);
-            }
-        })
+        let hidden = *gates.shape().last().expect("gates have a last axis") / 4;
+        with_elements(gates, |v| activate_lstm_gates(v, hidden))
     }
 
     fn lstm_gate_activations_backward(activated: FlexTensor, grad: FlexTensor) -> FlexTensor {

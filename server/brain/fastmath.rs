@@ -273,3 +273,15 @@ fn sigmoid_chunks(v: &mut [f32]) {
     }
     chunks.into_remainder().iter_mut().for_each(|x| *x = sigmoid_scalar(*x));
 }
+
+/// The LSTM's gate activations over rows `[i, f, g, o]` of `4·hidden` each, in place: σ on
+/// i, f and o, tanh on g.
+pub fn activate_lstm_gates(gates: &mut [f32], hidden: usize) {
+    for row in gates.chunks_exact_mut(4 * hidden) {
+        let (ifg, o) = row.split_at_mut(3 * hidden);
+        let (i_f, g) = ifg.split_at_mut(2 * hidden);
+        sigmoid_in_place(i_f);
+        tanh_in_place(g);
+        sigmoid_in_place(o);
+    }
+}

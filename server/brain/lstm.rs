@@ -6,7 +6,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 
 use super::exact_ops::{exact_tanh, lstm_gate_activations};
-use super::fastmath::{sigmoid_in_place, tanh_in_place};
+use super::fastmath::{activate_lstm_gates, tanh_in_place};
 
 #[derive(Config, Debug)]
 pub struct LstmCellConfig {
@@ -131,13 +131,7 @@ pub fn shared_gate_fused(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
 fn cell_rows(g: &mut [f32], c: &[f32], rows: usize, k: usize, hidden: usize, keep_c: bool) -> (Vec<f32>, Vec<f32>) {
     let n = rows * k;
     let four = 4 * hidden;
-    for row in g.chunks_exact_mut(four) {
-        let (ifg, o) = row.split_at_mut(3 * hidden);
-        let (i_f, g_gate) = ifg.split_at_mut(2 * hidden);
-        sigmoid_in_place(i_f);
-        tanh_in_place(g_gate);
-        sigmoid_in_place(o);
-    }
+    activate_lstm_gates(g, hidden);
     let mut c_new = vec![0.0f32; n * hidden];
     for (j, (row, out)) in g.chunks_exact(four).zip(c_new.chunks_exact_mut(hidden)).enumerate() {
         let c_row = &c[(j / k) * hidden..(j / k + 1) * hidden];
