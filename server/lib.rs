@@ -43,6 +43,26 @@ pub fn one_core_matmuls() {
     gemm_common::gemm::set_threading_threshold(usize::MAX);
 }
 
+/// Runs `f` on each item — the first on this thread, the others on rayon's (persistent)
+/// threads, so a step pays neither a thread start nor a second wake-up — and returns the
+/// results in order.
+pub fn on_threads<I: Send, R: Send>(items: Vec<I>, f: impl Fn(I) -> R + Sync + Send) -> Vec<R> {
+    let mut items = items.into_iter();
+    let Some(first) = items.next() else { return Vec::new() };
+    let rest: Vec<I> = items.collect();
+    let slots: Vec<std::sync::Mutex<Option<R>>> = rest.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    let f = &f;
+    let mut out = Vec::with_capacity(rest.len() + 1);
+    rayon::in_place_scope(|scope| {
+        for (item, slot) in rest.into_iter().zip(&slots) {
+            scope.spawn(move |_| *slot.lock().expect("slot") = Some(f(item)));
+        }
+        out.push(f(first));
+    });
+    out.extend(slots.into_iter().map(|s| s.into_inner().expect("slot").expect("ran")));
+    out
+}
+
 /// Mixes a seed with a stream key (SplitMix64), so that every map of every mission gets its
 /// own independent random stream whatever batch it runs in.
 pub fn mix_seed(seed: u64, key: u64) -> u64 {

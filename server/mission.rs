@@ -199,26 +199,6 @@ impl Exec {
     }
 }
 
-/// Runs `f` on each item — the first on this thread, the others on rayon's (persistent)
-/// threads, so a step pays neither a thread start nor a second wake-up — and returns the
-/// results in order.
-fn on_threads<I: Send, R: Send>(items: Vec<I>, f: impl Fn(I) -> R + Sync + Send) -> Vec<R> {
-    let mut items = items.into_iter();
-    let Some(first) = items.next() else { return Vec::new() };
-    let rest: Vec<I> = items.collect();
-    let slots: Vec<std::sync::Mutex<Option<R>>> = rest.iter().map(|_| std::sync::Mutex::new(None)).collect();
-    let f = &f;
-    let mut out = Vec::with_capacity(rest.len() + 1);
-    rayon::in_place_scope(|scope| {
-        for (item, slot) in rest.into_iter().zip(&slots) {
-            scope.spawn(move |_| *slot.lock().expect("slot") = Some(f(item)));
-        }
-        out.push(f(first));
-    });
-    out.extend(slots.into_iter().map(|s| s.into_inner().expect("slot").expect("ran")));
-    out
-}
-
 /// Runs `a` on this thread and `b` on one of rayon's; returns both results.
 fn alongside<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
     let mut out_b = None;
@@ -452,7 +432,7 @@ pub fn run_batch(
             }
         };
         let single = parts.len() == 1;
-        let thoughts: Vec<Thought> = on_threads(parts.iter().cloned().zip(hearings).collect(), think);
+        let thoughts: Vec<Thought> = crate::on_threads(parts.iter().cloned().zip(hearings).collect(), think);
         let join = |v: Vec<Option<Vec<f32>>>| -> Option<Vec<f32>> { v.into_iter().collect::<Option<Vec<_>>>().map(|v| v.concat()) };
         let beliefs = join(thoughts.iter().map(|th| th.q.clone()).collect());
         let probs = join(thoughts.iter().map(|th| th.probs.clone()).collect());

@@ -380,27 +380,17 @@ fn shard_gradients(r: ShardRollout, adv: Vec<f32>, weight: f32, device: &Device)
 }
 
 /// The gradients of one batch of maps, computed in `shards` parts of consecutive maps, one
-/// thread each, then summed in shard order. The loss is the same function of the batch for
-/// any shard count (each part's means are weighted by its share of the rows, the REINFORCE
-/// baseline is the whole batch's), so the shards' sum is the batch gradient up to float
-/// rounding; for a given shard count the result is exactly reproducible, whatever the
-/// cores. One shard is the plain single-graph computation.
+/// thread each ([`crate::on_threads`]), then summed in shard order. The loss is the same
+/// function of the batch for any shard count (each part's means are weighted by its share
+/// of the rows, the REINFORCE baseline is the whole batch's), so the shards' sum is the
+/// batch gradient up to float rounding; for a given shard count the result is exactly
+/// reproducible, whatever the cores. One shard is the plain single-graph computation.
 pub fn batch_gradients(brain: &Brain, opts: &TrainOptions, maps: &[MissionMap], s: &MissionSettings, device: &Device) -> BatchGradients {
     let n = s.robots;
     let per_shard = maps.len().div_ceil(opts.shards.max(1)).max(1);
     let parts: Vec<&[MissionMap]> = maps.chunks(per_shard).collect();
     let fork = parts.len() > 1;
-    let rollouts: Vec<ShardRollout> = if fork {
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = parts
-                .iter()
-                .map(|part| scope.spawn(move || rollout(brain, opts, part, s, device, true)))
-                .collect();
-            handles.into_iter().map(|h| h.join().expect("a training shard panicked")).collect()
-        })
-    } else {
-        vec![rollout(brain, opts, maps, s, device, false)]
-    };
+    let rollouts: Vec<ShardRollout> = crate::on_threads(parts, |part| rollout(brain, opts, part, s, device, fork));
 
     // REINFORCE: per-map reward J_b = mean_i −CE_i(T), baseline the batch mean.
     let final_ce: Vec<f32> = rollouts.iter().flat_map(|r| r.final_ce_host.iter().copied()).collect();
@@ -423,17 +413,7 @@ pub fn batch_gradients(brain: &Brain, opts: &TrainOptions, maps: &[MissionMap], 
         let weight = if fork { rows as f32 / total_rows } else { 1.0 };
         jobs.push((r, a, weight));
     }
-    let parts: Vec<(GradientsParams, f64)> = if fork {
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = jobs
-                .into_iter()
-                .map(|(r, a, w)| scope.spawn(move || shard_gradients(r, a, w, device)))
-                .collect();
-            handles.into_iter().map(|h| h.join().expect("a training shard panicked")).collect()
-        })
-    } else {
-        jobs.into_iter().map(|(r, a, w)| shard_gradients(r, a, w, device)).collect()
-    };
+    let parts: Vec<(GradientsParams, f64)> = crate::on_threads(jobs, |(r, a, w)| shard_gradients(r, a, w, device));
     let mut sum = GradientsAccumulator::<Brain>::new();
     let mut loss = 0.0;
     for (g, v) in parts {
