@@ -2,7 +2,7 @@
 
 use burn::prelude::*;
 use mapswarm::brain::*;
-use mapswarm::eval::{EvalControl, EvalRequest, Experiment, run_eval};
+use mapswarm::eval::{EvalControl, EvalRequest, run_eval};
 use mapswarm::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch};
 use mapswarm::train::{Quiet, TrainOptions, train_team};
 use mapswarm::world::*;
@@ -257,21 +257,8 @@ fn a_short_training_run_clearly_beats_chance_and_evaluation_is_deterministic() {
     let model = load_model(dir.path(), &device).unwrap();
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
     let req = EvalRequest {
-        experiment: Experiment::Accuracy,
-        dataset: "mnist".into(),
-        split: Split::Test,
-        robots: vec![1, 3],
-        horizon: 6,
-        seeds: vec![0, 1],
         samples: Some(300),
-        offset: 0,
-        policy: Policy::Learned,
-        delta: None,
-        range: None,
-        speed: None,
-        removed: vec![],
-        removal_step: None,
-        target: 90.0,
+        ..EvalRequest::accuracy("mnist", Split::Test, vec![1, 3], 6, vec![0, 1])
     };
     let ctl = EvalControl {
         progress: &|_| {},

@@ -149,23 +149,8 @@ fn the_full_test_evaluation_equals_the_committed_report_after_the_speed_ups() {
     let k = seeds.iter().position(|s| *s == 1).unwrap();
     let committed = row["per_seed"][k].as_f64().unwrap();
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
-    let req = mapswarm::eval::EvalRequest {
-        experiment: mapswarm::eval::Experiment::Accuracy,
-        dataset: "mnist".into(),
-        split: Split::Test,
-        robots: vec![10],
-        horizon: report["request"]["horizon"].as_u64().unwrap() as usize,
-        seeds: vec![1],
-        samples: None,
-        offset: 0,
-        policy: Policy::Learned,
-        delta: None,
-        range: None,
-        speed: None,
-        removed: vec![],
-        removal_step: None,
-        target: 97.0,
-    };
+    let horizon = report["request"]["horizon"].as_u64().unwrap() as usize;
+    let req = mapswarm::eval::EvalRequest::accuracy("mnist", Split::Test, vec![10], horizon, vec![1]);
     let ctl = mapswarm::eval::EvalControl {
         progress: &|_| {},
         cancel: &|| false,

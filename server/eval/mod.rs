@@ -70,6 +70,30 @@ pub struct EvalRequest {
     pub target: f64,
 }
 
+impl EvalRequest {
+    /// An accuracy evaluation (Table I) of every map of `split`: the learned policy, the
+    /// model's own δ, range and speed. Set `samples`, `offset` and the rest as needed.
+    pub fn accuracy(dataset: &str, split: Split, robots: Vec<usize>, horizon: usize, seeds: Vec<u64>) -> Self {
+        EvalRequest {
+            experiment: Experiment::Accuracy,
+            dataset: dataset.to_string(),
+            split,
+            robots,
+            horizon,
+            seeds,
+            samples: None,
+            offset: 0,
+            policy: Policy::Learned,
+            delta: None,
+            range: None,
+            speed: None,
+            removed: vec![],
+            removal_step: None,
+            target: 97.0,
+        }
+    }
+}
+
 /// One line of a report's table.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Row {
