@@ -44,8 +44,8 @@ pub fn one_core_matmuls() {
 }
 
 /// Runs `f` on each item — the first on this thread, the others on rayon's (persistent)
-/// threads, so a step pays neither a thread start nor a second wake-up — and returns the
-/// results in order.
+/// threads, so a call pays neither a thread start nor a second wake-up — and returns the
+/// results in order. A mission's parts of rows and training's shards run through it.
 pub fn on_threads<I: Send, R: Send>(items: Vec<I>, f: impl Fn(I) -> R + Sync + Send) -> Vec<R> {
     let mut items = items.into_iter();
     let Some(first) = items.next() else { return Vec::new() };

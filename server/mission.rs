@@ -432,10 +432,11 @@ pub fn run_batch(
             }
         };
         let single = parts.len() == 1;
-        let thoughts: Vec<Thought> = crate::on_threads(parts.iter().cloned().zip(hearings).collect(), think);
-        let join = |v: Vec<Option<Vec<f32>>>| -> Option<Vec<f32>> { v.into_iter().collect::<Option<Vec<_>>>().map(|v| v.concat()) };
-        let beliefs = join(thoughts.iter().map(|th| th.q.clone()).collect());
-        let probs = join(thoughts.iter().map(|th| th.probs.clone()).collect());
+        let mut thoughts: Vec<Thought> = crate::on_threads(parts.iter().cloned().zip(hearings).collect(), think);
+        // the parts' host rows, end to end (None when the heads did not run)
+        let concat = |v: Vec<Option<Vec<f32>>>| v.into_iter().collect::<Option<Vec<_>>>().map(|v| v.concat());
+        let beliefs = concat(thoughts.iter_mut().map(|th| th.q.take()).collect());
+        let probs = concat(thoughts.iter_mut().map(|th| th.probs.take()).collect());
         let mut thoughts = thoughts.into_iter();
         let (m_hat, class_logits, logp) = if single {
             let th = thoughts.next().expect("one part");
