@@ -50,12 +50,55 @@ struct ServeArgs {
     /// Folder of model directories (default: the shipped assets/models).
     #[arg(long)]
     models: Option<PathBuf>,
-    /// Bearer token required for POST and DELETE (or MAPSWARM_TOKEN).
+    /// Bearer token every /api route but health and the OpenAPI document needs (or MAPSWARM_TOKEN).
     #[arg(long, env = "MAPSWARM_TOKEN")]
     token: Option<String>,
-    /// Worker threads for missions and evaluations.
+    /// Worker threads for missions.
     #[arg(long, default_value_t = 2)]
     workers: usize,
+    /// Worker threads for evaluations (their own queue: missions never wait for them).
+    #[arg(long, default_value_t = 1)]
+    eval_workers: usize,
+    /// Jobs each queue holds waiting before it answers 429.
+    #[arg(long, default_value_t = 32)]
+    queue: usize,
+    /// Most robot-steps (maps × seeds × robots × horizon) one job may ask for.
+    #[arg(long, default_value_t = 200_000_000)]
+    max_job_robot_steps: u64,
+    /// MiB of recordings, step logs and uploads kept; the oldest finished missions' files
+    /// are evicted past it, and uploads answer 507.
+    #[arg(long, default_value_t = 4096)]
+    disk_quota_mb: u64,
+    /// Mega-pixels all uploads being decoded at once may hold.
+    #[arg(long, default_value_t = 64)]
+    upload_megapixels: u32,
+    /// A host name this server answers to besides loopback ones and the bound address
+    /// (repeat it, or MAPSWARM_ALLOWED_HOSTS=a,b); `*` for any. Guards against DNS rebinding.
+    #[arg(long = "allowed-host", env = "MAPSWARM_ALLOWED_HOSTS", value_delimiter = ',')]
+    allowed_hosts: Vec<String>,
+    /// A browser origin (`https://lab.example`) allowed to call the API (CORS; repeat it).
+    #[arg(long = "cors-origin")]
+    cors_origins: Vec<String>,
+}
+
+impl ServeArgs {
+    fn options(self) -> mapswarm::api::ServeOptions {
+        let mut state = mapswarm::api::StateOptions::new(self.data, self.models.unwrap_or_else(mapswarm::assets::models_dir));
+        state.security = mapswarm::api::Security {
+            token: self.token.filter(|t| !t.is_empty()),
+            allowed_hosts: self.allowed_hosts,
+            cors_origins: self.cors_origins,
+        };
+        state.workers = self.workers.max(1);
+        state.eval_workers = self.eval_workers.max(1);
+        state.limits = mapswarm::api::Limits {
+            max_job_robot_steps: self.max_job_robot_steps,
+            disk_quota_bytes: self.disk_quota_mb.saturating_mul(1 << 20),
+            upload_pixel_budget: self.upload_megapixels.clamp(17, 4095) << 20,
+            queue: self.queue.max(1),
+        };
+        mapswarm::api::ServeOptions { bind: self.bind, state }
+    }
 }
 
 #[derive(Args)]
@@ -286,20 +329,27 @@ fn command_line() -> String {
     args.join(" ")
 }
 
+/// Logs (the server's, through `tracing`) to stderr; `RUST_LOG` chooses what.
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 fn main() -> anyhow::Result<()> {
     mapswarm::keep_freed_memory();
     mapswarm::one_core_matmuls();
+    init_logging();
     let cli = Cli::parse();
     match cli.command {
         Command::Serve(a) => {
             let rt = tokio::runtime::Runtime::new()?;
-            rt.block_on(mapswarm::api::serve(mapswarm::api::ServeOptions {
-                bind: a.bind,
-                data: a.data,
-                models: a.models.unwrap_or_else(mapswarm::assets::models_dir),
-                token: a.token.filter(|t| !t.is_empty()),
-                workers: a.workers.max(1),
-            }))
+            let served = rt.block_on(mapswarm::api::serve(a.options()));
+            rt.shutdown_timeout(std::time::Duration::from_secs(1));
+            served
         }
         Command::Train(a) => {
             let dataset: DatasetSpec = a.dataset.parse()?;

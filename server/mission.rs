@@ -325,7 +325,23 @@ pub fn run_batch(
     s: &MissionSettings,
     device: &Device,
     exec: Exec,
+    observer: Option<Observer>,
+) -> BatchOutcome {
+    run_batch_until(brain, goal_grid, maps, s, device, exec, observer, &|| false)
+}
+
+/// [`run_batch`] that also ends before any step at which `stop()` is true (an evaluation
+/// being cancelled: its outcome is then incomplete and thrown away).
+#[allow(clippy::too_many_arguments)]
+pub fn run_batch_until(
+    brain: &Brain,
+    goal_grid: [usize; 2],
+    maps: &[MissionMap],
+    s: &MissionSettings,
+    device: &Device,
+    exec: Exec,
     mut observer: Option<Observer>,
+    stop: &dyn Fn() -> bool,
 ) -> BatchOutcome {
     let train = exec == Exec::Train;
     let (b, n, t_max) = (maps.len(), s.robots, s.horizon);
@@ -363,6 +379,9 @@ pub fn run_batch(
     let classes = brain.classifier.fc2.weight.dims()[1];
 
     'steps: for t in 0..t_max {
+        if stop() {
+            break 'steps;
+        }
         for r in s.removals.iter().filter(|r| r.step == t) {
             for (bi, rng) in rngs.iter_mut().enumerate() {
                 let mut alive: Vec<usize> = (0..n).filter(|&i| active[bi][i]).collect();

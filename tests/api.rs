@@ -200,7 +200,7 @@ fn bad_inputs_get_a_clear_error_and_change_nothing() {
         ("GET", "/api/missions/..%2F..%2Fetc/events", String::new(), 404, "not_found"),
         ("GET", "/api/evaluations/e-000000000000/report.csv", String::new(), 404, "not_found"),
         ("GET", "/api/datasets/mnist/test/99999.png", String::new(), 404, "not_found"),
-        ("GET", "/api/datasets/mnist/valid/1.png", String::new(), 422, "invalid_field"),
+        ("GET", "/api/datasets/mnist/valid/1.png", String::new(), 404, "not_found"),
         ("GET", "/api/nothing-here", String::new(), 404, "not_found"),
     ];
     for (method, path, body, status, code) in &cases {
@@ -230,9 +230,9 @@ fn bad_inputs_get_a_clear_error_and_change_nothing() {
         .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
         .unwrap();
     let (code, text) = upload(&png[..png.len() / 2]);
-    assert_eq!(code, 400, "truncated PNG: {text}");
+    assert_eq!(code, 422, "truncated PNG: {text}");
     let (code, _) = upload(b"GIF89a not a png");
-    assert_eq!(code, 400);
+    assert_eq!(code, 422);
     let (code, _) = upload(b"");
     assert_eq!(code, 400);
     let mut huge = Vec::new();
@@ -295,9 +295,9 @@ fn a_full_queue_answers_429_and_a_cancelled_mission_stops() {
         other => panic!("expected 429, got {other:?}"),
     }
     // Cancel both: the running one stops early, the queued one never runs.
-    let (code, _) = call(agent().delete(&s.url(&format!("/api/missions/{first}"))), None);
+    let (code, _) = post_json(&s, &format!("/api/missions/{first}/cancel"), &json!({}));
     assert_eq!(code, 200);
-    let (code, _) = call(agent().delete(&s.url(&format!("/api/missions/{second}"))), None);
+    let (code, _) = post_json(&s, &format!("/api/missions/{second}/cancel"), &json!({}));
     assert_eq!(code, 200);
     let m1 = wait_job(&s, &format!("/api/missions/{first}"), Duration::from_secs(60));
     assert_eq!(m1["status"], "cancelled");
@@ -312,7 +312,7 @@ fn a_full_queue_answers_429_and_a_cancelled_mission_stops() {
 }
 
 #[test]
-fn with_a_token_mutations_need_it() {
+fn with_a_token_reads_and_writes_need_it_but_health_does_not() {
     let data = tempfile::tempdir().unwrap();
     let s = Server::start(data.path(), 1, 4, Some("s3cret"));
     let body = json!({"robots": 2, "horizon": 2, "index": 0}).to_string();
@@ -324,13 +324,46 @@ fn with_a_token_mutations_need_it() {
         Some(&body),
     );
     assert_eq!(code, 401);
-    let (code, _) = call(
+    let (code, text) = call(
         agent().post(&s.url("/api/missions")).set("authorization", "Bearer s3cret"),
         Some(&body),
     );
     assert_eq!(code, 202);
-    // Reading needs no token.
-    assert_eq!(get_json(&s, "/api/missions").as_array().unwrap().len(), 1);
+    let id = serde_json::from_str::<serde_json::Value>(&text).unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    // Reads of user data need it too.
+    for path in [
+        "/api/missions".to_string(),
+        format!("/api/missions/{id}"),
+        format!("/api/missions/{id}/events"),
+        format!("/api/missions/{id}/recording.rrd"),
+        format!("/api/missions/{id}/map.png"),
+        "/api/evaluations".to_string(),
+        "/api/models".to_string(),
+        "/api/datasets/mnist/test/0.png".to_string(),
+    ] {
+        let (code, text) = call(agent().get(&s.url(&path)), None);
+        assert_eq!(code, 401, "GET {path} without the token: {text}");
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["error"]["code"], "unauthorized");
+    }
+    let (code, text) = call(agent().get(&s.url("/api/missions")).set("authorization", "Bearer s3cret"), None);
+    assert_eq!(code, 200, "{text}");
+    assert_eq!(
+        serde_json::from_str::<serde_json::Value>(&text).unwrap().as_array().unwrap().len(),
+        1
+    );
+    // Health, the OpenAPI document and the dashboard's files are public.
+    for path in ["/api/health", "/api/openapi.json", "/", "/app.js", "/style.css"] {
+        let (code, _) = call(agent().get(&s.url(path)), None);
+        assert_eq!(code, 200, "GET {path}");
+    }
+    let spec = get_json(&s, "/api/openapi.json");
+    assert_eq!(spec["components"]["securitySchemes"]["bearer"]["scheme"], "bearer");
+    assert!(spec["paths"]["/api/missions"]["get"]["security"].is_array());
+    assert!(spec["paths"]["/api/health"]["get"]["security"].is_null());
     s.stop();
 }
 

@@ -1,5 +1,6 @@
 //! The dashboard in a real headless Chromium (Debian's, driven by playwright-core from
-//! node): a 10-robot mission from the form to the end, then an evaluation plot.
+//! node): a 10-robot mission from the form to the end, then an evaluation plot, on a server
+//! with a token (the page asks for it once) and under the server's Content-Security-Policy.
 //! Screenshots land in `target/screenshots/`. `.ci/run` installs chromium and the node
 //! package; elsewhere, without them, the test says so and passes only outside CI.
 
@@ -25,12 +26,13 @@ fn dashboard_runs_a_mission_and_draws_an_evaluation_in_chromium() {
         return;
     }
     let data = tempfile::tempdir().unwrap();
-    let server = Server::start(data.path(), 2, 8, None);
+    let server = Server::start(data.path(), 2, 8, Some("dash-token"));
     let shots = root.join("target/screenshots");
     let out = Command::new("node")
         .arg(&script)
         .arg(&server.base)
         .arg(&shots)
+        .arg("dash-token")
         .output()
         .expect("node runs");
     let stdout = String::from_utf8_lossy(&out.stdout);

@@ -7,26 +7,13 @@ mod common;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{agent, call, sse_events};
+use common::{agent, call, sse_events, wait_health};
 
 /// The CMD of the Dockerfile, as a list of arguments.
 fn dockerfile_cmd() -> Vec<String> {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/Dockerfile")).unwrap();
     let line = text.lines().find(|l| l.starts_with("CMD ")).expect("a CMD line");
     serde_json::from_str(line.trim_start_matches("CMD ").trim()).expect("CMD in exec form")
-}
-
-fn wait_health(base: &str) {
-    let start = Instant::now();
-    loop {
-        if let Ok(r) = agent().get(&format!("{base}/api/health")).call()
-            && r.status() == 200
-        {
-            return;
-        }
-        assert!(start.elapsed() < Duration::from_secs(60), "no health at {base}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
 }
 
 #[test]

@@ -6,8 +6,27 @@ const $$ = (sel, root = document) => [...root.querySelectorAll(sel)];
 const state = { models: [], datasets: [], mission: null, steps: [], current: -1, playing: true, follow: true,
                 selected: null, mapImg: null, source: null, classNames: [], timer: null };
 
+// With `--token`, the server wants a bearer token on /api: asked for once, kept in this tab.
+const TOKEN_KEY = 'mapswarm-token';
+function authHeaders(extra = {}) {
+  const token = sessionStorage.getItem(TOKEN_KEY);
+  return token ? { ...extra, authorization: `Bearer ${token}` } : extra;
+}
+
+async function authFetch(path, opts = {}, retried = false) {
+  const res = await fetch(path, { ...opts, headers: authHeaders(opts.headers || {}) });
+  if (res.status === 401 && !retried) {
+    const token = window.prompt('This mapswarm server needs its access token:');
+    if (token) {
+      sessionStorage.setItem(TOKEN_KEY, token.trim());
+      return authFetch(path, opts, true);
+    }
+  }
+  return res;
+}
+
 async function api(path, opts = {}) {
-  const res = await fetch(path, opts);
+  const res = await authFetch(path, opts);
   const type = res.headers.get('content-type') || '';
   const body = type.includes('json') ? await res.json() : await res.text();
   if (!res.ok) {
@@ -17,6 +36,51 @@ async function api(path, opts = {}) {
   }
   return body;
 }
+
+// Server-Sent Events over fetch (EventSource cannot send the token): calls on[event](data).
+function streamEvents(path, on) {
+  const abort = new AbortController();
+  (async () => {
+    try {
+      const res = await authFetch(path, { signal: abort.signal });
+      if (!res.ok || !res.body) { if (on.error) on.error(); return; }
+      const reader = res.body.pipeThrough(new TextDecoderStream()).getReader();
+      let buffer = '';
+      for (;;) {
+        const { value, done } = await reader.read();
+        if (done) break;
+        buffer += value;
+        let cut;
+        while ((cut = buffer.indexOf('\n\n')) >= 0) {
+          const block = buffer.slice(0, cut); buffer = buffer.slice(cut + 2);
+          let event = 'message', data = '';
+          for (const line of block.split('\n')) {
+            if (line.startsWith('event:')) event = line.slice(6).trim();
+            else if (line.startsWith('data:')) data += line.slice(5).replace(/^ /, '');
+          }
+          if (data && on[event]) on[event](data);
+        }
+      }
+    } catch (e) { if (!abort.signal.aborted && on.error) on.error(); }
+  })();
+  return { close: () => abort.abort() };
+}
+
+// An image or a download that needs the token: fetched, then handed over as a blob URL.
+async function blobUrl(path) {
+  const res = await authFetch(path);
+  if (!res.ok) throw new Error(`HTTP ${res.status}`);
+  return URL.createObjectURL(await res.blob());
+}
+document.addEventListener('click', async ev => {
+  const a = ev.target.closest('a[data-download]');
+  if (!a) return;
+  ev.preventDefault();
+  const link = document.createElement('a');
+  link.href = await blobUrl(a.dataset.download);
+  link.download = a.dataset.filename || '';
+  document.body.appendChild(link); link.click(); link.remove();
+});
 
 function colour(i) {
   const h = (i * 137.508) % 360;
@@ -127,25 +191,25 @@ async function openMission(id) {
   setStatus(m.status);
   const img = new Image();
   img.onload = () => { state.mapImg = img; sizeCanvas(); draw(); };
-  img.src = m.map_url;
+  blobUrl(m.map_url).then(url => { img.src = url; }).catch(() => {});
   history.replaceState(null, '', `?mission=${id}`);
-  const src = new EventSource(m.events_url);
+  const src = streamEvents(m.events_url, {
+    step: data => {
+      state.steps.push(JSON.parse(data));
+      $('#scrubber').max = state.steps.length - 1;
+      if (state.follow) { state.current = state.steps.length - 1; $('#scrubber').value = state.current; draw(); }
+    },
+    end: async data => {
+      src.close();
+      const end = JSON.parse(data);
+      setStatus(end.status);
+      state.mission = await api(`/api/missions/${id}`);
+      state.follow = false;
+      draw();
+      if (state.playing && state.steps.length) startReplay();
+    },
+  });
   state.source = src;
-  src.addEventListener('step', e => {
-    state.steps.push(JSON.parse(e.data));
-    $('#scrubber').max = state.steps.length - 1;
-    if (state.follow) { state.current = state.steps.length - 1; $('#scrubber').value = state.current; draw(); }
-  });
-  src.addEventListener('end', async e => {
-    src.close();
-    const end = JSON.parse(e.data);
-    setStatus(end.status);
-    state.mission = await api(`/api/missions/${id}`);
-    state.follow = false;
-    draw();
-    if (state.playing && state.steps.length) startReplay();
-  });
-  src.onerror = () => src.close();
 }
 
 function setStatus(s) { $('#mission-status').textContent = s; }
@@ -257,8 +321,10 @@ function bars(el, q) {
   const top = q.indexOf(Math.max(...q));
   el.innerHTML = q.map((v, k) =>
     `<div class="bar${k === top ? ' top' : ''}"><span class="label">${state.classNames[k] ?? k}</span>` +
-    `<span class="track"><span class="fill" style="width:${(100 * v).toFixed(1)}%;display:block"></span></span>` +
+    `<span class="track"><span class="fill" data-width="${(100 * v).toFixed(1)}"></span></span>` +
     `<span>${(100 * v).toFixed(0)}%</span></div>`).join('');
+  // Widths through the CSSOM: the page's CSP allows no inline style attributes.
+  $$('.fill', el).forEach(f => { f.style.width = `${f.dataset.width}%`; });
 }
 
 function drawBeliefs(step) {
@@ -294,7 +360,7 @@ async function loadMissions() {
     const res = r ? `${r.prediction_name}${r.truth_name !== null && r.truth_name !== undefined ? ` / ${r.truth_name} ${r.correct ? '✓' : '✗'}` : ''}` : '';
     const url = `${location.origin}${m.recording_url}`;
     const map = m.spec.map_id ? 'upload' : `${m.spec.dataset} #${m.spec.index}`;
-    const rec = m.status === 'done' || m.status === 'cancelled' ? `<a href="${m.recording_url}">.rrd</a> <code>rerun ${url}</code>` : '';
+    const rec = m.status === 'done' || m.status === 'cancelled' ? `<a href="${m.recording_url}" data-download="${m.recording_url}" data-filename="${m.id}.rrd">.rrd</a> <code>rerun ${url}</code>` : '';
     return `<tr><td>${m.id}</td><td>${m.spec.model}</td><td>${map}</td><td>${m.spec.settings.robots}</td><td>${m.status}</td><td>${res}</td><td>${rec}</td>` +
       `<td><button data-open="${m.id}">open</button></td></tr>`;
   }).join('');
@@ -365,7 +431,7 @@ function renderReport(e) {
     r.rows.map(row => `<tr>${cols.map(c => `<td>${fmt(row[c])}</td>`).join('')}</tr>`).join('') +
     (r.centralized ? `<tr><td>${r.centralized.model}</td><td>full image</td><td></td><td></td><td>${r.centralized.accuracy.toFixed(2)}</td></tr>` : '') +
     `</tbody></table><p class="muted">${r.samples} ${r.dataset} ${r.split} maps · seeds ${r.seeds.join(', ')} · view ${r.observation_percent.toFixed(2)}% of the map · δ=${r.delta} · ${Math.round(r.robot_steps_per_s)} robot-steps/s</p>`;
-  const a = $('#report-csv'); a.href = e.csv_url; a.hidden = false;
+  const a = $('#report-csv'); a.href = e.csv_url; a.dataset.download = e.csv_url; a.dataset.filename = `${e.id}.csv`; a.hidden = false;
 }
 
 function plot(canvas, series, [xl, yl], hline, extra) {

@@ -1,15 +1,59 @@
-//! The one error shape of the API: `{"error": {"code", "message"}}` with the right status.
+//! The one error shape of the API: `{"error": {"code", "message", "field"}}` with the right
+//! status. Handlers return [`ApiResult`] and use `?`: store, I/O and task errors become 500s
+//! through `From`; everything a client can get wrong is a 4xx variant of its own.
 
 use axum::Json;
-use axum::http::StatusCode;
+use axum::http::{HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
-#[derive(Debug)]
-pub struct ApiError {
-    pub status: StatusCode,
-    pub code: &'static str,
-    pub message: String,
+/// Seconds a client is asked to wait after a 429 or 503.
+pub const RETRY_AFTER_SECS: u64 = 5;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    #[error("{0}")]
+    BadRequest(String),
+    /// A field out of range or of the wrong kind.
+    #[error("{field}: {message}")]
+    InvalidField { field: String, message: String },
+    /// The body arrived whole but is not an image the service can use.
+    #[error("{0}")]
+    InvalidImage(String),
+    #[error("{0}")]
+    NotFound(String),
+    #[error("this server needs 'Authorization: Bearer <token>'")]
+    Unauthorized,
+    #[error("{0}")]
+    Forbidden(String),
+    #[error("{0}")]
+    MethodNotAllowed(String),
+    #[error("{0}")]
+    Conflict(String),
+    /// It existed, and is gone for good (an evicted recording, an unfinished one).
+    #[error("{0}")]
+    Gone(String),
+    #[error("{0}")]
+    TooLarge(String),
+    #[error("{0}")]
+    UnsupportedMediaType(String),
+    #[error("the {kind} queue is full ({capacity} waiting); retry later")]
+    QueueFull { kind: &'static str, capacity: usize },
+    /// A shared budget (upload pixels) is spent for now.
+    #[error("{0}")]
+    Busy(String),
+    #[error("the server is shutting down")]
+    Stopping,
+    #[error("{0}")]
+    InsufficientStorage(String),
+    #[error("database: {0}")]
+    Database(#[from] rusqlite::Error),
+    #[error("I/O: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("a background task failed: {0}")]
+    Task(#[from] tokio::task::JoinError),
+    #[error("{0:#}")]
+    Internal(#[from] anyhow::Error),
 }
 
 #[derive(Serialize, utoipa::ToSchema)]
@@ -19,54 +63,92 @@ pub struct ErrorBody {
 
 #[derive(Serialize, utoipa::ToSchema)]
 pub struct ErrorDetail {
-    /// Machine-readable: bad_request, invalid_field, not_found, unauthorized, too_large,
-    /// queue_full, conflict, internal.
+    /// Machine-readable: bad_request, invalid_field, invalid_image, not_found, unauthorized, forbidden,
+    /// method_not_allowed, conflict, gone, too_large, unsupported_media_type, queue_full,
+    /// busy, stopping, insufficient_storage, internal.
     pub code: String,
+    /// For people; a field error's starts with the field's name.
     pub message: String,
+    /// The request field that is wrong (`robots`, `removals[2].step`), for field errors.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
 }
 
 impl ApiError {
-    pub fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> Self {
-        Self {
-            status,
-            code,
-            message: message.into(),
+    /// A field out of range or of the wrong kind.
+    pub fn field(field: impl Into<String>, message: impl std::fmt::Display) -> Self {
+        Self::InvalidField {
+            field: field.into(),
+            message: message.to_string(),
         }
     }
-    pub fn bad_request(message: impl Into<String>) -> Self {
-        Self::new(StatusCode::BAD_REQUEST, "bad_request", message)
+
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            ApiError::InvalidField { .. } | ApiError::InvalidImage(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
+            ApiError::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
+            ApiError::Conflict(_) => StatusCode::CONFLICT,
+            ApiError::Gone(_) => StatusCode::GONE,
+            ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::QueueFull { .. } | ApiError::Busy(_) => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::Stopping => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::InsufficientStorage(_) => StatusCode::INSUFFICIENT_STORAGE,
+            ApiError::Database(_) | ApiError::Io(_) | ApiError::Task(_) | ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
     }
-    /// A field out of range or of the wrong kind; the message starts with the field name.
-    pub fn field(field: &str, message: impl std::fmt::Display) -> Self {
-        Self::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_field", format!("{field}: {message}"))
-    }
-    pub fn not_found(message: impl Into<String>) -> Self {
-        Self::new(StatusCode::NOT_FOUND, "not_found", message)
-    }
-    pub fn internal(message: impl std::fmt::Display) -> Self {
-        Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", message.to_string())
+
+    pub fn code(&self) -> &'static str {
+        match self {
+            ApiError::BadRequest(_) => "bad_request",
+            ApiError::InvalidField { .. } => "invalid_field",
+            ApiError::InvalidImage(_) => "invalid_image",
+            ApiError::NotFound(_) => "not_found",
+            ApiError::Unauthorized => "unauthorized",
+            ApiError::Forbidden(_) => "forbidden",
+            ApiError::MethodNotAllowed(_) => "method_not_allowed",
+            ApiError::Conflict(_) => "conflict",
+            ApiError::Gone(_) => "gone",
+            ApiError::TooLarge(_) => "too_large",
+            ApiError::UnsupportedMediaType(_) => "unsupported_media_type",
+            ApiError::QueueFull { .. } => "queue_full",
+            ApiError::Busy(_) => "busy",
+            ApiError::Stopping => "stopping",
+            ApiError::InsufficientStorage(_) => "insufficient_storage",
+            ApiError::Database(_) | ApiError::Io(_) | ApiError::Task(_) | ApiError::Internal(_) => "internal",
+        }
     }
 }
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
+        let status = self.status();
+        if status.is_server_error() {
+            tracing::error!(error = %self, "request failed");
+        }
+        let field = match &self {
+            ApiError::InvalidField { field, .. } => Some(field.clone()),
+            _ => None,
+        };
         let body = ErrorBody {
             error: ErrorDetail {
-                code: self.code.to_string(),
-                message: self.message,
+                code: self.code().to_string(),
+                message: self.to_string(),
+                field,
             },
         };
-        let mut resp = (self.status, Json(body)).into_response();
-        if self.status == StatusCode::TOO_MANY_REQUESTS {
-            resp.headers_mut().insert("retry-after", axum::http::HeaderValue::from_static("5"));
+        let mut resp = (status, Json(body)).into_response();
+        if matches!(status, StatusCode::TOO_MANY_REQUESTS | StatusCode::SERVICE_UNAVAILABLE) {
+            resp.headers_mut().insert("retry-after", HeaderValue::from(RETRY_AFTER_SECS));
+        }
+        if status == StatusCode::UNAUTHORIZED {
+            resp.headers_mut().insert("www-authenticate", HeaderValue::from_static("Bearer"));
         }
         resp
-    }
-}
-
-impl From<rusqlite::Error> for ApiError {
-    fn from(e: rusqlite::Error) -> Self {
-        Self::internal(format!("database: {e}"))
     }
 }
 

@@ -1,20 +1,126 @@
-//! Mission and evaluation jobs as the workers run them. A mission is the one mission loop
-//! ([`crate::mission::run_one`]) with three consumers on its step stream: the live log
-//! (SSE), the step file (replay after a restart) and the Rerun recorder.
+//! What a job is, as data: its kind, its status, why it was stopped, the validated specs
+//! stored in the `request` column, and the live view of a job while it is queued or
+//! running. The workers that run jobs are in `workers.rs`; the store keeps the rows.
 
-use std::io::Write;
+use std::str::FromStr;
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, AtomicUsize, Ordering};
 
-use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
-use super::state::{AppState, CANCEL_NONE, CANCEL_SHUTDOWN, CANCEL_USER, LiveJob};
 use crate::brain::LoadedModel;
-use crate::eval::{EvalControl, EvalRequest, run_eval};
-use crate::mission::{MissionSettings, run_one};
-use crate::record::Recorder;
-use crate::world::{MapImage, Split};
+use crate::eval::EvalRequest;
+use crate::mission::MissionSettings;
+use crate::world::Split;
+
+/// The two kinds of job, each with its own queue and workers so neither waits for the other.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobKind {
+    Mission,
+    Evaluation,
+}
+
+impl JobKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobKind::Mission => "mission",
+            JobKind::Evaluation => "evaluation",
+        }
+    }
+    /// The id prefix of this kind's jobs.
+    pub fn id_prefix(self) -> &'static str {
+        match self {
+            JobKind::Mission => "m",
+            JobKind::Evaluation => "e",
+        }
+    }
+}
+
+impl FromStr for JobKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "mission" => Ok(JobKind::Mission),
+            "evaluation" => Ok(JobKind::Evaluation),
+            other => Err(format!("unknown job kind '{other}'")),
+        }
+    }
+}
+
+/// Where a job is in its life: queued → running → done, failed or cancelled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatus {
+    Queued,
+    Running,
+    Done,
+    Failed,
+    Cancelled,
+}
+
+impl JobStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobStatus::Queued => "queued",
+            JobStatus::Running => "running",
+            JobStatus::Done => "done",
+            JobStatus::Failed => "failed",
+            JobStatus::Cancelled => "cancelled",
+        }
+    }
+    pub fn is_finished(self) -> bool {
+        !matches!(self, JobStatus::Queued | JobStatus::Running)
+    }
+}
+
+impl FromStr for JobStatus {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s {
+            "queued" => JobStatus::Queued,
+            "running" => JobStatus::Running,
+            "done" => JobStatus::Done,
+            "failed" => JobStatus::Failed,
+            "cancelled" => JobStatus::Cancelled,
+            other => return Err(format!("unknown job status '{other}'")),
+        })
+    }
+}
+
+/// Why a job was asked to stop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum CancelReason {
+    None = 0,
+    /// `DELETE` on the job.
+    User = 1,
+    /// The server is stopping (SIGTERM).
+    Shutdown = 2,
+}
+
+impl CancelReason {
+    fn from_u8(v: u8) -> Self {
+        match v {
+            1 => CancelReason::User,
+            2 => CancelReason::Shutdown,
+            _ => CancelReason::None,
+        }
+    }
+
+    /// The status and error a job ends with after being stopped for this reason.
+    pub fn end_status(self) -> (JobStatus, Option<&'static str>) {
+        match self {
+            CancelReason::None => (JobStatus::Done, None),
+            CancelReason::User => (JobStatus::Cancelled, None),
+            CancelReason::Shutdown => (JobStatus::Failed, Some(INTERRUPTED)),
+        }
+    }
+}
+
+/// The error of a job that the server stopped (or lost, after a crash) before it finished.
+pub const INTERRUPTED: &str = "interrupted";
 
 /// A validated mission, as stored in the `request` column.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -29,6 +135,22 @@ pub struct MissionSpec {
     pub map_size: [usize; 2],
 }
 
+impl MissionSpec {
+    /// The key of the mission's random stream: the dataset index, or a hash of the map id.
+    pub fn map_key(&self) -> u64 {
+        self.index.map(|i| i as u64).unwrap_or_else(|| {
+            crate::mix_seed(
+                0,
+                self.map_id
+                    .as_deref()
+                    .unwrap_or("")
+                    .bytes()
+                    .fold(0u64, |h, b| h.wrapping_mul(131).wrapping_add(b as u64)),
+            )
+        })
+    }
+}
+
 /// A validated evaluation, as stored in the `request` column.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct EvalSpec {
@@ -38,6 +160,7 @@ pub struct EvalSpec {
     pub request: EvalRequest,
 }
 
+/// A job as a worker receives it: the spec and the models it needs, already loaded.
 pub enum Job {
     Mission {
         id: String,
@@ -59,6 +182,12 @@ impl Job {
             Job::Mission { id, .. } | Job::Evaluation { id, .. } => id,
         }
     }
+    pub fn kind(&self) -> JobKind {
+        match self {
+            Job::Mission { .. } => JobKind::Mission,
+            Job::Evaluation { .. } => JobKind::Evaluation,
+        }
+    }
 }
 
 /// The mission outcome the API shows: the loop's result with the class names beside it.
@@ -70,144 +199,78 @@ pub struct MissionOutcome {
     pub truth_name: Option<String>,
 }
 
-fn end_status(live: &LiveJob) -> (&'static str, Option<&'static str>) {
-    match live.cancel.load(Ordering::SeqCst) {
-        CANCEL_NONE => ("done", None),
-        CANCEL_USER => ("cancelled", None),
-        CANCEL_SHUTDOWN => ("failed", Some("interrupted")),
-        _ => ("failed", Some("stopped")),
-    }
+/// The data of a mission's final SSE event, the same text live and in a replay.
+pub fn end_event(status: JobStatus, error: Option<&str>, result: Option<&serde_json::Value>) -> String {
+    serde_json::json!({"status": status, "error": error, "result": result}).to_string()
 }
 
-pub fn run_job(state: &AppState, job: Job) {
-    let id = job.id().to_string();
-    let live = state.live_job(&id).unwrap_or_default();
-    if live.cancelled() {
-        let (status, error) = end_status(&live);
-        let _ = state.store.finish(&id, status, None, error, 0);
-        live.finish(serde_json::json!({"status": status, "error": error}).to_string());
-        return;
-    }
-    let _ = state.store.set_status(&id, "running");
-    let outcome = match &job {
-        Job::Mission { spec, model, .. } => run_mission(state, &id, spec, model, &live),
-        Job::Evaluation {
-            spec,
-            model,
-            compare,
-            central,
-            ..
-        } => run_evaluation(state, spec, model, compare, central.as_deref(), &live),
-    };
-    match outcome {
-        Ok((value, steps)) => {
-            let (status, error) = end_status(&live);
-            let _ = state.store.finish(&id, status, Some(&value), error, steps as i64);
-            live.finish(serde_json::json!({"status": status, "error": error, "result": value}).to_string());
-        }
-        Err(e) => {
-            let (status, error) = match end_status(&live) {
-                ("done", _) => ("failed", format!("{e:#}")),
-                (s, err) => (s, err.unwrap_or("cancelled").to_string()),
-            };
-            let _ = state.store.finish(&id, status, None, Some(&error), 0);
-            live.finish(serde_json::json!({"status": status, "error": error}).to_string());
+/// A job while it is queued or running. Its steps are in the step file, not here: this
+/// holds a count, so a running mission's memory does not grow with its length, and the
+/// whole thing is dropped once the job ends.
+pub struct LiveJob {
+    cancel: AtomicU8,
+    /// f64 bits of progress 0..1.
+    progress: AtomicU64,
+    /// Steps written (and flushed) to the step file so far.
+    steps: AtomicUsize,
+    /// The final SSE event's data once the job ended.
+    end: Mutex<Option<String>>,
+    done: AtomicBool,
+    /// Bumped whenever `steps` or `done` change, to wake the event streams.
+    pub tx: tokio::sync::watch::Sender<usize>,
+}
+
+impl LiveJob {
+    pub fn new() -> Self {
+        Self {
+            cancel: AtomicU8::new(CancelReason::None as u8),
+            progress: AtomicU64::new(0f64.to_bits()),
+            steps: AtomicUsize::new(0),
+            end: Mutex::new(None),
+            done: AtomicBool::new(false),
+            tx: tokio::sync::watch::channel(0).0,
         }
     }
-}
-
-/// The map a mission flies over, at the model's map size, and its truth if known.
-pub fn mission_map(state: &AppState, spec: &MissionSpec) -> anyhow::Result<(MapImage, Option<usize>)> {
-    let [w, h] = spec.map_size;
-    if let Some(map_id) = &spec.map_id {
-        let bytes = std::fs::read(state.store.map_path(map_id)).context("reading the uploaded map")?;
-        let channels = state
-            .models
-            .get(&spec.model)
-            .and_then(|m| m.card.brain.as_ref().map(|b| b.channels))
-            .unwrap_or(3);
-        let img = MapImage::decode(&bytes, channels)?;
-        Ok((img.resized(w, h), None))
-    } else {
-        let ds = state.dataset(&spec.dataset, spec.split)?;
-        let sample = ds.get(spec.index.unwrap_or(0))?;
-        Ok((sample.image, Some(sample.label)))
+    pub fn progress(&self) -> f64 {
+        f64::from_bits(self.progress.load(Ordering::Relaxed))
+    }
+    pub fn set_progress(&self, p: f64) {
+        self.progress.store(p.to_bits(), Ordering::Relaxed);
+    }
+    pub fn steps(&self) -> usize {
+        self.steps.load(Ordering::SeqCst)
+    }
+    /// One more step is in the step file.
+    pub fn step_written(&self) {
+        let n = self.steps.fetch_add(1, Ordering::SeqCst) + 1;
+        self.tx.send_replace(n);
+    }
+    pub fn finish(&self, end: String) {
+        *self.end.lock().unwrap_or_else(|p| p.into_inner()) = Some(end);
+        self.done.store(true, Ordering::SeqCst);
+        self.tx.send_modify(|_| {});
+    }
+    pub fn is_done(&self) -> bool {
+        self.done.load(Ordering::SeqCst)
+    }
+    pub fn end(&self) -> Option<String> {
+        self.end.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+    pub fn cancel(&self, reason: CancelReason) {
+        let _ = self
+            .cancel
+            .compare_exchange(CancelReason::None as u8, reason as u8, Ordering::SeqCst, Ordering::SeqCst);
+    }
+    pub fn cancel_reason(&self) -> CancelReason {
+        CancelReason::from_u8(self.cancel.load(Ordering::SeqCst))
+    }
+    pub fn cancelled(&self) -> bool {
+        self.cancel_reason() != CancelReason::None
     }
 }
 
-fn run_mission(
-    state: &AppState,
-    id: &str,
-    spec: &MissionSpec,
-    model: &LoadedModel,
-    live: &LiveJob,
-) -> anyhow::Result<(serde_json::Value, usize)> {
-    let brain = model.brain().context("not a team model")?;
-    let grid = model.card.brain.as_ref().context("team model card")?.goal_grid;
-    let (map, truth) = mission_map(state, spec)?;
-    let mut recorder = Recorder::create(&state.store.recording_path(id), id, &map, truth)?;
-    let mut steps_file = std::io::BufWriter::new(std::fs::File::create(state.store.steps_path(id))?);
-    let key = spec.index.map(|i| i as u64).unwrap_or_else(|| {
-        crate::mix_seed(
-            0,
-            spec.map_id
-                .as_deref()
-                .unwrap_or("")
-                .bytes()
-                .fold(0u64, |h, b| h.wrapping_mul(131).wrapping_add(b as u64)),
-        )
-    });
-    let horizon = spec.settings.horizon.max(1);
-    let mut io_error: Option<anyhow::Error> = None;
-    let result = run_one(brain, grid, &map, truth, key, &spec.settings, &state.device, &mut |step| {
-        let json = serde_json::to_string(step).expect("a step serializes");
-        if let Err(e) = writeln!(steps_file, "{json}")
-            .map_err(anyhow::Error::from)
-            .and_then(|_| recorder.step(step))
-        {
-            io_error.get_or_insert(e);
-        }
-        live.push_step(json);
-        live.set_progress((step.t + 1) as f64 / horizon as f64);
-        !live.cancelled() && io_error.is_none()
-    });
-    steps_file.flush()?;
-    recorder.finish()?;
-    if let Some(e) = io_error {
-        return Err(e.context("writing the mission's recording"));
+impl Default for LiveJob {
+    fn default() -> Self {
+        Self::new()
     }
-    let name = |k: usize| spec.class_names.get(k).cloned().unwrap_or_else(|| k.to_string());
-    let steps = result.steps;
-    let outcome = MissionOutcome {
-        prediction_name: name(result.prediction),
-        truth_name: truth.map(name),
-        result,
-    };
-    Ok((serde_json::to_value(&outcome)?, steps))
-}
-
-fn run_evaluation(
-    state: &AppState,
-    spec: &EvalSpec,
-    model: &LoadedModel,
-    compare: &[Arc<LoadedModel>],
-    central: Option<&LoadedModel>,
-    live: &LiveJob,
-) -> anyhow::Result<(serde_json::Value, usize)> {
-    let ds = state.dataset(&spec.request.dataset, spec.request.split)?;
-    let compare: Vec<LoadedModel> = compare.iter().map(|m| (**m).clone()).collect();
-    let progress = |p: f64| live.set_progress(p);
-    let cancel = || live.cancelled();
-    let report = run_eval(
-        model,
-        &compare,
-        central,
-        ds.as_ref(),
-        &spec.request,
-        &EvalControl {
-            progress: &progress,
-            cancel: &cancel,
-        },
-    )?;
-    Ok((serde_json::to_value(&report)?, 0))
 }

@@ -1,28 +1,47 @@
-//! The service: an axum router over the REST API (`/api`), the OpenAPI document, the
-//! embedded dashboard (`/`), jobs on a bounded pool of worker threads, Server-Sent Events of
-//! a mission's steps, Rerun recordings and a SQLite store. The router is a plain
-//! [`app`]`(state)` so tests drive it in-process or over a real `TcpListener`.
+//! The service: an axum router over the REST API (`/api`), one module per resource (its
+//! types, validation, handlers and `router()`), merged here with the OpenAPI document that
+//! the same handler annotations produce; the embedded dashboard (`/`); jobs on two bounded
+//! pools of worker threads (`workers`); Server-Sent Events of a mission's steps; Rerun
+//! recordings and a SQLite store. [`app`]`(state)` is a plain router, so tests drive it
+//! in-process (`oneshot`) or over a real `TcpListener`.
 //!
-//! The API never runs models on the async runtime: workers do, through the one mission loop.
+//! The API never runs models, SQLite or large serialisation on the async threads.
 
+mod common;
+mod datasets;
 mod error;
+mod evaluations;
+mod extract;
+mod health;
 mod jobs;
-mod routes;
+mod maps;
+mod missions;
+mod models;
+mod params;
+mod security;
 mod state;
 mod store;
+mod workers;
 
 pub use error::{ApiError, ErrorBody};
-pub use jobs::{EvalSpec, MissionOutcome, MissionSpec};
-pub use routes::{MAX_BODY_BYTES, MAX_MAP_SIDE};
-pub use state::{AppState, StateOptions};
+pub use extract::MAX_BODY_BYTES;
+pub use jobs::{CancelReason, EvalSpec, JobKind, JobStatus, MissionOutcome, MissionSpec};
+pub use maps::MAX_MAP_SIDE;
+pub use state::{AppState, Limits, Security, StateOptions};
 pub use store::{JobRow, Store};
+pub use workers::start;
+
+use std::sync::Arc;
+use std::time::Duration;
 
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
-use axum::http::{StatusCode, header};
+use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use utoipa::OpenApi;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityRequirement, SecurityScheme};
+use utoipa_axum::router::OpenApiRouter;
 
 #[derive(OpenApi)]
 #[openapi(
@@ -30,45 +49,43 @@ use utoipa::OpenApi;
         title = "mapswarm",
         description = "A robot team that classifies a map from small local views: missions, evaluations, recordings."
     ),
-    paths(
-        routes::health,
-        routes::models,
-        routes::datasets,
-        routes::dataset_image,
-        routes::upload_map,
-        routes::get_map,
-        routes::start_mission,
-        routes::list_missions,
-        routes::get_mission,
-        routes::cancel_mission,
-        routes::events,
-        routes::recording,
-        routes::mission_map_png,
-        routes::start_evaluation,
-        routes::list_evaluations,
-        routes::get_evaluation,
-        routes::cancel_evaluation,
-        routes::report_csv,
-    ),
-    components(schemas(
-        routes::Health,
-        routes::ModelInfo,
-        routes::DatasetInfo,
-        routes::MapUploaded,
-        routes::MissionRequest,
-        routes::Accepted,
-        routes::MissionView,
-        routes::EvaluationRequest,
-        routes::EvaluationView,
-        error::ErrorBody,
-        error::ErrorDetail,
-    ))
+    components(schemas(error::ErrorBody, error::ErrorDetail))
 )]
-pub struct ApiDoc;
+struct ApiDoc;
 
-/// The OpenAPI 3 document, generated from the handlers' annotations.
-pub fn openapi() -> utoipa::openapi::OpenApi {
-    ApiDoc::openapi()
+/// Every resource's routes, and the OpenAPI document they make.
+fn resources() -> (Router<AppState>, utoipa::openapi::OpenApi) {
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .merge(health::router())
+        .merge(models::router())
+        .merge(datasets::router())
+        .merge(maps::router())
+        .merge(missions::router())
+        .merge(evaluations::router())
+        .split_for_parts()
+}
+
+/// The OpenAPI 3 document, with the bearer scheme; `token_required` puts it on every
+/// operation but the public ones.
+pub fn openapi(token_required: bool) -> utoipa::openapi::OpenApi {
+    let (_, mut doc) = resources();
+    let components = doc.components.get_or_insert_with(Default::default);
+    components.add_security_scheme(
+        "bearer",
+        SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+    );
+    if token_required {
+        for (path, item) in doc.paths.paths.iter_mut() {
+            if path == "/api/health" {
+                continue;
+            }
+            let operations = [&mut item.get, &mut item.post, &mut item.delete, &mut item.put, &mut item.patch];
+            for op in operations.into_iter().flatten() {
+                op.security = Some(vec![SecurityRequirement::new("bearer", Vec::<String>::new())]);
+            }
+        }
+    }
+    doc
 }
 
 const INDEX_HTML: &str = include_str!("../../web/index.html");
@@ -80,47 +97,45 @@ fn asset(content_type: &'static str, body: &'static str) -> Response {
 }
 
 async fn not_found() -> ApiError {
-    ApiError::not_found("no such endpoint")
+    ApiError::NotFound("no such endpoint".into())
 }
 
 /// The whole HTTP surface of a server with `state`.
 pub fn app(state: AppState) -> Router {
-    let api = Router::new()
-        .route("/health", get(routes::health))
-        .route("/openapi.json", get(|| async { axum::Json(openapi()) }))
-        .route("/models", get(routes::models))
-        .route("/datasets", get(routes::datasets))
-        .route("/datasets/{name}/{split}/{file}", get(routes::dataset_image))
-        .route("/maps", axum::routing::post(routes::upload_map))
-        .route("/maps/{file}", get(routes::get_map))
-        .route("/missions", get(routes::list_missions).post(routes::start_mission))
-        .route("/missions/{id}", get(routes::get_mission).delete(routes::cancel_mission))
-        .route("/missions/{id}/events", get(routes::events))
-        .route("/missions/{id}/recording.rrd", get(routes::recording))
-        .route("/missions/{id}/map.png", get(routes::mission_map_png))
-        .route("/evaluations", get(routes::list_evaluations).post(routes::start_evaluation))
-        .route("/evaluations/{id}", get(routes::get_evaluation).delete(routes::cancel_evaluation))
-        .route("/evaluations/{id}/report.csv", get(routes::report_csv))
-        .fallback(not_found)
-        .layer(axum::middleware::from_fn_with_state(state.clone(), routes::require_token));
-    Router::new()
+    let (api, _) = resources();
+    let doc = Arc::new(openapi(state.security.token.is_some()).to_json().unwrap_or_else(|_| "{}".into()));
+    let doc_route = get(move || {
+        let doc = doc.clone();
+        async move { ([(header::CONTENT_TYPE, "application/json")], (*doc).clone()) }
+    });
+    let mut router = Router::new()
         .route("/", get(|| async { asset("text/html; charset=utf-8", INDEX_HTML) }))
         .route("/app.js", get(|| async { asset("text/javascript; charset=utf-8", APP_JS) }))
         .route("/style.css", get(|| async { asset("text/css; charset=utf-8", STYLE_CSS) }))
-        .nest("/api", api)
-        .fallback(|| async { (StatusCode::NOT_FOUND, "not found") })
+        .route("/api/openapi.json", doc_route)
+        .merge(api)
+        .fallback(not_found)
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(axum::middleware::from_fn_with_state(state.clone(), security::require_token))
+        .layer(axum::middleware::from_fn_with_state(state.clone(), security::same_origin_writes));
+    if let Some(cors) = security::cors(&state.security) {
+        router = router.layer(cors);
+    }
+    router
+        .layer(axum::middleware::from_fn_with_state(state.clone(), security::check_host))
+        .layer(axum::middleware::from_fn(security::harden_response))
+        .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)
 }
 
 /// `mapswarm serve` options.
 pub struct ServeOptions {
     pub bind: String,
-    pub data: std::path::PathBuf,
-    pub models: std::path::PathBuf,
-    pub token: Option<String>,
-    pub workers: usize,
+    pub state: StateOptions,
 }
+
+/// How long after SIGTERM the server waits for clients before it closes their connections.
+const SHUTDOWN_DEADLINE: Duration = Duration::from_secs(8);
 
 async fn shutdown_signal() {
     let ctrl_c = async {
@@ -140,38 +155,43 @@ async fn shutdown_signal() {
     tokio::select! { _ = ctrl_c => {}, _ = term => {} }
 }
 
-/// Runs the server until SIGINT/SIGTERM: then it stops accepting, stops running jobs
-/// (their recordings are finished and flushed) and marks unfinished jobs interrupted.
+/// Runs the server until SIGINT/SIGTERM: then it stops accepting, stops running jobs at
+/// their next step (their recordings are finished), ends every event stream and marks
+/// unfinished jobs interrupted — within [`SHUTDOWN_DEADLINE`] and a little.
 pub async fn serve(o: ServeOptions) -> anyhow::Result<()> {
-    let state = AppState::new(&StateOptions {
-        data: o.data.clone(),
-        models: o.models.clone(),
-        assets: crate::assets::assets_dir(),
-        token: o.token,
-        workers: o.workers,
-        queue: 32,
-    })?;
     let listener = tokio::net::TcpListener::bind(&o.bind)
         .await
         .map_err(|e| anyhow::anyhow!("cannot bind {}: {e}", o.bind))?;
-    eprintln!(
-        "mapswarm serving {} model(s) from {} on http://{} (data in {})",
+    let addr = listener.local_addr()?;
+    let mut opts = o.state;
+    if !addr.ip().is_unspecified() && !addr.ip().is_loopback() {
+        opts.security.allowed_hosts.push(addr.ip().to_string());
+    }
+    let state = tokio::task::spawn_blocking(move || start(&opts)).await??;
+    tracing::info!(
+        "mapswarm serving {} model(s) on http://{addr} (data in {})",
         state.models.len(),
-        o.models.display(),
-        listener.local_addr()?,
-        o.data.display()
+        state.store.dir.display()
     );
-    let st = state.clone();
-    axum::serve(listener, app(state.clone()))
-        .with_graceful_shutdown(async move {
-            shutdown_signal().await;
-            eprintln!("shutting down: stopping jobs and finishing recordings");
-            // Stop jobs first so that live event streams end and connections can close.
-            let st2 = st.clone();
-            let _ = tokio::task::spawn_blocking(move || st2.shutdown()).await;
-        })
-        .await?;
-    state.shutdown();
-    eprintln!("stopped");
+    let (signalled_tx, signalled_rx) = tokio::sync::oneshot::channel::<()>();
+    let stopping = state.clone();
+    let server = axum::serve(listener, app(state.clone())).with_graceful_shutdown(async move {
+        shutdown_signal().await;
+        let _ = signalled_tx.send(());
+        tracing::info!("shutting down: stopping jobs and finishing recordings");
+        let _ = tokio::task::spawn_blocking(move || stopping.shutdown()).await;
+    });
+    let deadline = async {
+        match signalled_rx.await {
+            Ok(()) => tokio::time::sleep(SHUTDOWN_DEADLINE).await,
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    tokio::select! {
+        result = std::future::IntoFuture::into_future(server) => result?,
+        _ = deadline => tracing::warn!("clients still connected after {SHUTDOWN_DEADLINE:?}: closing them"),
+    }
+    let _ = tokio::task::spawn_blocking(move || state.shutdown()).await;
+    tracing::info!("stopped");
     Ok(())
 }

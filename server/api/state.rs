@@ -1,94 +1,134 @@
-//! Shared state of a running server: the models, datasets, store, the bounded job queue
-//! and its worker threads, and the live view of running jobs (steps so far, progress,
-//! cancellation). Workers run off the async runtime, on plain threads.
+//! What a running server holds, as data: the models, the datasets (each opened once), the
+//! store, the two job queues, the live view of unfinished jobs, the limits and budgets,
+//! and the security settings. The worker threads that take from the queues are in
+//! `workers.rs`; nothing here runs a job.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::sync::{Arc, Mutex, OnceLock};
 
 use burn::prelude::Device;
 
-use super::jobs::{Job, run_job};
+use super::error::{ApiError, ApiResult};
+use super::jobs::{Job, JobKind, LiveJob};
 use super::store::Store;
 use crate::brain::{LoadedModel, load_model};
 use crate::world::{Dataset, DatasetSpec, Split, WorldError, open_dataset};
 
-/// Why a job was asked to stop.
-pub const CANCEL_NONE: u8 = 0;
-pub const CANCEL_USER: u8 = 1;
-pub const CANCEL_SHUTDOWN: u8 = 2;
-
-/// A job while it is queued or running (and a mission's step log once it ran).
-pub struct LiveJob {
-    pub cancel: AtomicU8,
-    /// f64 bits of progress 0..1.
-    progress: AtomicU64,
-    /// Each step as JSON, in order (missions).
-    pub steps: Mutex<Vec<Arc<str>>>,
-    /// The final SSE event's data once the job ended.
-    pub end: Mutex<Option<String>>,
-    pub done: AtomicBool,
-    pub tx: tokio::sync::watch::Sender<usize>,
+/// Budgets that keep one client from exhausting the server.
+#[derive(Clone, Debug)]
+pub struct Limits {
+    /// Most robot-steps (maps × seeds × robots × horizon) one job may ask for.
+    pub max_job_robot_steps: u64,
+    /// Bytes of recordings, step logs and uploaded maps kept on disk; past it the oldest
+    /// finished missions' recordings and step logs are evicted, and uploads answer 507.
+    pub disk_quota_bytes: u64,
+    /// Decoded pixels all concurrent uploads may hold at once.
+    pub upload_pixel_budget: u32,
+    /// Jobs each queue may hold waiting; one more answers 429.
+    pub queue: usize,
 }
 
-impl LiveJob {
-    pub fn new() -> Self {
+impl Default for Limits {
+    fn default() -> Self {
         Self {
-            cancel: AtomicU8::new(CANCEL_NONE),
-            progress: AtomicU64::new(0f64.to_bits()),
-            steps: Mutex::new(Vec::new()),
-            end: Mutex::new(None),
-            done: AtomicBool::new(false),
-            tx: tokio::sync::watch::channel(0).0,
+            max_job_robot_steps: 200_000_000,
+            disk_quota_bytes: 4 << 30,
+            upload_pixel_budget: 64 << 20,
+            queue: 32,
         }
     }
-    pub fn progress(&self) -> f64 {
-        f64::from_bits(self.progress.load(Ordering::Relaxed))
-    }
-    pub fn set_progress(&self, p: f64) {
-        self.progress.store(p.to_bits(), Ordering::Relaxed);
-    }
-    pub fn push_step(&self, json: String) {
-        let n = {
-            let mut steps = self.steps.lock().unwrap_or_else(|p| p.into_inner());
-            steps.push(json.into());
-            steps.len()
-        };
-        self.tx.send_replace(n);
-    }
-    pub fn finish(&self, end: String) {
-        *self.end.lock().unwrap_or_else(|p| p.into_inner()) = Some(end);
-        self.done.store(true, Ordering::SeqCst);
-        self.tx.send_modify(|_| {}); // wake the event streams: the count is unchanged, `done` is new
-    }
-    pub fn cancelled(&self) -> bool {
-        self.cancel.load(Ordering::Relaxed) != CANCEL_NONE
+}
+
+impl Limits {
+    /// A 422 on `field` when `work` robot-steps is over the cap.
+    pub fn check_job_size(&self, field: &str, work: u64) -> ApiResult<()> {
+        if work > self.max_job_robot_steps {
+            return Err(ApiError::field(
+                field,
+                format!(
+                    "{work} robot-steps is more than one job may run on this server (--max-job-robot-steps {})",
+                    self.max_job_robot_steps
+                ),
+            ));
+        }
+        Ok(())
     }
 }
 
-impl Default for LiveJob {
-    fn default() -> Self {
-        Self::new()
+/// Who may call the server, and from where.
+#[derive(Clone, Debug, Default)]
+pub struct Security {
+    /// With a token, every `/api` route but health and the OpenAPI document needs
+    /// `Authorization: Bearer <token>`.
+    pub token: Option<String>,
+    /// Host names (with or without port) accepted besides loopback ones (DNS rebinding).
+    pub allowed_hosts: Vec<String>,
+    /// Origins that may call the API from a browser page of their own (CORS).
+    pub cors_origins: Vec<String>,
+}
+
+/// How to build a server's state.
+#[derive(Clone, Debug)]
+pub struct StateOptions {
+    pub data: PathBuf,
+    pub models: PathBuf,
+    pub assets: PathBuf,
+    pub security: Security,
+    /// Worker threads for missions.
+    pub workers: usize,
+    /// Worker threads for evaluations.
+    pub eval_workers: usize,
+    pub limits: Limits,
+}
+
+impl StateOptions {
+    /// Defaults for everything but where the data and the models are.
+    pub fn new(data: PathBuf, models: PathBuf) -> Self {
+        Self {
+            data,
+            models,
+            assets: crate::assets::assets_dir(),
+            security: Security::default(),
+            workers: 2,
+            eval_workers: 1,
+            limits: Limits::default(),
+        }
     }
 }
+
+/// A bounded queue of one kind of job.
+pub struct JobQueue {
+    sender: SyncSender<Job>,
+    pub capacity: usize,
+    pub workers: usize,
+}
+
+type DatasetCell = Arc<OnceLock<Result<Arc<dyn Dataset>, WorldError>>>;
 
 pub struct Inner {
     pub store: Store,
     pub models: BTreeMap<String, Arc<LoadedModel>>,
-    pub token: Option<String>,
+    pub security: Security,
+    pub limits: Limits,
     pub assets: PathBuf,
     pub device: Device,
-    datasets: Mutex<HashMap<(String, Split), Arc<dyn Dataset>>>,
+    datasets: Mutex<HashMap<(String, Split), DatasetCell>>,
+    /// Datasets actually opened (read from disk or generated) since the start.
+    pub dataset_opens: AtomicUsize,
+    /// Jobs that are queued or running; a job leaves when it ends.
     pub live: Mutex<HashMap<String, Arc<LiveJob>>>,
-    queue: SyncSender<Job>,
+    pub missions: JobQueue,
+    pub evaluations: JobQueue,
     pub shutting_down: AtomicBool,
     pub shutdown_tx: tokio::sync::watch::Sender<bool>,
-    workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
-    pub worker_count: usize,
-    pub queue_capacity: usize,
+    pub workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
+    /// Bytes of the store's files (recordings, step logs, maps).
+    pub disk_used: AtomicU64,
+    /// Decoded pixels of the uploads in progress.
+    pub upload_pixels: Arc<tokio::sync::Semaphore>,
 }
 
 /// The state handlers share; cheap to clone.
@@ -102,15 +142,10 @@ impl std::ops::Deref for AppState {
     }
 }
 
-/// How to build a server's state.
-#[derive(Clone, Debug)]
-pub struct StateOptions {
-    pub data: PathBuf,
-    pub models: PathBuf,
-    pub assets: PathBuf,
-    pub token: Option<String>,
-    pub workers: usize,
-    pub queue: usize,
+/// The receiving ends of the two queues, for the workers.
+pub struct QueueReceivers {
+    pub missions: Receiver<Job>,
+    pub evaluations: Receiver<Job>,
 }
 
 /// Loads every model directory under `dir` (those with a config.json); a broken one is
@@ -118,7 +153,7 @@ pub struct StateOptions {
 pub fn load_models(dir: &std::path::Path, device: &Device) -> BTreeMap<String, Arc<LoadedModel>> {
     let mut models = BTreeMap::new();
     let Ok(entries) = std::fs::read_dir(dir) else {
-        eprintln!("warning: no models folder at {}", dir.display());
+        tracing::warn!("no models folder at {}", dir.display());
         return models;
     };
     let mut dirs: Vec<PathBuf> = entries
@@ -131,66 +166,93 @@ pub fn load_models(dir: &std::path::Path, device: &Device) -> BTreeMap<String, A
             Ok(m) => {
                 models.insert(m.name.clone(), Arc::new(m));
             }
-            Err(e) => eprintln!("warning: skipping model: {e}"),
+            Err(e) => tracing::warn!("skipping model: {e}"),
         }
     }
     models
 }
 
 impl AppState {
-    pub fn new(opts: &StateOptions) -> anyhow::Result<Self> {
+    /// The state and its queues' receiving ends; `workers::start` gives those to threads.
+    pub fn new(opts: &StateOptions) -> anyhow::Result<(Self, QueueReceivers)> {
         let device = Device::flex();
         let store = Store::open(&opts.data)?;
         let models = load_models(&opts.models, &device);
-        let (queue, rx) = std::sync::mpsc::sync_channel::<Job>(opts.queue.max(1));
-        let inner = Arc::new(Inner {
+        let capacity = opts.limits.queue.max(1);
+        let (mission_tx, mission_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
+        let (eval_tx, eval_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
+        let disk_used = AtomicU64::new(store.files_bytes());
+        let inner = Inner {
             store,
             models,
-            token: opts.token.clone(),
+            security: opts.security.clone(),
+            limits: opts.limits.clone(),
             assets: opts.assets.clone(),
             device,
             datasets: Mutex::new(HashMap::new()),
+            dataset_opens: AtomicUsize::new(0),
             live: Mutex::new(HashMap::new()),
-            queue,
+            missions: JobQueue {
+                sender: mission_tx,
+                capacity,
+                workers: opts.workers.max(1),
+            },
+            evaluations: JobQueue {
+                sender: eval_tx,
+                capacity,
+                workers: opts.eval_workers.max(1),
+            },
             shutting_down: AtomicBool::new(false),
             shutdown_tx: tokio::sync::watch::channel(false).0,
             workers: Mutex::new(Vec::new()),
-            worker_count: opts.workers.max(1),
-            queue_capacity: opts.queue.max(1),
-        });
-        let rx = Arc::new(Mutex::new(rx));
-        let mut handles = Vec::new();
-        for k in 0..inner.worker_count {
-            let (inner, rx) = (inner.clone(), rx.clone());
-            handles.push(
-                std::thread::Builder::new()
-                    .name(format!("mapswarm-worker-{k}"))
-                    .spawn(move || worker(inner, rx))?,
-            );
-        }
-        *inner.workers.lock().unwrap_or_else(|p| p.into_inner()) = handles;
-        Ok(Self(inner))
+            disk_used,
+            upload_pixels: Arc::new(tokio::sync::Semaphore::new(opts.limits.upload_pixel_budget.max(1) as usize)),
+        };
+        let receivers = QueueReceivers {
+            missions: mission_rx,
+            evaluations: eval_rx,
+        };
+        Ok((Self(Arc::new(inner)), receivers))
     }
 
-    /// A dataset split, opened once and kept.
+    /// A dataset split, opened once however many requests ask for it at the same time.
     pub fn dataset(&self, name: &str, split: Split) -> Result<Arc<dyn Dataset>, WorldError> {
         let spec: DatasetSpec = name.parse()?;
         if matches!(spec, DatasetSpec::Folder(_)) {
             return Err(WorldError::UnknownDataset(format!("{name} (folders are not served over the API)")));
         }
-        let key = (spec.to_string(), split);
-        if let Some(ds) = self.datasets.lock().unwrap_or_else(|p| p.into_inner()).get(&key) {
-            return Ok(ds.clone());
-        }
-        let ds: Arc<dyn Dataset> = Arc::from(open_dataset(&spec, split, &self.assets)?);
-        self.datasets.lock().unwrap_or_else(|p| p.into_inner()).insert(key, ds.clone());
-        Ok(ds)
+        let cell = self
+            .datasets
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .entry((spec.to_string(), split))
+            .or_default()
+            .clone();
+        cell.get_or_init(|| {
+            self.dataset_opens.fetch_add(1, Ordering::SeqCst);
+            open_dataset(&spec, split, &self.assets).map(Arc::from)
+        })
+        .clone()
     }
 
-    /// Queues a job, or gives it back when the queue is full.
+    /// Runs `f` on the blocking pool (SQLite, files, large serialisation), so the async
+    /// threads stay free for other requests.
+    pub async fn blocking<R: Send + 'static>(&self, f: impl FnOnce(&AppState) -> ApiResult<R> + Send + 'static) -> ApiResult<R> {
+        let s = self.clone();
+        tokio::task::spawn_blocking(move || f(&s)).await?
+    }
+
+    pub fn queue(&self, kind: JobKind) -> &JobQueue {
+        match kind {
+            JobKind::Mission => &self.missions,
+            JobKind::Evaluation => &self.evaluations,
+        }
+    }
+
+    /// Queues a job, or gives it back when its queue is full.
     #[allow(clippy::result_large_err)]
     pub fn enqueue(&self, job: Job) -> Result<(), Job> {
-        match self.queue.try_send(job) {
+        match self.queue(job.kind()).sender.try_send(job) {
             Ok(()) => Ok(()),
             Err(TrySendError::Full(job)) | Err(TrySendError::Disconnected(job)) => Err(job),
         }
@@ -200,54 +262,27 @@ impl AppState {
         self.live.lock().unwrap_or_else(|p| p.into_inner()).get(id).cloned()
     }
 
-    /// Stops taking jobs, asks running ones to stop (they finish writing their recordings),
-    /// waits for the workers and marks whatever did not finish as interrupted.
-    pub fn shutdown(&self) {
-        if self.shutting_down.swap(true, Ordering::SeqCst) {
-            return;
-        }
-        self.shutdown_tx.send_replace(true);
-        for job in self.live.lock().unwrap_or_else(|p| p.into_inner()).values() {
-            if !job.done.load(Ordering::SeqCst) {
-                job.cancel.store(CANCEL_SHUTDOWN, Ordering::SeqCst);
-            }
-        }
-        let handles: Vec<_> = std::mem::take(&mut *self.workers.lock().unwrap_or_else(|p| p.into_inner()));
-        for h in handles {
-            let _ = h.join();
-        }
-        if let Err(e) = self.store.interrupt_unfinished() {
-            eprintln!("warning: could not mark unfinished jobs: {e}");
-        }
+    pub fn insert_live(&self, id: &str) -> Arc<LiveJob> {
+        let live = Arc::new(LiveJob::new());
+        self.live
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(id.to_string(), live.clone());
+        live
     }
-}
 
-fn worker(inner: Arc<Inner>, rx: Arc<Mutex<Receiver<Job>>>) {
-    let state = AppState(inner);
-    loop {
-        if state.shutting_down.load(Ordering::SeqCst) {
-            return;
-        }
-        let job = {
-            let rx = rx.lock().unwrap_or_else(|p| p.into_inner());
-            rx.recv_timeout(Duration::from_millis(100))
-        };
-        match job {
-            Ok(job) => {
-                // A panic in a job fails that job, not the worker or the server.
-                let id = job.id().to_string();
-                let st = state.clone();
-                if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_job(&st, job))).is_err() {
-                    let _ = state
-                        .store
-                        .finish(&id, "failed", None, Some("internal error (panic) while running the job"), 0);
-                    if let Some(live) = state.live_job(&id) {
-                        live.finish(serde_json::json!({"status": "failed", "error": "internal error"}).to_string());
-                    }
-                }
-            }
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
-            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return,
-        }
+    pub fn remove_live(&self, id: &str) {
+        self.live.lock().unwrap_or_else(|p| p.into_inner()).remove(id);
+    }
+
+    /// `bytes` of the store's files were removed.
+    pub fn release_disk(&self, bytes: u64) {
+        let _ = self
+            .disk_used
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |used| Some(used.saturating_sub(bytes)));
+    }
+
+    pub fn is_stopping(&self) -> bool {
+        self.shutting_down.load(Ordering::SeqCst)
     }
 }

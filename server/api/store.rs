@@ -2,7 +2,9 @@
 //! evaluations: request, status, result or report), uploaded maps and settings; recordings
 //! (`recordings/<id>.rrd`), step logs (`steps/<id>.jsonl`) and uploads (`maps/<id>.png`)
 //! are files beside it. Opening the store marks jobs that were queued or running when the
-//! last process died as `failed: interrupted`.
+//! last process died as `failed: interrupted` and remembers which missions those were, so
+//! that their recordings can be repaired. Every call blocks: handlers make them through
+//! `AppState::blocking`, off the async threads.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -10,11 +12,13 @@ use std::sync::Mutex;
 use rusqlite::{Connection, OptionalExtension, params};
 use serde::Serialize;
 
+use super::jobs::{INTERRUPTED, JobKind, JobStatus};
+
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct JobRow {
     pub id: String,
-    pub kind: String,
-    pub status: String,
+    pub kind: JobKind,
+    pub status: JobStatus,
     pub request: serde_json::Value,
     pub result: Option<serde_json::Value>,
     pub error: Option<String>,
@@ -27,6 +31,8 @@ pub struct JobRow {
 pub struct Store {
     conn: Mutex<Connection>,
     pub dir: PathBuf,
+    /// Missions that were queued or running when the store was last closed uncleanly.
+    interrupted_missions: Mutex<Vec<String>>,
 }
 
 pub fn now() -> f64 {
@@ -36,13 +42,19 @@ pub fn now() -> f64 {
         .unwrap_or(0.0)
 }
 
+fn text_column<T: std::str::FromStr<Err = String>>(r: &rusqlite::Row, k: usize) -> rusqlite::Result<T> {
+    let text: String = r.get(k)?;
+    text.parse()
+        .map_err(|e: String| rusqlite::Error::FromSqlConversionFailure(k, rusqlite::types::Type::Text, e.into()))
+}
+
 fn row_to_job(r: &rusqlite::Row) -> rusqlite::Result<JobRow> {
     let request: String = r.get(3)?;
     let result: Option<String> = r.get(4)?;
     Ok(JobRow {
         id: r.get(0)?,
-        kind: r.get(1)?,
-        status: r.get(2)?,
+        kind: text_column(r, 1)?,
+        status: text_column(r, 2)?,
         request: serde_json::from_str(&request).unwrap_or(serde_json::Value::Null),
         result: result.and_then(|s| serde_json::from_str(&s).ok()),
         error: r.get(5)?,
@@ -54,6 +66,7 @@ fn row_to_job(r: &rusqlite::Row) -> rusqlite::Result<JobRow> {
 }
 
 const COLUMNS: &str = "id, kind, status, request, result, error, progress, steps, created, updated";
+const UNFINISHED: &str = "status IN ('queued', 'running')";
 
 impl Store {
     pub fn open(dir: &Path) -> anyhow::Result<Self> {
@@ -76,13 +89,18 @@ impl Store {
              CREATE TABLE IF NOT EXISTS settings (key TEXT PRIMARY KEY, value TEXT NOT NULL);
              INSERT OR IGNORE INTO settings(key, value) VALUES ('schema', '1');",
         )?;
+        let interrupted: Vec<String> = {
+            let mut stmt = conn.prepare(&format!("SELECT id FROM jobs WHERE kind = 'mission' AND {UNFINISHED}"))?;
+            stmt.query_map([], |r| r.get(0))?.collect::<rusqlite::Result<_>>()?
+        };
         conn.execute(
-            "UPDATE jobs SET status='failed', error='interrupted', updated=?1 WHERE status IN ('queued', 'running')",
-            params![now()],
+            &format!("UPDATE jobs SET status='failed', error=?2, updated=?1 WHERE {UNFINISHED}"),
+            params![now(), INTERRUPTED],
         )?;
         Ok(Self {
             conn: Mutex::new(conn),
             dir: dir.to_path_buf(),
+            interrupted_missions: Mutex::new(interrupted),
         })
     }
 
@@ -90,11 +108,16 @@ impl Store {
         self.conn.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    pub fn insert_job(&self, id: &str, kind: &str, request: &serde_json::Value) -> rusqlite::Result<()> {
+    /// The missions the last process left unfinished (each id once).
+    pub fn take_interrupted_missions(&self) -> Vec<String> {
+        std::mem::take(&mut *self.interrupted_missions.lock().unwrap_or_else(|p| p.into_inner()))
+    }
+
+    pub fn insert_job(&self, id: &str, kind: JobKind, request: &serde_json::Value) -> rusqlite::Result<()> {
         let t = now();
         self.conn().execute(
             "INSERT INTO jobs(id, kind, status, request, created, updated) VALUES (?1, ?2, 'queued', ?3, ?4, ?4)",
-            params![id, kind, request.to_string(), t],
+            params![id, kind.as_str(), request.to_string(), t],
         )?;
         Ok(())
     }
@@ -104,32 +127,33 @@ impl Store {
         Ok(())
     }
 
-    pub fn set_status(&self, id: &str, status: &str) -> rusqlite::Result<()> {
-        self.conn()
-            .execute("UPDATE jobs SET status=?2, updated=?3 WHERE id=?1", params![id, status, now()])?;
+    pub fn set_status(&self, id: &str, status: JobStatus) -> rusqlite::Result<()> {
+        self.conn().execute(
+            "UPDATE jobs SET status=?2, updated=?3 WHERE id=?1",
+            params![id, status.as_str(), now()],
+        )?;
         Ok(())
     }
 
     pub fn finish(
         &self,
         id: &str,
-        status: &str,
+        status: JobStatus,
         result: Option<&serde_json::Value>,
         error: Option<&str>,
-        steps: i64,
+        steps: usize,
     ) -> rusqlite::Result<()> {
         self.conn().execute(
             "UPDATE jobs SET status=?2, result=?3, error=?4, steps=?5, progress=CASE WHEN ?2='done' THEN 1 ELSE progress END, updated=?6 WHERE id=?1",
-            params![id, status, result.map(|r| r.to_string()), error, steps, now()],
+            params![id, status.as_str(), result.map(|r| r.to_string()), error, steps as i64, now()],
         )?;
         Ok(())
     }
 
-    pub fn set_progress(&self, id: &str, progress: f64, steps: i64) -> rusqlite::Result<()> {
-        self.conn().execute(
-            "UPDATE jobs SET progress=?2, steps=?3, updated=?4 WHERE id=?1",
-            params![id, progress, steps, now()],
-        )?;
+    /// The step count of a mission whose step log was repaired after a crash.
+    pub fn set_steps(&self, id: &str, steps: usize) -> rusqlite::Result<()> {
+        self.conn()
+            .execute("UPDATE jobs SET steps=?2 WHERE id=?1", params![id, steps as i64])?;
         Ok(())
     }
 
@@ -139,20 +163,30 @@ impl Store {
             .optional()
     }
 
-    pub fn jobs(&self, kind: &str, limit: usize) -> rusqlite::Result<Vec<JobRow>> {
+    pub fn jobs(&self, kind: JobKind, limit: usize) -> rusqlite::Result<Vec<JobRow>> {
         let conn = self.conn();
         let mut stmt = conn.prepare(&format!(
             "SELECT {COLUMNS} FROM jobs WHERE kind = ?1 ORDER BY created DESC LIMIT ?2"
         ))?;
-        let rows = stmt.query_map(params![kind, limit as i64], row_to_job)?;
+        let rows = stmt.query_map(params![kind.as_str(), limit as i64], row_to_job)?;
+        rows.collect()
+    }
+
+    /// Finished missions, oldest first (the order recordings are evicted in).
+    pub fn finished_missions_oldest_first(&self) -> rusqlite::Result<Vec<String>> {
+        let conn = self.conn();
+        let mut stmt = conn.prepare(&format!(
+            "SELECT id FROM jobs WHERE kind = 'mission' AND NOT {UNFINISHED} ORDER BY created ASC"
+        ))?;
+        let rows = stmt.query_map([], |r| r.get(0))?;
         rows.collect()
     }
 
     /// Marks every unfinished job as failed: interrupted (shutdown).
     pub fn interrupt_unfinished(&self) -> rusqlite::Result<usize> {
         self.conn().execute(
-            "UPDATE jobs SET status='failed', error='interrupted', updated=?1 WHERE status IN ('queued', 'running')",
-            params![now()],
+            &format!("UPDATE jobs SET status='failed', error=?2, updated=?1 WHERE {UNFINISHED}"),
+            params![now(), INTERRUPTED],
         )
     }
 
@@ -180,5 +214,15 @@ impl Store {
     }
     pub fn map_path(&self, id: &str) -> PathBuf {
         self.dir.join("maps").join(format!("{id}.png"))
+    }
+
+    /// Bytes of every file the store keeps beside the database (recordings, steps, maps).
+    pub fn files_bytes(&self) -> u64 {
+        ["recordings", "steps", "maps"]
+            .iter()
+            .filter_map(|sub| std::fs::read_dir(self.dir.join(sub)).ok())
+            .flat_map(|entries| entries.filter_map(|e| e.ok()?.metadata().ok()))
+            .map(|m| m.len())
+            .sum()
     }
 }

@@ -5,7 +5,7 @@
 //!
 //! Accuracy is every active robot's final prediction `argmax q(i,T)` against the truth,
 //! averaged over robots, maps and seeds; a report carries the exact settings and seeds.
-//! Every number comes from [`crate::mission::run_batch`], the same loop the server runs.
+//! Every number comes from [`crate::mission::run_batch_until`], the same loop the server runs.
 
 use std::time::Instant;
 
@@ -14,7 +14,7 @@ use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::brain::{Brain, FusionKind, LoadedModel, ModelKind, Net};
-use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch, team_belief};
+use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch_until, team_belief};
 use crate::train::{central_predict, central_scale};
 use crate::world::{Dataset, MapImage, SensedMap, Split, load_maps_with};
 
@@ -341,7 +341,7 @@ fn run_team(
                 }
                 true
             };
-            let out = run_batch(
+            let out = run_batch_until(
                 brain,
                 grid,
                 &mm,
@@ -349,7 +349,11 @@ fn run_team(
                 device,
                 Exec::INFER,
                 if curve { Some(&mut observer) } else { None },
+                ctl.cancel,
             );
+            if (ctl.cancel)() {
+                bail!("cancelled");
+            }
             for (k, v) in per_step.iter().enumerate() {
                 tally.curve[k].0 += v.0;
                 tally.curve[k].1 += v.1;

@@ -7,7 +7,7 @@ use std::str::FromStr;
 use super::{CampusDataset, FolderDataset, MapImage, MnistDataset};
 
 /// Errors of the world: bad files, bad names, out-of-range indices. Never a panic.
-#[derive(Debug, thiserror::Error)]
+#[derive(Clone, Debug, thiserror::Error)]
 pub enum WorldError {
     #[error("{file}: {reason}")]
     Corrupt { file: String, reason: String },

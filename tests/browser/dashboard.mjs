@@ -1,13 +1,15 @@
 // Drives the dashboard in Debian's headless Chromium like a person would:
 // start a 10-robot mission from the form, watch it to the end, check what is drawn,
 // then run an evaluation and check its plot. Screenshots go to OUT_DIR.
-// Usage: node dashboard.mjs BASE_URL OUT_DIR
+// With TOKEN, the server was started with --token: the dashboard must ask for it once and
+// keep it for the tab. A Content-Security-Policy violation is a failure.
+// Usage: node dashboard.mjs BASE_URL OUT_DIR [TOKEN]
 import { chromium } from 'playwright-core';
 import { mkdtempSync, mkdirSync } from 'node:fs';
 import { tmpdir } from 'node:os';
 import { join } from 'node:path';
 
-const [base, outDir] = process.argv.slice(2);
+const [base, outDir, token] = process.argv.slice(2);
 mkdirSync(outDir, { recursive: true });
 const fail = (msg) => { console.error(`FAIL: ${msg}`); process.exit(1); };
 
@@ -21,6 +23,9 @@ const context = await chromium.launchPersistentContext(mkdtempSync(join(tmpdir()
 const page = context.pages()[0] || await context.newPage();
 const errors = [];
 page.on('pageerror', e => errors.push(String(e)));
+page.on('console', m => { if (/Content Security Policy/i.test(m.text())) errors.push(m.text()); });
+let dialogs = 0;
+page.on('dialog', d => { dialogs++; d.accept(token || ''); });
 page.setDefaultTimeout(90_000);
 
 await page.goto(base);
@@ -49,7 +54,8 @@ if (truth !== '0') fail(`true class of MNIST test #3 shown as '${truth}' (it is 
 // Click the first robot: its star and its own belief appear.
 const pos = await page.evaluate(async () => {
   const id = new URLSearchParams(location.search).get('mission');
-  const res = await fetch(`/api/missions/${id}/events`);
+  const saved = sessionStorage.getItem('mapswarm-token');
+  const res = await fetch(`/api/missions/${id}/events`, { headers: saved ? { authorization: `Bearer ${saved}` } : {} });
   const text = await res.text();
   const steps = text.split('\n').filter(l => l.startsWith('data:')).map(l => JSON.parse(l.slice(5))).filter(d => d.positions);
   return steps[steps.length - 1].positions[0];
@@ -83,5 +89,7 @@ if (rows < 3) fail(`report table has ${rows} rows`);
 await page.screenshot({ path: join(outDir, 'evaluation.png'), fullPage: true });
 
 if (errors.length) fail(`page errors: ${errors.join('; ')}`);
+if (token && dialogs !== 1) fail(`the dashboard asked for the token ${dialogs} times (once expected)`);
+if (!token && dialogs !== 0) fail(`the dashboard asked for a token the server does not need`);
 await context.close();
 console.log('dashboard: 1 passed, 0 failed');

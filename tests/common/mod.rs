@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use mapswarm::api::{AppState, StateOptions, app};
+use mapswarm::api::{AppState, StateOptions, app, start};
 
 pub struct Server {
     pub base: String,
@@ -22,15 +22,17 @@ impl Server {
     }
 
     pub fn start_with_models(data: &Path, models: &Path, workers: usize, queue: usize, token: Option<&str>) -> Self {
-        let state = AppState::new(&StateOptions {
-            data: data.to_path_buf(),
-            models: models.to_path_buf(),
-            assets: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets"),
-            token: token.map(str::to_string),
-            workers,
-            queue,
-        })
-        .expect("server state");
+        let mut opts = StateOptions::new(data.to_path_buf(), models.to_path_buf());
+        opts.assets = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets");
+        opts.security.token = token.map(str::to_string);
+        opts.workers = workers;
+        opts.limits.queue = queue;
+        Self::start_with(opts)
+    }
+
+    /// A server with every option as given.
+    pub fn start_with(opts: StateOptions) -> Self {
+        let state = start(&opts).expect("server state");
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .enable_all()
@@ -41,6 +43,13 @@ impl Server {
         let router = app(state.clone());
         rt.spawn(async move { axum::serve(listener, router).await });
         Self { base, state, rt: Some(rt) }
+    }
+
+    /// Options for a server on `data` with the shipped models.
+    pub fn options(data: &Path) -> StateOptions {
+        let mut opts = StateOptions::new(data.to_path_buf(), models_dir());
+        opts.assets = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets");
+        opts
     }
 
     pub fn url(&self, path: &str) -> String {
@@ -142,4 +151,131 @@ pub fn raw_post(s: &Server, path: &str, content_type: &str, body: &[u8]) -> (u16
         _ => body,
     };
     (status, body)
+}
+
+/// Waits until `base` answers `/api/health` with 200.
+pub fn wait_health(base: &str) {
+    let start = Instant::now();
+    loop {
+        if let Ok(r) = agent().get(&format!("{base}/api/health")).call()
+            && r.status() == 200
+        {
+            return;
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "no health at {base}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// A loopback port nobody listens on now.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// `mapswarm serve` as a real process on a loopback port, with the shipped models.
+pub struct ServeProcess {
+    pub child: std::process::Child,
+    pub base: String,
+    args: Vec<String>,
+}
+
+impl ServeProcess {
+    pub fn start(data: &Path, extra: &[&str]) -> Self {
+        let port = free_port();
+        let mut args: Vec<String> = ["serve", "--bind", &format!("127.0.0.1:{port}"), "--data"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        args.push(data.display().to_string());
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let child = Self::spawn(&args);
+        let base = format!("http://127.0.0.1:{port}");
+        wait_health(&base);
+        Self { child, base, args }
+    }
+
+    fn spawn(args: &[String]) -> std::process::Child {
+        std::process::Command::new(env!("CARGO_BIN_EXE_mapswarm"))
+            .args(args)
+            .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap()
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    /// The same server again on the same data and port.
+    pub fn restart(&mut self) {
+        self.child = Self::spawn(&self.args);
+        wait_health(&self.base);
+    }
+
+    /// SIGTERM, then how long it took to exit (it must exit 0 within `limit`).
+    pub fn sigterm(&mut self, limit: Duration) -> Duration {
+        let pid = self.child.id().to_string();
+        assert!(std::process::Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+        let start = Instant::now();
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                assert!(status.success(), "exit status {status}");
+                return start.elapsed();
+            }
+            assert!(start.elapsed() < limit, "still running {limit:?} after SIGTERM");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// kill -9: no shutdown at all.
+    pub fn kill9(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    pub fn is_alive(&mut self) -> bool {
+        self.child.try_wait().unwrap().is_none()
+    }
+
+    /// Resident memory of the process, KiB (`VmRSS`).
+    pub fn rss_kib(&self) -> u64 {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).unwrap();
+        let line = status.lines().find(|l| l.starts_with("VmRSS:")).unwrap();
+        line.split_whitespace().nth(1).unwrap().parse().unwrap()
+    }
+}
+
+impl Drop for ServeProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// POST JSON to a full URL: (status, parsed body or Null).
+pub fn post_url(url: &str, body: &serde_json::Value) -> (u16, serde_json::Value) {
+    let (code, text) = call(agent().post(url), Some(&body.to_string()));
+    (code, serde_json::from_str(&text).unwrap_or(serde_json::Value::Null))
+}
+
+/// GET a full URL as JSON (must be 200).
+pub fn get_url(url: &str) -> serde_json::Value {
+    let (code, body) = call(agent().get(url), None);
+    assert_eq!(code, 200, "GET {url}: {body}");
+    serde_json::from_str(&body).unwrap()
+}
+
+/// Polls a job at a full URL until `done(job)` holds.
+pub fn wait_until(url: &str, limit: Duration, done: impl Fn(&serde_json::Value) -> bool) -> serde_json::Value {
+    let start = Instant::now();
+    loop {
+        let v = get_url(url);
+        if done(&v) {
+            return v;
+        }
+        assert!(start.elapsed() < limit, "{url}: still {v} after {limit:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
 }

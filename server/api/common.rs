@@ -1,0 +1,208 @@
+//! What the resource modules share: ids, the model lookup, queueing a job, a job's row,
+//! cancel and delete, list paging, range checks, and serialising a large answer off the
+//! async threads.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+
+use super::error::{ApiError, ApiResult};
+use super::jobs::{CancelReason, Job, JobKind, JobStatus};
+use super::state::AppState;
+use super::store::JobRow;
+use crate::brain::{LoadedModel, ModelKind};
+
+/// Largest seed the API takes: every seed a browser's numbers hold exactly (2^53 − 1).
+pub const MAX_SEED: u64 = (1 << 53) - 1;
+
+static COUNTER: AtomicU64 = AtomicU64::new(1);
+
+/// A fresh id: prefix, then 12 hex digits.
+pub fn new_id(prefix: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    format!(
+        "{prefix}-{:012x}",
+        crate::mix_seed(nanos, n ^ std::process::id() as u64) & 0xFFFF_FFFF_FFFF
+    )
+}
+
+/// Ids reach file paths: only `[a-z0-9-]` is an id at all.
+pub fn checked_id(id: &str) -> ApiResult<&str> {
+    if !id.is_empty() && id.len() <= 64 && id.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-') {
+        Ok(id)
+    } else {
+        Err(ApiError::NotFound(format!(
+            "no such id '{}'",
+            id.chars().take(64).collect::<String>()
+        )))
+    }
+}
+
+/// A model by name, or the default team model.
+pub fn find_model(s: &AppState, name: Option<&str>, field: &str) -> ApiResult<Arc<LoadedModel>> {
+    match name {
+        Some(n) => s.models.get(n).cloned().ok_or_else(|| {
+            ApiError::field(
+                field,
+                format!(
+                    "unknown model '{}' (known: {})",
+                    n.chars().take(64).collect::<String>(),
+                    s.models.keys().cloned().collect::<Vec<_>>().join(", ")
+                ),
+            )
+        }),
+        None => s
+            .models
+            .get("mnist-star4")
+            .or_else(|| s.models.values().find(|m| m.card.kind == ModelKind::Team))
+            .cloned()
+            .ok_or_else(|| ApiError::field(field, "no team model is loaded")),
+    }
+}
+
+/// An optional integer in `lo..=hi`, else `default`.
+pub fn in_range<T: Copy + PartialOrd + std::fmt::Display>(field: &str, v: Option<T>, default: T, lo: T, hi: T) -> ApiResult<T> {
+    let x = v.unwrap_or(default);
+    if x < lo || x > hi {
+        return Err(ApiError::field(field, format!("{x} is out of range {lo}..={hi}")));
+    }
+    Ok(x)
+}
+
+/// An optional number in `(0, 1e6]`, else `default`.
+pub fn positive(field: &str, v: Option<f64>, default: f32) -> ApiResult<f32> {
+    match v {
+        None => Ok(default),
+        Some(x) if x.is_finite() && x > 0.0 && x <= 1e6 => Ok(x as f32),
+        Some(x) => Err(ApiError::field(field, format!("{x} must be a number above 0 and at most 1000000"))),
+    }
+}
+
+/// What `POST` on a job collection answers.
+#[derive(Serialize, ToSchema)]
+pub struct Accepted {
+    pub id: String,
+    pub status: JobStatus,
+    pub url: String,
+}
+
+/// Stores and queues a job under a fresh id; a full queue answers 429 and stores nothing.
+pub fn queue_job(s: &AppState, kind: JobKind, request: &serde_json::Value, job: impl FnOnce(String) -> Job) -> ApiResult<Accepted> {
+    if s.is_stopping() {
+        return Err(ApiError::Stopping);
+    }
+    let id = new_id(kind.id_prefix());
+    s.store.insert_job(&id, kind, request)?;
+    s.insert_live(&id);
+    if s.enqueue(job(id.clone())).is_err() {
+        s.remove_live(&id);
+        s.store.delete_job(&id)?;
+        return Err(ApiError::QueueFull {
+            kind: kind.as_str(),
+            capacity: s.queue(kind).capacity,
+        });
+    }
+    let collection = match kind {
+        JobKind::Mission => "missions",
+        JobKind::Evaluation => "evaluations",
+    };
+    Ok(Accepted {
+        url: format!("/api/{collection}/{id}"),
+        id,
+        status: JobStatus::Queued,
+    })
+}
+
+/// The row of job `id` of `kind`, or 404.
+pub fn job_row(s: &AppState, id: &str, kind: JobKind) -> ApiResult<JobRow> {
+    let id = checked_id(id)?;
+    match s.store.job(id)? {
+        Some(row) if row.kind == kind => Ok(row),
+        _ => Err(ApiError::NotFound(format!("no {} '{id}'", kind.as_str()))),
+    }
+}
+
+/// What cancelling a job answers.
+#[derive(Serialize, ToSchema)]
+pub struct Cancelled {
+    pub id: String,
+    /// The job's status now (`queued` or `running` until it stops at its next step).
+    pub status: JobStatus,
+    pub message: String,
+}
+
+/// Asks an unfinished job to stop (it ends `cancelled`); a finished one is left as it is.
+pub fn cancel_job(s: &AppState, id: &str, kind: JobKind) -> ApiResult<Cancelled> {
+    let row = job_row(s, id, kind)?;
+    let message = match s.live_job(&row.id) {
+        Some(live) if !row.status.is_finished() => {
+            live.cancel(CancelReason::User);
+            "cancelling: it stops at its next step"
+        }
+        _ => "already finished",
+    };
+    Ok(Cancelled {
+        id: row.id,
+        status: row.status,
+        message: message.into(),
+    })
+}
+
+/// Deletes a finished job and its files; an unfinished one must be cancelled first (409).
+pub fn delete_job(s: &AppState, id: &str, kind: JobKind) -> ApiResult<()> {
+    let row = job_row(s, id, kind)?;
+    if !row.status.is_finished() {
+        return Err(ApiError::Conflict(format!(
+            "the {} is {}: cancel it first",
+            kind.as_str(),
+            row.status.as_str()
+        )));
+    }
+    s.store.delete_job(&row.id)?;
+    for path in [s.store.recording_path(&row.id), s.store.steps_path(&row.id)] {
+        if let Ok(meta) = std::fs::metadata(&path)
+            && std::fs::remove_file(&path).is_ok()
+        {
+            s.release_disk(meta.len());
+        }
+    }
+    Ok(())
+}
+
+/// Paging of a list.
+#[derive(Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct ListQuery {
+    /// How many, newest first (default 50).
+    #[param(minimum = 1, maximum = 500)]
+    pub limit: Option<u32>,
+}
+
+impl ListQuery {
+    pub fn limit(&self) -> ApiResult<usize> {
+        Ok(in_range("limit", self.limit, 50, 1, 500)? as usize)
+    }
+}
+
+/// A JSON answer serialised by the caller (on the blocking pool, for large lists).
+pub fn json_bytes<T: Serialize>(value: &T) -> ApiResult<Response> {
+    let bytes = serde_json::to_vec(value).map_err(anyhow::Error::from)?;
+    Ok((StatusCode::OK, [(header::CONTENT_TYPE, "application/json")], bytes).into_response())
+}
+
+/// A PNG answer.
+pub fn png(bytes: Vec<u8>) -> Response {
+    (
+        [(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "max-age=3600")],
+        bytes,
+    )
+        .into_response()
+}

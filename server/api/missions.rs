@@ -1,0 +1,518 @@
+//! `/api/missions`: start one (validated into a [`MissionSpec`] before anything is
+//! stored), list, read, cancel and delete them, their live or replayed step stream (SSE,
+//! read from the step file in both cases, so a replay is the live stream byte for byte),
+//! their map and their Rerun recording.
+
+use std::convert::Infallible;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use axum::extract::State;
+use axum::http::{StatusCode, header};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use futures::Stream;
+use serde::{Deserialize, Serialize};
+use tokio::io::AsyncBufReadExt;
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::common::{
+    Accepted, Cancelled, ListQuery, MAX_SEED, cancel_job, checked_id, delete_job, find_model, in_range, job_row, json_bytes, png, positive,
+    queue_job,
+};
+use super::error::{ApiError, ApiResult, ErrorBody};
+use super::extract::{ApiJson, ApiPath, ApiQuery};
+use super::jobs::{Job, JobKind, JobStatus, LiveJob, MissionSpec, end_event};
+use super::params::{DatasetName, PolicyName, SplitName};
+use super::state::AppState;
+use super::store::JobRow;
+use super::workers::mission_map;
+use crate::brain::{FusionKind, LoadedModel, ModelKind};
+use crate::mission::{Comm, MissionSettings, Policy, Removal};
+use crate::world::Split;
+
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(start_mission, list_missions))
+        .routes(routes!(get_mission, delete_mission))
+        .routes(routes!(cancel_mission))
+        .routes(routes!(mission_events))
+        .routes(routes!(mission_recording))
+        .routes(routes!(mission_map_png))
+}
+
+/// `count` robots, chosen at random, leave at the start of step `step`.
+#[derive(Deserialize, ToSchema, Clone, Copy)]
+#[serde(deny_unknown_fields)]
+pub struct RemovalRequest {
+    #[schema(minimum = 0, maximum = 999)]
+    pub step: usize,
+    #[schema(minimum = 1, maximum = 1000)]
+    pub count: usize,
+}
+
+/// Start a mission. Every field is optional: the map defaults to one drawn from `seed`,
+/// everything else to the model's training settings.
+#[derive(Deserialize, ToSchema, Default)]
+#[serde(deny_unknown_fields)]
+pub struct MissionRequest {
+    /// Model name (default `mnist-star4`, else the first team model).
+    #[schema(max_length = 200)]
+    pub model: Option<String>,
+    /// Dataset (default: the model's).
+    pub dataset: Option<DatasetName>,
+    /// Default `test`.
+    pub split: Option<SplitName>,
+    /// Map index in the split (below its size); with neither `index` nor `map_id`, one is drawn from `seed`.
+    #[schema(minimum = 0, maximum = 1000000000)]
+    pub index: Option<usize>,
+    /// An uploaded map (`POST /api/maps`); not with `index`.
+    #[schema(pattern = "^[a-z0-9-]{1,64}$")]
+    pub map_id: Option<String>,
+    #[schema(minimum = 1, maximum = 1000)]
+    pub robots: Option<usize>,
+    /// At most the model's δ.
+    #[schema(minimum = 1, maximum = 1000)]
+    pub delta: Option<usize>,
+    #[schema(minimum = 1, maximum = 1000)]
+    pub horizon: Option<usize>,
+    /// Communication range in pixels.
+    #[schema(exclusive_minimum = 0, maximum = 1000000)]
+    pub range: Option<f64>,
+    /// Largest move per step in pixels.
+    #[schema(exclusive_minimum = 0, maximum = 1000000)]
+    pub speed: Option<f64>,
+    #[schema(minimum = 0, maximum = 9007199254740991_u64)]
+    pub seed: Option<u64>,
+    pub policy: Option<PolicyName>,
+    /// Each `step` below the horizon; fewer robots removed in all than the team has.
+    #[schema(max_items = 100)]
+    pub removals: Option<Vec<RemovalRequest>>,
+}
+
+fn team_model(s: &AppState, name: Option<&str>) -> ApiResult<Arc<LoadedModel>> {
+    let model = find_model(s, name, "model")?;
+    if model.card.kind != ModelKind::Team {
+        return Err(ApiError::field(
+            "model",
+            format!("'{}' is a centralized model: missions need a robot team", model.name),
+        ));
+    }
+    Ok(model)
+}
+
+fn checked_removals(r: &MissionRequest, robots: usize, horizon: usize) -> ApiResult<Vec<Removal>> {
+    let removals = r.removals.clone().unwrap_or_default();
+    if removals.len() > 100 {
+        return Err(ApiError::field("removals", "at most 100 removals"));
+    }
+    let mut removed = 0usize;
+    for (k, rm) in removals.iter().enumerate() {
+        in_range(&format!("removals[{k}].step"), Some(rm.step), 0, 0, 999)?;
+        in_range(&format!("removals[{k}].count"), Some(rm.count), 1, 1, 1000)?;
+        if rm.step >= horizon {
+            return Err(ApiError::field(
+                format!("removals[{k}].step"),
+                format!("{} is not below the horizon {horizon}", rm.step),
+            ));
+        }
+        removed += rm.count;
+    }
+    if removed >= robots {
+        return Err(ApiError::field(
+            "removals",
+            format!("removing {removed} of {robots} robots leaves none"),
+        ));
+    }
+    Ok(removals
+        .iter()
+        .map(|r| Removal {
+            step: r.step,
+            count: r.count,
+        })
+        .collect())
+}
+
+/// The map of a mission: a dataset index (checked against the dataset) or an uploaded map.
+fn checked_map(
+    s: &AppState,
+    r: &MissionRequest,
+    model: &LoadedModel,
+    seed: u64,
+) -> ApiResult<(String, Split, Option<usize>, Option<String>)> {
+    let team = &model.card.team;
+    let dataset = r
+        .dataset
+        .map(|d| d.as_str().to_string())
+        .unwrap_or_else(|| model.card.dataset.clone());
+    let split: Split = r.split.unwrap_or(SplitName::Test).into();
+    match (&r.map_id, r.index) {
+        (Some(_), Some(_)) => Err(ApiError::field("map_id", "give index or map_id, not both")),
+        (Some(id), None) => {
+            let id = checked_id(id).map_err(|_| ApiError::field("map_id", "unknown map"))?;
+            if !s.store.map_exists(id)? {
+                return Err(ApiError::field("map_id", format!("unknown map '{id}'")));
+            }
+            Ok((dataset, split, None, Some(id.to_string())))
+        }
+        (None, index) => {
+            let ds = s.dataset(&dataset, split).map_err(|e| ApiError::field("dataset", e))?;
+            let (w, h) = ds.map_size();
+            if [w, h] != team.map_size || ds.channels() != model.card.brain.as_ref().map(|b| b.channels).unwrap_or(0) {
+                return Err(ApiError::field(
+                    "dataset",
+                    format!(
+                        "model '{}' flies over {}×{} {} maps; {dataset} has {w}×{h}",
+                        model.name, team.map_size[0], team.map_size[1], model.card.dataset
+                    ),
+                ));
+            }
+            let index = index.unwrap_or_else(|| (crate::mix_seed(seed, 0xD1CE) % ds.len() as u64) as usize);
+            if index >= ds.len() {
+                return Err(ApiError::field(
+                    "index",
+                    format!("{index} is out of range: {dataset} {split} has {} maps", ds.len()),
+                ));
+            }
+            Ok((dataset, split, Some(index), None))
+        }
+    }
+}
+
+/// Validates a mission request into a spec (nothing is written).
+pub fn validate_mission(s: &AppState, r: &MissionRequest) -> ApiResult<(MissionSpec, Arc<LoadedModel>)> {
+    let model = team_model(s, r.model.as_deref())?;
+    let team = &model.card.team;
+    let robots = in_range("robots", r.robots, team.robots, 1, 1000)?;
+    let horizon = in_range("horizon", r.horizon, team.horizon, 1, 1000)?;
+    s.limits.check_job_size("horizon", (robots * horizon) as u64)?;
+    let delta = in_range("delta", r.delta, team.delta, 1, team.delta.max(1))?;
+    let range = positive("range", r.range, team.range)?;
+    let speed = positive("speed", r.speed, team.speed)?;
+    let seed = in_range("seed", r.seed, 0, 0, MAX_SEED)?;
+    let policy: Policy = r.policy.unwrap_or(PolicyName::Learned).into();
+    let removals = checked_removals(r, robots, horizon)?;
+    let (dataset, split, index, map_id) = checked_map(s, r, &model, seed)?;
+    let comm = match model.card.brain.as_ref().map(|b| b.fusion) {
+        Some(FusionKind::Complete) => Comm::Complete,
+        _ => Comm::Star,
+    };
+    let settings = MissionSettings {
+        robots,
+        horizon,
+        delta,
+        range,
+        speed,
+        view: team.view,
+        policy,
+        comm,
+        removals,
+        seed,
+    };
+    let spec = MissionSpec {
+        model: model.name.clone(),
+        dataset,
+        split,
+        index,
+        map_id,
+        settings,
+        class_names: model.card.classes.clone(),
+        map_size: team.map_size,
+    };
+    Ok((spec, model))
+}
+
+#[utoipa::path(post, path = "/api/missions", tag = "missions", request_body = MissionRequest,
+    responses(
+        (status = 202, description = "queued", body = Accepted),
+        (status = 400, description = "not one JSON value", body = ErrorBody),
+        (status = 401, description = "no or wrong token", body = ErrorBody),
+        (status = 413, description = "body over 8 MiB", body = ErrorBody),
+        (status = 415, description = "not application/json", body = ErrorBody),
+        (status = 422, description = "a field is wrong, or the job is over the size cap", body = ErrorBody),
+        (status = 429, description = "the mission queue is full", body = ErrorBody),
+        (status = 503, description = "shutting down", body = ErrorBody)))]
+pub async fn start_mission(
+    State(s): State<AppState>,
+    ApiJson(req): ApiJson<MissionRequest>,
+) -> ApiResult<(StatusCode, axum::Json<Accepted>)> {
+    let accepted = s
+        .blocking(move |s| {
+            let (spec, model) = validate_mission(s, &req)?;
+            let request = serde_json::to_value(&spec).map_err(anyhow::Error::from)?;
+            queue_job(s, JobKind::Mission, &request, |id| Job::Mission { id, spec, model })
+        })
+        .await?;
+    Ok((StatusCode::ACCEPTED, axum::Json(accepted)))
+}
+
+/// A mission as the API shows it.
+#[derive(Serialize, ToSchema)]
+pub struct MissionView {
+    pub id: String,
+    pub status: JobStatus,
+    pub error: Option<String>,
+    pub progress: f64,
+    /// Steps run so far (the replay has as many `step` events).
+    pub steps: usize,
+    #[schema(value_type = Object)]
+    pub spec: serde_json::Value,
+    #[schema(value_type = Option<Object>)]
+    pub result: Option<serde_json::Value>,
+    pub map_url: String,
+    pub events_url: String,
+    pub recording_url: String,
+    pub created: f64,
+    pub updated: f64,
+}
+
+fn mission_view(s: &AppState, row: JobRow) -> MissionView {
+    let live = s.live_job(&row.id).filter(|_| !row.status.is_finished());
+    let steps = live.as_ref().map(|l| l.steps()).unwrap_or(row.steps.max(0) as usize);
+    let progress = match (&live, row.status) {
+        (_, JobStatus::Done) => 1.0,
+        (Some(l), _) => l.progress(),
+        _ => row.progress,
+    };
+    let id = row.id.clone();
+    MissionView {
+        map_url: format!("/api/missions/{id}/map.png"),
+        events_url: format!("/api/missions/{id}/events"),
+        recording_url: format!("/api/missions/{id}/recording.rrd"),
+        id,
+        status: row.status,
+        error: row.error,
+        progress,
+        steps,
+        spec: row.request,
+        result: row.result,
+        created: row.created,
+        updated: row.updated,
+    }
+}
+
+#[utoipa::path(get, path = "/api/missions", tag = "missions", params(ListQuery),
+    responses(
+        (status = 200, body = [MissionView]),
+        (status = 400, description = "bad query string", body = ErrorBody),
+        (status = 401, body = ErrorBody),
+        (status = 422, description = "limit out of range", body = ErrorBody)))]
+pub async fn list_missions(State(s): State<AppState>, ApiQuery(q): ApiQuery<ListQuery>) -> ApiResult<Response> {
+    let limit = q.limit()?;
+    s.blocking(move |s| {
+        let rows = s.store.jobs(JobKind::Mission, limit)?;
+        json_bytes(&rows.into_iter().map(|r| mission_view(s, r)).collect::<Vec<_>>())
+    })
+    .await
+}
+
+#[utoipa::path(get, path = "/api/missions/{id}", tag = "missions", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$")),
+    responses((status = 200, body = MissionView), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn get_mission(State(s): State<AppState>, ApiPath(id): ApiPath<String>) -> ApiResult<axum::Json<MissionView>> {
+    s.blocking(move |s| Ok(axum::Json(mission_view(s, job_row(s, &id, JobKind::Mission)?))))
+        .await
+}
+
+#[utoipa::path(delete, path = "/api/missions/{id}", tag = "missions", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$")),
+    responses(
+        (status = 204, description = "deleted with its recording and step log"),
+        (status = 401, body = ErrorBody),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "still queued or running: cancel it first", body = ErrorBody)))]
+pub async fn delete_mission(State(s): State<AppState>, ApiPath(id): ApiPath<String>) -> ApiResult<StatusCode> {
+    s.blocking(move |s| delete_job(s, &id, JobKind::Mission)).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[utoipa::path(post, path = "/api/missions/{id}/cancel", tag = "missions", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$")),
+    responses((status = 200, body = Cancelled), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn cancel_mission(State(s): State<AppState>, ApiPath(id): ApiPath<String>) -> ApiResult<axum::Json<Cancelled>> {
+    s.blocking(move |s| Ok(axum::Json(cancel_job(s, &id, JobKind::Mission)?))).await
+}
+
+#[utoipa::path(get, path = "/api/missions/{id}/map.png", tag = "missions", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$")),
+    responses(
+        (status = 200, content_type = "image/png", body = Vec<u8>),
+        (status = 401, body = ErrorBody),
+        (status = 404, body = ErrorBody)))]
+pub async fn mission_map_png(State(s): State<AppState>, ApiPath(id): ApiPath<String>) -> ApiResult<Response> {
+    s.blocking(move |s| {
+        let row = job_row(s, &id, JobKind::Mission)?;
+        let spec: MissionSpec = serde_json::from_value(row.request).map_err(anyhow::Error::from)?;
+        let (map, _) = mission_map(s, &spec).map_err(|e| ApiError::NotFound(format!("{e:#}")))?;
+        Ok(png(map.to_png()))
+    })
+    .await
+}
+
+#[utoipa::path(get, path = "/api/missions/{id}/recording.rrd", tag = "missions", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$")),
+    responses(
+        (status = 200, content_type = "application/octet-stream", body = Vec<u8>, description = "the Rerun recording"),
+        (status = 401, body = ErrorBody),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "still running: the recording is not finished", body = ErrorBody),
+        (status = 410, description = "evicted by the disk quota, or lost in a crash", body = ErrorBody)))]
+pub async fn mission_recording(State(s): State<AppState>, ApiPath(id): ApiPath<String>) -> ApiResult<Response> {
+    let (row, path) = s
+        .blocking(move |s| {
+            let row = job_row(s, &id, JobKind::Mission)?;
+            let path = s.store.recording_path(&row.id);
+            Ok((row, path))
+        })
+        .await?;
+    if !row.status.is_finished() {
+        return Err(ApiError::Conflict(
+            "the mission is still running; its recording is not finished".into(),
+        ));
+    }
+    let bytes = tokio::fs::read(&path)
+        .await
+        .map_err(|_| ApiError::Gone("this mission's recording is gone (evicted by the disk quota, or never finished)".into()))?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/octet-stream".to_string()),
+            (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{}.rrd\"", row.id)),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+#[utoipa::path(get, path = "/api/missions/{id}/events", tag = "missions", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$")),
+    responses(
+        (status = 200, content_type = "text/event-stream", body = MissionEvent, description = "`step` events from step 0, then one `end` event"),
+        (status = 401, body = ErrorBody),
+        (status = 404, body = ErrorBody),
+        (status = 410, description = "the step log was evicted by the disk quota", body = ErrorBody)))]
+pub async fn mission_events(
+    State(s): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
+    let feed = s.blocking(move |s| StepFeed::open(s, &id)).await?;
+    let stream = futures::stream::unfold(feed, |mut feed| async move {
+        let event = feed.next_event().await?;
+        Some((Ok(event), feed))
+    });
+    Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
+}
+
+/// The kinds of event in a mission's stream.
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum MissionEventName {
+    Step,
+    End,
+}
+
+impl MissionEventName {
+    fn event(self, data: &str) -> Event {
+        let name = match self {
+            MissionEventName::Step => "step",
+            MissionEventName::End => "end",
+        };
+        Event::default().event(name).data(data)
+    }
+}
+
+/// One Server-Sent Event of a mission: `step` (data: the step as JSON — positions, links,
+/// stars, goals, beliefs) or, last, `end` (data: `{status, error, result}`).
+#[derive(Serialize, ToSchema)]
+pub struct MissionEvent {
+    pub event: MissionEventName,
+    /// JSON text.
+    pub data: String,
+}
+
+type StepLines = tokio::io::Lines<tokio::io::BufReader<tokio::fs::File>>;
+
+/// A mission's event stream: the step file's lines as `step` events — waiting for each
+/// new one while the mission runs — then the `end` event.
+struct StepFeed {
+    path: PathBuf,
+    lines: Option<StepLines>,
+    sent: usize,
+    /// Set while the mission runs.
+    live: Option<(Arc<LiveJob>, tokio::sync::watch::Receiver<usize>)>,
+    /// The end event of a finished mission.
+    stored_end: String,
+    finished: bool,
+}
+
+impl StepFeed {
+    fn open(s: &AppState, id: &str) -> ApiResult<Self> {
+        let mut row = job_row(s, id, JobKind::Mission)?;
+        let live = s.live_job(&row.id);
+        if live.is_none() && !row.status.is_finished() {
+            // It ended between the two reads: its row has its end now.
+            row = job_row(s, id, JobKind::Mission)?;
+        }
+        let path = s.store.steps_path(&row.id);
+        if live.is_none() && row.steps > 0 && !path.exists() {
+            return Err(ApiError::Gone("this mission's step log was evicted by the disk quota".into()));
+        }
+        Ok(Self {
+            path,
+            lines: None,
+            sent: 0,
+            live: live.map(|l| {
+                let rx = l.tx.subscribe();
+                (l, rx)
+            }),
+            stored_end: end_event(row.status, row.error.as_deref(), row.result.as_ref()),
+            finished: false,
+        })
+    }
+
+    async fn next_line(&mut self) -> Option<String> {
+        if self.lines.is_none() {
+            let file = tokio::fs::File::open(&self.path).await.ok()?;
+            self.lines = Some(tokio::io::BufReader::new(file).lines());
+        }
+        self.lines.as_mut()?.next_line().await.ok().flatten()
+    }
+
+    fn end(&mut self, data: String) -> Option<Event> {
+        self.finished = true;
+        Some(MissionEventName::End.event(&data))
+    }
+
+    async fn next_event(&mut self) -> Option<Event> {
+        if self.finished {
+            return None;
+        }
+        if self.live.is_none() {
+            return match self.next_line().await {
+                Some(line) => Some(MissionEventName::Step.event(&line)),
+                None => {
+                    let end = std::mem::take(&mut self.stored_end);
+                    self.end(end)
+                }
+            };
+        }
+        loop {
+            let (live, written, done) = {
+                let (live, rx) = self.live.as_mut()?;
+                rx.borrow_and_update();
+                (live.clone(), live.steps(), live.is_done())
+            };
+            if self.sent < written {
+                if let Some(line) = self.next_line().await {
+                    self.sent += 1;
+                    return Some(MissionEventName::Step.event(&line));
+                }
+                // Counted but not readable yet: look again shortly.
+                tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+                continue;
+            }
+            if done {
+                return self.end(live.end().unwrap_or_default());
+            }
+            let (_, rx) = self.live.as_mut()?;
+            if rx.changed().await.is_err() {
+                return self.end(end_event(JobStatus::Failed, Some("stopped"), None));
+            }
+        }
+    }
+}
