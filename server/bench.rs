@@ -21,11 +21,7 @@ use crate::world::{Dataset, DatasetSpec, MapImage, MnistDataset, SensedMap, Spli
 /// that earlier sections freed back to the kernel (the binary keeps freed memory, see
 /// [`crate::keep_freed_memory`]), so each section's peak is its own.
 fn reset_peak() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only returns free heap pages to the kernel.
-    unsafe {
-        libc::malloc_trim(0);
-    }
+    crate::release_freed_memory();
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 

@@ -31,6 +31,17 @@ pub fn keep_freed_memory() {
     }
 }
 
+/// Hands the heap's free pages back to the kernel: what [`keep_freed_memory`] keeps during
+/// a run, released once it is over (a finished job, a bench section), so resident memory is
+/// what is still in use.
+pub fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns free heap pages to the kernel.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 /// Keeps each matrix multiply on the thread that calls it. gemm (burn-flex's matmul) splits
 /// a product over rayon's threads from 48·48·256 multiply-adds, with a barrier per depth
 /// block; at our sizes (≤ ~1,300 rows × 512) that costs more than it gains, and it competes

@@ -76,6 +76,16 @@ struct ServeArgs {
     /// (repeat it, or MAPSWARM_ALLOWED_HOSTS=a,b); `*` for any. Guards against DNS rebinding.
     #[arg(long = "allowed-host", env = "MAPSWARM_ALLOWED_HOSTS", value_delimiter = ',')]
     allowed_hosts: Vec<String>,
+    /// Port of the live Rerun gRPC proxy every running mission streams into (bound on the
+    /// --bind address): `rerun --connect rerun+http://HOST:PORT/proxy`.
+    #[arg(long, default_value_t = 9876)]
+    rerun_port: u16,
+    /// No live proxy (the .rrd recordings stay).
+    #[arg(long)]
+    no_rerun_live: bool,
+    /// MiB of history the live proxy keeps for viewers that connect late.
+    #[arg(long, default_value_t = 512)]
+    rerun_memory_mb: u64,
     /// A browser origin (`https://lab.example`) allowed to call the API (CORS; repeat it).
     #[arg(long = "cors-origin")]
     cors_origins: Vec<String>,
@@ -89,6 +99,11 @@ impl ServeArgs {
             allowed_hosts: self.allowed_hosts,
             cors_origins: self.cors_origins,
         };
+        state.live = (!self.no_rerun_live).then(|| mapswarm::api::LiveOptions {
+            bind: std::net::SocketAddr::from(([127, 0, 0, 1], self.rerun_port)),
+            memory_limit: self.rerun_memory_mb.saturating_mul(1 << 20),
+            cors_origins: state.security.cors_origins.clone(),
+        });
         state.workers = self.workers.max(1);
         state.eval_workers = self.eval_workers.max(1);
         state.limits = mapswarm::api::Limits {
@@ -506,12 +521,22 @@ fn main() -> anyhow::Result<()> {
             s.removals = removals;
             let grid = card.brain.as_ref().expect("team").goal_grid;
             let mut recorder = match &a.record {
-                Some(p) => Some(mapswarm::record::Recorder::create(
-                    p,
-                    &format!("cli-{}", a.index),
-                    &sample.image,
-                    Some(sample.label),
-                )?),
+                Some(p) => {
+                    let header = mapswarm::record::MissionHeader {
+                        id: format!("cli-{}", a.index),
+                        model: model.name.clone(),
+                        map: format!("{} {} #{}", a.dataset, a.split, a.index),
+                        settings: s.clone(),
+                        class_names: card.classes.clone(),
+                    };
+                    Some(mapswarm::record::Recorder::create(
+                        p,
+                        &header,
+                        &sample.image,
+                        Some(sample.label),
+                        None,
+                    )?)
+                }
                 None => None,
             };
             let mut record_err = None;

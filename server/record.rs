@@ -1,18 +1,46 @@
-//! The Step stream as a Rerun recording (`.rrd`), and Rerun's own decoder reading one back.
+//! The Step stream as a Rerun recording (`.rrd`, and live to the service's gRPC proxy), and
+//! Rerun's own decoder reading one back.
 //!
-//! Schema (DESIGN.md): timeline `step`; `map` (static image), `robots` (points, labels,
-//! colours), `robots/footprints` (boxes), `links` (the capped graph, one strip per link),
-//! `stars` (each link coloured by the robot that listens — its star), `goals` (points),
-//! `trails` (line strips), `beliefs/<i>` (bar charts), `team/belief` (bar chart),
-//! `team/correct` (scalar 0/1).
+//! Schema (DESIGN.md "Recording schema"): timeline `step`. Everything drawn in map pixels
+//! is under `world/`, the map's own 2D space, so the viewer draws it over the map:
+//! `world/map` (static image, drawn first), `world/robots` (points labelled `r<i>`, one
+//! colour each), `world/robots/footprints` (each robot's view square), `world/links` (the
+//! capped graph, thin; lines in screen points so that they read the same on a 28 px digit
+//! and a 1024 px campus), `world/stars` (each link in the colour of the robot that listens:
+//! its star, labelled), `world/goals`, `world/trails`. Beliefs stay readable at 80 robots:
+//! `beliefs/team` (one bar chart) and `beliefs/robots` (one `robot × class` tensor). Over
+//! the timeline: `team/correct` (0/1), `team/robot_accuracy` (share of robots right),
+//! `class/truth` and `class/prediction`. `mission/settings` is a markdown table of the
+//! mission's settings, and a blueprint lays it all out (one map view, the belief views
+//! and the series beside it).
 
 use std::collections::BTreeSet;
 use std::path::Path;
+use std::time::Duration;
 
 use anyhow::Context;
 
-use crate::mission::{Step, argmax, team_belief};
+use crate::mission::{MissionSettings, Step, argmax, team_belief};
 use crate::world::MapImage;
+
+/// Entity paths of a recording.
+pub mod entity {
+    pub const WORLD: &str = "world";
+    pub const MAP: &str = "world/map";
+    pub const ROBOTS: &str = "world/robots";
+    pub const FOOTPRINTS: &str = "world/robots/footprints";
+    pub const LINKS: &str = "world/links";
+    pub const STARS: &str = "world/stars";
+    pub const GOALS: &str = "world/goals";
+    pub const TRAILS: &str = "world/trails";
+    pub const TEAM_BELIEF: &str = "beliefs/team";
+    pub const ROBOT_BELIEFS: &str = "beliefs/robots";
+    pub const TEAM_CORRECT: &str = "team/correct";
+    pub const ROBOT_ACCURACY: &str = "team/robot_accuracy";
+    pub const TRUTH: &str = "class/truth";
+    pub const PREDICTION: &str = "class/prediction";
+    pub const SETTINGS: &str = "mission/settings";
+}
 
 /// A distinct colour per robot (golden-angle hues).
 pub fn robot_colour(i: usize) -> [u8; 3] {
@@ -32,54 +60,160 @@ pub fn robot_colour(i: usize) -> [u8; 3] {
     [((r + m) * 255.0) as u8, ((g + m) * 255.0) as u8, ((b + m) * 255.0) as u8]
 }
 
-/// Writes one mission into an `.rrd` file as its steps arrive.
+/// What a recording says about its mission: its name and its settings document.
+#[derive(Clone, Debug)]
+pub struct MissionHeader {
+    /// The recording id (the mission id).
+    pub id: String,
+    pub model: String,
+    /// e.g. `mnist test #3`, or `uploaded map map-…`.
+    pub map: String,
+    pub settings: MissionSettings,
+    pub class_names: Vec<String>,
+}
+
+impl MissionHeader {
+    fn settings_markdown(&self) -> String {
+        let s = &self.settings;
+        let rows = [
+            ("mission", self.id.clone()),
+            ("model", self.model.clone()),
+            ("map", self.map.clone()),
+            ("robots N", s.robots.to_string()),
+            ("δ (most neighbours)", s.delta.to_string()),
+            ("horizon T", s.horizon.to_string()),
+            ("range (px)", s.range.to_string()),
+            ("speed (px/step)", s.speed.to_string()),
+            ("view (px)", s.view.size.to_string()),
+            ("seed", s.seed.to_string()),
+            ("policy", format!("{:?}", s.policy).to_lowercase()),
+            ("communication", format!("{:?}", s.comm).to_lowercase()),
+            ("removals", format!("{:?}", s.removals)),
+        ];
+        let mut md = format!("**Mission {}**\n\n| setting | value |\n|---|---|\n", self.id);
+        for (k, v) in rows {
+            md.push_str(&format!("| {k} | {v} |\n"));
+        }
+        md
+    }
+}
+
+/// The viewer's layout: the map with everything on it, and beside it the beliefs, the
+/// series over the steps and the settings.
+fn blueprint() -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{BarChartView, Blueprint, Horizontal, Spatial2DView, TensorView, TextDocumentView, TimeSeriesView, Vertical};
+    Blueprint::new(
+        Horizontal::new([
+            Spatial2DView::new("Mission").with_origin(entity::WORLD).into(),
+            Vertical::new([
+                BarChartView::new("Team belief").with_origin(entity::TEAM_BELIEF).into(),
+                TensorView::new("Every robot's belief").with_origin(entity::ROBOT_BELIEFS).into(),
+                TimeSeriesView::new("Team correct, robots right").with_origin("team").into(),
+                TimeSeriesView::new("True and predicted class").with_origin("class").into(),
+                TextDocumentView::new("Settings").with_origin(entity::SETTINGS).into(),
+            ])
+            .into(),
+        ])
+        .with_column_shares([2.0, 1.0]),
+    )
+}
+
+/// The blueprint's messages, made once and sent again into every recording: making them
+/// allocates a temporary in-memory recording in the Rerun SDK that is never freed (~0.1 MB
+/// each time, measured), so a server that made them per mission grew with every mission.
+/// The layout is the same for every mission, so one blueprint id serves them all.
+fn blueprint_messages() -> anyhow::Result<&'static [re_log_types::LogMsg]> {
+    static MESSAGES: std::sync::OnceLock<Vec<re_log_types::LogMsg>> = std::sync::OnceLock::new();
+    if let Some(m) = MESSAGES.get() {
+        return Ok(m);
+    }
+    let (rec, storage) = rerun::RecordingStreamBuilder::new("mapswarm").memory()?;
+    blueprint().send(
+        &rec,
+        rerun::blueprint::BlueprintActivation {
+            make_active: true,
+            make_default: true,
+        },
+    )?;
+    rec.flush_blocking()?;
+    let blueprint_only: Vec<re_log_types::LogMsg> = storage.take().into_iter().filter(|m| !m.store_id().is_recording()).collect();
+    Ok(MESSAGES.get_or_init(|| blueprint_only))
+}
+
+/// Writes one mission into an `.rrd` file — and, when given a proxy URL, streams it live
+/// to that Rerun gRPC proxy as the same recording — as its steps arrive.
 pub struct Recorder {
     rec: rerun::RecordingStream,
+    live: bool,
     trails: Vec<Vec<[f32; 2]>>,
     truth: Option<usize>,
 }
 
 impl Recorder {
-    pub fn create(path: &Path, mission_id: &str, map: &MapImage, truth: Option<usize>) -> anyhow::Result<Self> {
-        let rec = rerun::RecordingStreamBuilder::new("mapswarm")
-            .recording_id(mission_id)
-            .save(path)
-            .with_context(|| format!("creating {}", path.display()))?;
-        rec.log_static("map", &rerun::EncodedImage::from_file_contents(map.to_png()))?;
+    pub fn create(path: &Path, header: &MissionHeader, map: &MapImage, truth: Option<usize>, live: Option<&str>) -> anyhow::Result<Self> {
+        let file = rerun::sink::FileSink::new(path).with_context(|| format!("creating {}", path.display()))?;
+        let builder = rerun::RecordingStreamBuilder::new("mapswarm").recording_id(header.id.as_str());
+        let rec = match live {
+            Some(url) => {
+                let uri: re_uri::ProxyUri = url.parse().with_context(|| format!("the live proxy URL {url}"))?;
+                builder.set_sinks((file, rerun::sink::GrpcSink::new(uri)))?
+            }
+            None => builder.set_sinks((file,))?,
+        };
+        for msg in blueprint_messages()? {
+            rec.record_msg(msg.clone());
+        }
+        rec.send_recording_name(format!("{} · {} · {} robots", header.model, header.map, header.settings.robots))?;
+        rec.log_static(
+            entity::SETTINGS,
+            &rerun::TextDocument::new(header.settings_markdown()).with_media_type(rerun::MediaType::markdown()),
+        )?;
+        rec.log_static(
+            entity::MAP,
+            &rerun::EncodedImage::from_file_contents(map.to_png()).with_draw_order(-10.0),
+        )?;
         Ok(Self {
             rec,
+            live: live.is_some(),
             trails: Vec::new(),
             truth,
         })
     }
 
     pub fn step(&mut self, step: &Step) -> anyhow::Result<()> {
-        let rec = &self.rec;
-        rec.set_time_sequence("step", step.t as i64);
+        self.rec.set_time_sequence("step", step.t as i64);
         let n = step.positions.len();
         if self.trails.len() != n {
             self.trails = vec![Vec::new(); n];
         }
         let live: Vec<usize> = (0..n).filter(|&i| step.active[i]).collect();
-        let colours: Vec<rerun::Color> = live
-            .iter()
-            .map(|&i| {
-                let [r, g, b] = robot_colour(i);
-                rerun::Color::from_rgb(r, g, b)
-            })
-            .collect();
+        for &i in &live {
+            self.trails[i].push(step.positions[i]);
+        }
+        self.log_world(step, &live)?;
+        self.log_beliefs(step, &live)
+    }
+
+    /// Robots, footprints, links, stars, goals and trails, in map pixels under `world/`.
+    fn log_world(&self, step: &Step, live: &[usize]) -> anyhow::Result<()> {
+        let rec = &self.rec;
+        let colour = |i: usize| {
+            let [r, g, b] = robot_colour(i);
+            rerun::Color::from_rgb(r, g, b)
+        };
+        let colours: Vec<rerun::Color> = live.iter().map(|&i| colour(i)).collect();
+        let side = step.view as f32;
         let pts: Vec<(f32, f32)> = live.iter().map(|&i| (step.positions[i][0], step.positions[i][1])).collect();
         rec.log(
-            "robots",
+            entity::ROBOTS,
             &rerun::Points2D::new(pts.clone())
                 .with_colors(colours.clone())
                 .with_labels(live.iter().map(|i| format!("r{i}")))
-                .with_radii([(step.view as f32 / 8.0).max(0.5)]),
+                .with_radii([(side / 4.0).max(0.5)]),
         )?;
-        let side = step.view as f32;
         rec.log(
-            "robots/footprints",
-            &rerun::Boxes2D::from_centers_and_sizes(pts.clone(), std::iter::repeat_n((side, side), pts.len())).with_colors(colours.clone()),
+            entity::FOOTPRINTS,
+            &rerun::Boxes2D::from_centers_and_sizes(pts, std::iter::repeat_n((side, side), live.len())).with_colors(colours.clone()),
         )?;
         let segs: Vec<Vec<(f32, f32)>> = step
             .links
@@ -92,73 +226,104 @@ impl Recorder {
             })
             .collect();
         rec.log(
-            "links",
-            &rerun::LineStrips2D::new(segs.clone()).with_radii([(side / 16.0).max(0.1)]),
+            entity::LINKS,
+            &rerun::LineStrips2D::new(segs.clone())
+                .with_radii([rerun::components::Radius::new_ui_points(0.75)])
+                .with_colors([rerun::Color::from_unmultiplied_rgba(220, 220, 220, 110)]),
         )?;
-        let star_colours: Vec<rerun::Color> = step
-            .links
-            .iter()
-            .map(|[_, to]| {
-                let [r, g, b] = robot_colour(*to);
-                rerun::Color::from_rgb(r, g, b)
-            })
-            .collect();
         rec.log(
-            "stars",
+            entity::STARS,
             &rerun::LineStrips2D::new(segs)
-                .with_colors(star_colours)
+                .with_colors(step.links.iter().map(|[_, to]| colour(*to)))
+                .with_radii([rerun::components::Radius::new_ui_points(1.5)])
                 .with_labels(step.links.iter().map(|[_, to]| format!("S{} of r{to}", step.stars[*to].len()))),
         )?;
         let goals: Vec<(f32, f32)> = live.iter().map(|&i| (step.goals[i][0], step.goals[i][1])).collect();
         rec.log(
-            "goals",
+            entity::GOALS,
             &rerun::Points2D::new(goals)
                 .with_colors(colours.clone())
-                .with_radii([(side / 5.0).max(0.5)]),
+                .with_radii([(side / 6.0).max(0.4)]),
         )?;
-        for &i in &live {
-            self.trails[i].push(step.positions[i]);
-        }
         let trails: Vec<Vec<(f32, f32)>> = live
             .iter()
             .map(|&i| self.trails[i].iter().map(|p| (p[0], p[1])).collect())
             .collect();
-        rec.log("trails", &rerun::LineStrips2D::new(trails).with_colors(colours))?;
-        for &i in &live {
-            if !step.beliefs[i].is_empty() {
-                rec.log(format!("beliefs/{i}"), &rerun::BarChart::new(step.beliefs[i].clone()))?;
-            }
-        }
+        rec.log(
+            entity::TRAILS,
+            &rerun::LineStrips2D::new(trails)
+                .with_colors(colours)
+                .with_radii([rerun::components::Radius::new_ui_points(1.0)]),
+        )?;
+        Ok(())
+    }
+
+    /// The team's belief, every robot's as one tensor, and the series over the steps.
+    fn log_beliefs(&self, step: &Step, live: &[usize]) -> anyhow::Result<()> {
+        let rec = &self.rec;
         let team = team_belief(&step.beliefs, &step.active);
-        if !team.is_empty() {
-            rec.log("team/belief", &rerun::BarChart::new(team.clone()))?;
-            if let Some(truth) = self.truth {
-                rec.log(
-                    "team/correct",
-                    &rerun::Scalars::single(if argmax(&team) == truth { 1.0 } else { 0.0 }),
-                )?;
-            }
+        if team.is_empty() {
+            return Ok(());
+        }
+        let classes = team.len();
+        rec.log(entity::TEAM_BELIEF, &rerun::BarChart::new(team.clone()))?;
+        let mut all = Vec::with_capacity(step.beliefs.len() * classes);
+        for q in &step.beliefs {
+            // A removed robot's row stays, empty (zeros), so rows keep their robot ids.
+            all.extend((0..classes).map(|c| q.get(c).copied().unwrap_or(0.0)));
+        }
+        let tensor = rerun::datatypes::TensorData::new(
+            vec![step.beliefs.len() as u64, classes as u64],
+            rerun::datatypes::TensorBuffer::F32(all.into()),
+        )
+        .with_dim_names(["robot", "class"]);
+        rec.log(entity::ROBOT_BELIEFS, &rerun::Tensor::new(tensor))?;
+        let prediction = argmax(&team);
+        rec.log(entity::PREDICTION, &rerun::Scalars::single(prediction as f64))?;
+        if let Some(truth) = self.truth {
+            rec.log(entity::TRUTH, &rerun::Scalars::single(truth as f64))?;
+            rec.log(
+                entity::TEAM_CORRECT,
+                &rerun::Scalars::single(if prediction == truth { 1.0 } else { 0.0 }),
+            )?;
+            let right = live
+                .iter()
+                .filter(|&&i| !step.beliefs[i].is_empty() && argmax(&step.beliefs[i]) == truth)
+                .count();
+            rec.log(
+                entity::ROBOT_ACCURACY,
+                &rerun::Scalars::single(right as f64 / live.len().max(1) as f64),
+            )?;
         }
         Ok(())
     }
 
-    /// Flushes everything to disk.
+    /// Flushes everything to disk (and to the live proxy, best effort: a proxy that is gone
+    /// never keeps the file from being finished).
     pub fn finish(self) -> anyhow::Result<()> {
-        self.rec
-            .flush_blocking()
-            .map_err(|e| anyhow::anyhow!("flushing the recording: {e}"))?;
-        Ok(())
+        let flushed = self.rec.flush_with_timeout(Duration::from_secs(10));
+        match flushed {
+            Err(e) if !self.live => Err(anyhow::anyhow!("flushing the recording: {e}")),
+            Err(e) => {
+                tracing::warn!("flushing a recording to the live proxy: {e}");
+                Ok(())
+            }
+            Ok(()) => Ok(()),
+        }
     }
 }
 
 /// What a recording holds, read back with Rerun's decoder.
 #[derive(Debug, Default, Clone, serde::Serialize)]
 pub struct RrdSummary {
+    /// Entities of the recording itself (the blueprint's are not counted).
     pub entities: BTreeSet<String>,
     /// Distinct values of the `step` timeline.
     pub steps: BTreeSet<i64>,
     pub chunks: usize,
     pub bytes: u64,
+    /// Whether a blueprint (the viewer's layout) came with it.
+    pub blueprint: bool,
 }
 
 /// Decodes an `.rrd` file.
@@ -171,8 +336,16 @@ pub fn read_rrd(path: &Path) -> anyhow::Result<RrdSummary> {
         ..Default::default()
     };
     for msg in re_log_encoding::Decoder::<re_log_types::LogMsg>::decode_eager(reader)? {
-        if let re_log_types::LogMsg::ArrowMsg(_, arrow) = msg? {
-            let chunk = re_chunk::Chunk::from_arrow_msg(&arrow)?;
+        summarize(&mut summary, &msg?)?;
+    }
+    Ok(summary)
+}
+
+/// Adds one decoded message to a summary.
+pub fn summarize(summary: &mut RrdSummary, msg: &re_log_types::LogMsg) -> anyhow::Result<()> {
+    match msg {
+        re_log_types::LogMsg::ArrowMsg(store, arrow) if store.is_recording() => {
+            let chunk = re_chunk::Chunk::from_arrow_msg(arrow)?;
             summary.chunks += 1;
             summary
                 .entities
@@ -183,6 +356,8 @@ pub fn read_rrd(path: &Path) -> anyhow::Result<RrdSummary> {
                 }
             }
         }
+        re_log_types::LogMsg::ArrowMsg(..) | re_log_types::LogMsg::BlueprintActivationCommand(_) => summary.blueprint = true,
+        _ => {}
     }
-    Ok(summary)
+    Ok(())
 }

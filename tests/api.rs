@@ -55,16 +55,15 @@ fn a_mission_streams_records_and_survives_a_restart() {
     std::fs::write(&rrd, &bytes).unwrap();
     let summary = mapswarm::record::read_rrd(&rrd).unwrap();
     for entity in [
-        "map",
-        "robots",
-        "robots/footprints",
-        "links",
-        "stars",
-        "goals",
-        "trails",
-        "beliefs/0",
-        "beliefs/9",
-        "team/belief",
+        "world/map",
+        "world/robots",
+        "world/robots/footprints",
+        "world/links",
+        "world/stars",
+        "world/goals",
+        "world/trails",
+        "beliefs/team",
+        "beliefs/robots",
         "team/correct",
     ] {
         assert!(summary.entities.contains(entity), "missing {entity}: {:?}", summary.entities);
@@ -307,7 +306,7 @@ fn a_full_queue_answers_429_and_a_cancelled_mission_stops() {
     // The cancelled mission's recording was still finished and is readable.
     let rrd = data.path().join("recordings").join(format!("{first}.rrd"));
     let summary = mapswarm::record::read_rrd(&rrd).unwrap();
-    assert!(summary.entities.contains("robots"));
+    assert!(summary.entities.contains("world/robots"));
     s.stop();
 }
 
@@ -382,7 +381,7 @@ fn an_80_robot_15_step_recording_stays_under_5_mb() {
     let summary = mapswarm::record::read_rrd(&path).unwrap();
     eprintln!("80 robots × 15 steps: {} bytes, {} chunks", summary.bytes, summary.chunks);
     assert!(summary.bytes < 5_000_000, "{} bytes", summary.bytes);
-    assert!(summary.entities.contains("beliefs/79"));
+    assert!(summary.entities.contains("beliefs/robots"));
     assert_eq!(summary.steps.len(), 15);
     s.stop();
 }
@@ -421,7 +420,7 @@ fn a_campus_model_mission_runs_in_the_service() {
     let img = image::load_from_memory(&png).unwrap();
     assert_eq!((img.width(), img.height()), (1024, 768));
     let summary = mapswarm::record::read_rrd(&data.path().join("recordings").join(format!("{id}.rrd"))).unwrap();
-    assert!(summary.entities.contains("robots/footprints"));
+    assert!(summary.entities.contains("world/robots/footprints"));
 
     let (code, acc) = post_json(
         &s,

@@ -85,7 +85,7 @@ fn a_mission_prints_beliefs_and_writes_a_recording() {
     assert_eq!(v["result"]["final_beliefs"].as_array().unwrap().len(), 10);
     assert_eq!(v["settings"]["robots"], 10);
     let summary = mapswarm::record::read_rrd(&rrd).unwrap();
-    assert!(summary.entities.contains("beliefs/9"));
+    assert!(summary.entities.contains("beliefs/robots"));
     assert_eq!(summary.steps.len(), 12);
     // The same seed gives the same mission.
     let again = mapswarm(&base);

@@ -42,6 +42,13 @@ fn the_docker_cmd_serves_health_and_sigterm_stops_it_cleanly() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    // Read the server's log as it comes (an unread pipe would block the server once full).
+    let mut stderr = child.stderr.take().unwrap();
+    let log = std::thread::spawn(move || {
+        let mut text = String::new();
+        let _ = std::io::Read::read_to_string(&mut stderr, &mut text);
+        text
+    });
     let base = format!("http://127.0.0.1:{port}");
     wait_health(&base);
     let (code, body) = call(agent().get(&format!("{base}/")), None);
@@ -58,6 +65,7 @@ fn the_docker_cmd_serves_health_and_sigterm_stops_it_cleanly() {
         .unwrap()
         .to_string();
     std::thread::sleep(Duration::from_millis(1500));
+    let (_, before) = call(agent().get(&format!("{base}/api/missions/{id}")), None);
     let pid = child.id().to_string();
     assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
     let start = Instant::now();
@@ -69,9 +77,10 @@ fn the_docker_cmd_serves_health_and_sigterm_stops_it_cleanly() {
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(status.success(), "exit status {status}");
+    let log = log.join().unwrap();
     // The interrupted mission's recording is complete enough to decode.
     let summary = mapswarm::record::read_rrd(&data.path().join("recordings").join(format!("{id}.rrd"))).unwrap();
-    assert!(summary.entities.contains("robots"));
+    assert!(summary.entities.contains("world/robots"));
 
     // Restart: the mission is reported as interrupted, and its stored steps replay.
     let mut child = Command::new(env!("CARGO_BIN_EXE_mapswarm"))
@@ -89,7 +98,11 @@ fn the_docker_cmd_serves_health_and_sigterm_stops_it_cleanly() {
     assert_eq!(m["error"], "interrupted");
     let (_, events) = call(agent().get(&format!("{base}/api/missions/{id}/events")), None);
     let events = sse_events(&events);
-    assert!(events.iter().any(|(e, _)| e == "step"));
+    assert!(
+        events.iter().any(|(e, _)| e == "step"),
+        "no steps replayed; before SIGTERM: {}\nserver log:\n{log}",
+        before.chars().take(300).collect::<String>()
+    );
     assert_eq!(events.last().unwrap().0, "end");
     let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
     let _ = child.wait();

@@ -95,7 +95,11 @@ fn memory_no_longer_grows_with_each_finished_missions_step_log() {
     // mission's steps stayed in memory, so 100 of them added ~400 MB. The disk quota is
     // small, so the oldest recordings are evicted as they go.
     let data = tempfile::tempdir().unwrap();
-    let server = ServeProcess::start(data.path(), &["--workers", "2", "--queue", "200", "--disk-quota-mb", "64"]);
+    // The live proxy keeps its own capped history (measured apart); here it is off.
+    let server = ServeProcess::start(
+        data.path(),
+        &["--workers", "2", "--queue", "200", "--disk-quota-mb", "64", "--no-rerun-live"],
+    );
     let run = |n: usize| {
         let ids: Vec<String> = (0..n)
             .map(|k| {

@@ -186,6 +186,7 @@ async function openMission(id) {
   $('#play').textContent = 'Pause';
   const m = await api(`/api/missions/${id}`);
   state.mission = m;
+  showMissionLinks(m);
   state.classNames = m.spec.class_names || [];
   $('#mission-title').textContent = `Mission ${id} · ${m.spec.model} · ${m.spec.map_id ? 'uploaded map' : `${m.spec.dataset} ${m.spec.split} #${m.spec.index}`}`;
   setStatus(m.status);
@@ -204,6 +205,7 @@ async function openMission(id) {
       const end = JSON.parse(data);
       setStatus(end.status);
       state.mission = await api(`/api/missions/${id}`);
+      showMissionLinks(state.mission);
       state.follow = false;
       draw();
       if (state.playing && state.steps.length) startReplay();
@@ -213,6 +215,18 @@ async function openMission(id) {
 }
 
 function setStatus(s) { $('#mission-status').textContent = s; }
+
+// The Rerun web viewer this server hosts, opening a mission's recording.
+function viewerUrl(m) { return `/viewer/?url=${encodeURIComponent(location.origin + m.recording_url)}`; }
+
+function showMissionLinks(m) {
+  const done = m.status !== 'queued' && m.status !== 'running';
+  $('#mission-links').hidden = !done;
+  if (!done) return;
+  const rrd = $('#mission-rrd');
+  rrd.href = m.recording_url; rrd.dataset.download = m.recording_url; rrd.dataset.filename = `${m.id}.rrd`;
+  $('#mission-rerun').href = viewerUrl(m);
+}
 
 function sizeCanvas() {
   const c = $('#map-canvas');
@@ -360,7 +374,8 @@ async function loadMissions() {
     const res = r ? `${r.prediction_name}${r.truth_name !== null && r.truth_name !== undefined ? ` / ${r.truth_name} ${r.correct ? '✓' : '✗'}` : ''}` : '';
     const url = `${location.origin}${m.recording_url}`;
     const map = m.spec.map_id ? 'upload' : `${m.spec.dataset} #${m.spec.index}`;
-    const rec = m.status === 'done' || m.status === 'cancelled' ? `<a href="${m.recording_url}" data-download="${m.recording_url}" data-filename="${m.id}.rrd">.rrd</a> <code>rerun ${url}</code>` : '';
+    const rec = m.status === 'done' || m.status === 'cancelled' ? `<a href="${m.recording_url}" data-download="${m.recording_url}" data-filename="${m.id}.rrd">.rrd</a> ` +
+      `<a href="${viewerUrl(m)}" target="_blank" rel="noopener">Open in Rerun</a> <code>rerun ${url}</code>` : '';
     return `<tr><td>${m.id}</td><td>${m.spec.model}</td><td>${map}</td><td>${m.spec.settings.robots}</td><td>${m.status}</td><td>${res}</td><td>${rec}</td>` +
       `<td><button data-open="${m.id}">open</button></td></tr>`;
   }).join('');

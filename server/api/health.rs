@@ -3,6 +3,7 @@
 
 use axum::Json;
 use axum::extract::State;
+use axum::http::{HeaderMap, header};
 use serde::Serialize;
 use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
@@ -54,10 +55,28 @@ pub struct Health {
     pub disk_used: u64,
     pub disk_quota: u64,
     pub max_job_robot_steps: u64,
+    /// The live Rerun proxy every running mission streams into
+    /// (`rerun --connect <this>`), if it runs.
+    pub rerun_proxy: Option<String>,
+    /// The Rerun web viewer served here (`/viewer/?url=<recording URL>`).
+    pub viewer: String,
+}
+
+/// The proxy's URL as the caller reaches this server: the same host, the proxy's port.
+fn proxy_url(headers: &HeaderMap, port: u16) -> String {
+    let host = headers
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok())
+        .map(|h| match h.rsplit_once(':') {
+            Some((name, p)) if !name.is_empty() && p.bytes().all(|b| b.is_ascii_digit()) => name.to_string(),
+            _ => h.to_string(),
+        })
+        .unwrap_or_else(|| "127.0.0.1".into());
+    format!("rerun+http://{host}:{port}/proxy")
 }
 
 #[utoipa::path(get, path = "/api/health", tag = "service", responses((status = 200, body = Health)))]
-pub async fn health(State(s): State<AppState>) -> Json<Health> {
+pub async fn health(State(s): State<AppState>, headers: HeaderMap) -> Json<Health> {
     Json(Health {
         status: if s.is_stopping() {
             ServerStatus::Stopping
@@ -75,5 +94,7 @@ pub async fn health(State(s): State<AppState>) -> Json<Health> {
         disk_used: s.disk_used.load(std::sync::atomic::Ordering::Relaxed),
         disk_quota: s.limits.disk_quota_bytes,
         max_job_robot_steps: s.limits.max_job_robot_steps,
+        rerun_proxy: s.live_port.map(|port| proxy_url(&headers, port)),
+        viewer: "/viewer/".into(),
     })
 }

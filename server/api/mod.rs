@@ -14,6 +14,7 @@ mod evaluations;
 mod extract;
 mod health;
 mod jobs;
+mod live;
 mod maps;
 mod missions;
 mod models;
@@ -21,11 +22,13 @@ mod params;
 mod security;
 mod state;
 mod store;
+mod viewer;
 mod workers;
 
 pub use error::{ApiError, ErrorBody};
 pub use extract::MAX_BODY_BYTES;
 pub use jobs::{CancelReason, EvalSpec, JobKind, JobStatus, MissionOutcome, MissionSpec};
+pub use live::LiveOptions;
 pub use maps::MAX_MAP_SIDE;
 pub use state::{AppState, Limits, Security, StateOptions};
 pub use store::{JobRow, Store};
@@ -114,6 +117,7 @@ pub fn app(state: AppState) -> Router {
         .route("/style.css", get(|| async { asset("text/css; charset=utf-8", STYLE_CSS) }))
         .route("/api/openapi.json", doc_route)
         .merge(api)
+        .merge(viewer::router())
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(axum::middleware::from_fn_with_state(state.clone(), security::require_token))
@@ -166,6 +170,9 @@ pub async fn serve(o: ServeOptions) -> anyhow::Result<()> {
     let mut opts = o.state;
     if !addr.ip().is_unspecified() && !addr.ip().is_loopback() {
         opts.security.allowed_hosts.push(addr.ip().to_string());
+    }
+    if let Some(live) = opts.live.as_mut() {
+        live.bind.set_ip(addr.ip());
     }
     let state = tokio::task::spawn_blocking(move || start(&opts)).await??;
     tracing::info!(

@@ -113,7 +113,8 @@ fn is_json(resp: &Response) -> bool {
         .is_some_and(|v| v.starts_with("application/json"))
 }
 
-/// Security headers on every response; a router-made 404 or 405 (no JSON body) gets the
+/// Security headers on every response (a page with a policy of its own, the Rerun viewer,
+/// keeps it); a router-made 404 or 405 (no JSON body) gets the
 /// API's error body, keeping its `Allow` header.
 pub async fn harden_response(req: Request, next: Next) -> Response {
     let method = req.method().clone();
@@ -132,7 +133,9 @@ pub async fn harden_response(req: Request, next: Next) -> Response {
         }
     }
     let h = resp.headers_mut();
-    h.insert(header::CONTENT_SECURITY_POLICY, HeaderValue::from_static(CONTENT_SECURITY_POLICY));
+    if !h.contains_key(header::CONTENT_SECURITY_POLICY) {
+        h.insert(header::CONTENT_SECURITY_POLICY, HeaderValue::from_static(CONTENT_SECURITY_POLICY));
+    }
     h.insert(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"));
     h.insert(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY"));
     h.insert(header::REFERRER_POLICY, HeaderValue::from_static("no-referrer"));

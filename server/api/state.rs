@@ -13,6 +13,7 @@ use burn::prelude::Device;
 
 use super::error::{ApiError, ApiResult};
 use super::jobs::{Job, JobKind, LiveJob};
+use super::live::{LiveOptions, LiveProxy};
 use super::store::Store;
 use crate::brain::{LoadedModel, load_model};
 use crate::world::{Dataset, DatasetSpec, Split, WorldError, open_dataset};
@@ -82,6 +83,8 @@ pub struct StateOptions {
     /// Worker threads for evaluations.
     pub eval_workers: usize,
     pub limits: Limits,
+    /// The Rerun gRPC proxy running missions stream into (off: `None`).
+    pub live: Option<LiveOptions>,
 }
 
 impl StateOptions {
@@ -95,6 +98,7 @@ impl StateOptions {
             workers: 2,
             eval_workers: 1,
             limits: Limits::default(),
+            live: None,
         }
     }
 }
@@ -129,6 +133,11 @@ pub struct Inner {
     pub disk_used: AtomicU64,
     /// Decoded pixels of the uploads in progress.
     pub upload_pixels: Arc<tokio::sync::Semaphore>,
+    /// The live Rerun proxy, while it runs.
+    pub live_proxy: Mutex<Option<LiveProxy>>,
+    /// Where missions stream live (the proxy's URL on this machine), and its port.
+    pub live_url: Option<String>,
+    pub live_port: Option<u16>,
 }
 
 /// The state handlers share; cheap to clone.
@@ -182,6 +191,16 @@ impl AppState {
         let (mission_tx, mission_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
         let (eval_tx, eval_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
         let disk_used = AtomicU64::new(store.files_bytes());
+        let live_proxy = opts.live.as_ref().and_then(|o| match LiveProxy::start(o) {
+            Ok(p) => {
+                tracing::info!("missions stream live to {}", p.sdk_url);
+                Some(p)
+            }
+            Err(e) => {
+                tracing::warn!("no live Rerun proxy on {}: {e}", o.bind);
+                None
+            }
+        });
         let inner = Inner {
             store,
             models,
@@ -207,6 +226,9 @@ impl AppState {
             workers: Mutex::new(Vec::new()),
             disk_used,
             upload_pixels: Arc::new(tokio::sync::Semaphore::new(opts.limits.upload_pixel_budget.max(1) as usize)),
+            live_url: live_proxy.as_ref().map(|p| p.sdk_url.clone()),
+            live_port: live_proxy.as_ref().map(|p| p.port),
+            live_proxy: Mutex::new(live_proxy),
         };
         let receivers = QueueReceivers {
             missions: mission_rx,

@@ -18,7 +18,7 @@ use super::state::{AppState, StateOptions};
 use crate::brain::LoadedModel;
 use crate::eval::{EvalControl, run_eval};
 use crate::mission::{Step, run_one};
-use crate::record::Recorder;
+use crate::record::{MissionHeader, Recorder};
 use crate::world::MapImage;
 
 /// How long shutdown waits for running jobs to reach their next step.
@@ -80,6 +80,8 @@ fn finish_job(state: &AppState, id: &str, live: &LiveJob, status: JobStatus, res
     }
     live.finish(end_event(status, error, result));
     state.remove_live(id);
+    // A finished job holds no memory: what it freed goes back to the kernel too.
+    crate::release_freed_memory();
 }
 
 fn run_job(state: &AppState, job: Job) {
@@ -148,7 +150,8 @@ fn run_mission(state: &AppState, id: &str, spec: &MissionSpec, model: &LoadedMod
     let brain = model.brain().context("not a team model")?;
     let grid = model.card.brain.as_ref().context("team model card")?.goal_grid;
     let (map, truth) = mission_map(state, spec)?;
-    let mut recorder = Recorder::create(&state.store.recording_path(id), id, &map, truth)?;
+    let proxy = state.live_url.as_deref();
+    let mut recorder = Recorder::create(&state.store.recording_path(id), &mission_header(id, spec), &map, truth, proxy)?;
     let mut steps_file = std::io::BufWriter::new(std::fs::File::create(state.store.steps_path(id))?);
     let horizon = spec.settings.horizon.max(1);
     let mut io_error: Option<anyhow::Error> = None;
@@ -189,6 +192,21 @@ fn run_mission(state: &AppState, id: &str, spec: &MissionSpec, model: &LoadedMod
         result,
     };
     Ok(serde_json::to_value(&outcome)?)
+}
+
+/// What a mission's recording says about it.
+fn mission_header(id: &str, spec: &MissionSpec) -> MissionHeader {
+    let map = match (&spec.map_id, spec.index) {
+        (Some(map_id), _) => format!("uploaded map {map_id}"),
+        (None, index) => format!("{} {} #{}", spec.dataset, spec.split, index.unwrap_or(0)),
+    };
+    MissionHeader {
+        id: id.to_string(),
+        model: spec.model.clone(),
+        map,
+        settings: spec.settings.clone(),
+        class_names: spec.class_names.clone(),
+    }
 }
 
 fn run_evaluation(
@@ -282,7 +300,7 @@ fn rebuild_from_steps(state: &AppState, id: &str) -> anyhow::Result<usize> {
     let row = state.store.job(id)?.context("no such job")?;
     let spec: MissionSpec = serde_json::from_value(row.request)?;
     let (map, truth) = mission_map(state, &spec)?;
-    let mut recorder = Recorder::create(&state.store.recording_path(id), id, &map, truth)?;
+    let mut recorder = Recorder::create(&state.store.recording_path(id), &mission_header(id, &spec), &map, truth, None)?;
     for step in &steps {
         recorder.step(step)?;
     }
@@ -320,6 +338,9 @@ impl AppState {
         }
         if let Err(e) = self.store.interrupt_unfinished() {
             tracing::warn!("could not mark unfinished jobs: {e}");
+        }
+        if let Some(mut proxy) = self.live_proxy.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            proxy.stop();
         }
     }
 }

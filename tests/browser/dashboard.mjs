@@ -70,9 +70,13 @@ const starText = await page.textContent('#robot-star');
 if (!/^star S\d/.test(starText)) fail(`robot panel says '${starText}'`);
 await page.screenshot({ path: join(outDir, 'mission.png'), fullPage: true });
 
-// Missions list shows it with a recording link.
+// The mission view links its recording and the Rerun viewer.
+const rerunLink = await page.getAttribute('#mission-rerun', 'href');
+if (!/^\/viewer\/\?url=.*recording\.rrd$/.test(rerunLink)) fail(`Open in Rerun links to '${rerunLink}'`);
+// Missions list shows it with a recording link and an Open in Rerun link.
 await page.click('nav button[data-tab=missions]');
 await page.waitForSelector('#missions-table tbody tr a[href$=".rrd"]');
+await page.waitForSelector('#missions-table tbody tr a[href^="/viewer/?url="]');
 
 // An evaluation, drawn as a plot.
 await page.click('nav button[data-tab=evaluations]');

@@ -69,15 +69,21 @@ pub fn agent() -> ureq::Agent {
     ureq::AgentBuilder::new().timeout(Duration::from_secs(120)).build()
 }
 
-/// Any response, error statuses included, as (status, body text).
+/// Any response, error statuses included, as (status, body text) — all of the body (ureq's
+/// `into_string` stops at 10 MB; a long mission's replay is more).
 pub fn call(req: ureq::Request, body: Option<&str>) -> (u16, String) {
     let r = match body {
         Some(b) => req.set("content-type", "application/json").send_string(b),
         None => req.call(),
     };
+    let text = |resp: ureq::Response| {
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut resp.into_reader(), &mut bytes).expect("the body");
+        String::from_utf8_lossy(&bytes).into_owned()
+    };
     match r {
-        Ok(resp) => (resp.status(), resp.into_string().unwrap_or_default()),
-        Err(ureq::Error::Status(code, resp)) => (code, resp.into_string().unwrap_or_default()),
+        Ok(resp) => (resp.status(), text(resp)),
+        Err(ureq::Error::Status(code, resp)) => (code, text(resp)),
         Err(e) => panic!("transport error: {e}"),
     }
 }
@@ -187,6 +193,9 @@ impl ServeProcess {
             .map(|s| s.to_string())
             .collect();
         args.push(data.display().to_string());
+        if !extra.contains(&"--rerun-port") {
+            args.extend(["--rerun-port".to_string(), free_port().to_string()]);
+        }
         args.extend(extra.iter().map(|s| s.to_string()));
         let child = Self::spawn(&args);
         let base = format!("http://127.0.0.1:{port}");

@@ -12,7 +12,7 @@ data=$(mktemp -d)
 port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 MAPSWARM_ASSETS="$(cd ../.. && pwd)/assets" "$binary" serve --bind "127.0.0.1:$port" --data "$data" \
   --token schemathesis-token --workers 1 --eval-workers 1 --queue 4 \
-  --max-job-robot-steps 20000 --disk-quota-mb 256 2>"$data/server.log" &
+  --max-job-robot-steps 20000 --disk-quota-mb 256 --no-rerun-live 2>"$data/server.log" &
 server=$!
 trap 'kill -TERM $server 2>/dev/null || true; wait $server 2>/dev/null || true; rm -rf "$data"' EXIT
 for _ in $(seq 100); do

@@ -1,0 +1,62 @@
+// Opens a mission's recording in the Rerun web viewer the service hosts, in Debian's
+// headless Chromium (SwiftShader WebGL; the viewer takes 30–60 s to load there), and waits
+// until the robots' colours are on screen; then saves the screenshot.
+// Usage: node viewer.mjs VIEWER_URL OUT_PNG '[[r,g,b], …]'
+import { chromium } from 'playwright-core';
+import { mkdtempSync, writeFileSync } from 'node:fs';
+import { tmpdir } from 'node:os';
+import { join } from 'node:path';
+
+const [url, out, coloursJson] = process.argv.slice(2);
+const colours = JSON.parse(coloursJson);
+const fail = (msg) => { console.error(`FAIL: ${msg}`); process.exit(1); };
+
+const context = await chromium.launchPersistentContext(mkdtempSync(join(tmpdir(), 'mapswarm-viewer-')), {
+  executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
+  headless: true,
+  viewport: { width: 1400, height: 900 },
+  args: ['--headless', '--no-sandbox', '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist',
+         '--enable-webgl', '--no-first-run', '--disable-background-networking', '--disable-component-update', '--disable-sync'],
+});
+const page = context.pages()[0] || await context.newPage();
+const csp = [];
+// The page's own scripts must run; its web fonts come from the internet, which it cannot
+// reach from here anyway, so that refusal is expected.
+page.on('console', m => {
+  const t = m.text();
+  if (/Content Security Policy/i.test(t) && !/fonts\.googleapis\.com|fonts\.gstatic\.com/.test(t)) csp.push(t);
+});
+await page.goto(url);
+await page.waitForSelector('canvas', { timeout: 120_000 });
+
+// Pixels of the screenshot close to a robot's colour, counted in the page itself.
+const count = async (png) => page.evaluate(async ([b64, colours]) => {
+  const img = new Image();
+  img.src = `data:image/png;base64,${b64}`;
+  await img.decode();
+  const c = new OffscreenCanvas(img.width, img.height);
+  const ctx = c.getContext('2d');
+  ctx.drawImage(img, 0, 0);
+  const d = ctx.getImageData(0, 0, img.width, img.height).data;
+  let n = 0;
+  for (let i = 0; i < d.length; i += 4) {
+    if (colours.some(([r, g, b]) => Math.abs(d[i] - r) <= 6 && Math.abs(d[i + 1] - g) <= 6 && Math.abs(d[i + 2] - b) <= 6)) n++;
+  }
+  return n;
+}, [png.toString('base64'), colours]);
+
+const start = Date.now();
+let shot, pixels = 0;
+while (Date.now() - start < 150_000) {
+  await page.waitForTimeout(5_000);
+  shot = await page.screenshot();
+  pixels = await count(shot);
+  if (pixels > 200) break;
+}
+// A moment more for the rest of the layout, then the picture.
+await page.waitForTimeout(3_000);
+shot = await page.screenshot();
+writeFileSync(out, shot);
+await context.close();
+if (csp.length) fail(`CSP violations (${pixels} robot-coloured pixels): ${csp.join('; ')}`);
+console.log(`viewer: ${pixels} robot-coloured pixels after ${Math.round((Date.now() - start) / 1000)} s`);
