@@ -480,3 +480,43 @@ fn a_finished_mission_can_be_deleted_and_is_then_gone() {
     assert_eq!(std::fs::read_dir(data.path().join("recordings")).unwrap().count(), 0);
     s.stop();
 }
+
+fn peak_rss_kib(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let line = status.lines().find(|l| l.starts_with("VmHWM:")).unwrap();
+    line.split_whitespace().nth(1).unwrap().parse().unwrap()
+}
+
+#[test]
+fn concurrent_uploads_no_longer_decode_all_at_once_but_share_a_pixel_budget() {
+    // Four 4096×4096 maps at once: each decodes to ~50 MB of pixels and more while it is
+    // converted and stored. With a budget of one such map (17 Mpx), they take turns.
+    let data = tempfile::tempdir().unwrap();
+    let server = ServeProcess::start(data.path(), &["--upload-megapixels", "17", "--no-rerun-live"]);
+    let mut png = Vec::new();
+    image::DynamicImage::ImageRgb8(image::RgbImage::from_fn(4096, 4096, |x, y| {
+        image::Rgb([(x / 16) as u8, (y / 16) as u8, 90])
+    }))
+    .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+    .unwrap();
+    assert!(png.len() < 8 << 20, "{} bytes", png.len());
+    let before = peak_rss_kib(server.child.id());
+    let png = std::sync::Arc::new(png);
+    let uploads: Vec<_> = (0..4)
+        .map(|_| {
+            let (url, png) = (server.url("/api/maps"), png.clone());
+            std::thread::spawn(move || match agent().post(&url).set("content-type", "image/png").send_bytes(&png) {
+                Ok(r) => r.status(),
+                Err(ureq::Error::Status(c, _)) => c,
+                Err(e) => panic!("{e}"),
+            })
+        })
+        .collect();
+    for u in uploads {
+        assert_eq!(u.join().unwrap(), 201);
+    }
+    let peak = peak_rss_kib(server.child.id());
+    eprintln!("peak RSS {before} KiB before, {peak} KiB after 4 concurrent 16.8-Mpx uploads");
+    // Measured: +101 MB with the budget, +383 MB with it lifted (all four decoded at once).
+    assert!(peak < before + 200 * 1024, "peak {peak} KiB: the uploads were decoded together");
+}
