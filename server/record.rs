@@ -10,8 +10,9 @@
 //! its star, labelled), `world/goals`, `world/trails`. Beliefs stay readable at 80 robots:
 //! `beliefs/team` (one bar chart) and `beliefs/robots` (one `robot × class` tensor). Over
 //! the timeline: `team/correct` (0/1), `team/robot_accuracy` (share of robots right),
-//! `class/truth` and `class/prediction`. `mission/settings` is a markdown table of the
-//! mission's settings, and a blueprint lays it all out (one map view, the belief views
+//! `class/truth` and `class/prediction`. The mission's settings are the recording's
+//! properties (`mission`) and, as a markdown table, `mission/settings`; a blueprint lays it
+//! all out (one map view, the belief views
 //! and the series beside it).
 
 use std::collections::BTreeSet;
@@ -73,28 +74,44 @@ pub struct MissionHeader {
 }
 
 impl MissionHeader {
-    fn settings_markdown(&self) -> String {
+    /// (property name, label, value) of every setting.
+    fn settings(&self) -> [(&'static str, &'static str, String); 13] {
         let s = &self.settings;
-        let rows = [
-            ("mission", self.id.clone()),
-            ("model", self.model.clone()),
-            ("map", self.map.clone()),
-            ("robots N", s.robots.to_string()),
-            ("δ (most neighbours)", s.delta.to_string()),
-            ("horizon T", s.horizon.to_string()),
-            ("range (px)", s.range.to_string()),
-            ("speed (px/step)", s.speed.to_string()),
-            ("view (px)", s.view.size.to_string()),
-            ("seed", s.seed.to_string()),
-            ("policy", format!("{:?}", s.policy).to_lowercase()),
-            ("communication", format!("{:?}", s.comm).to_lowercase()),
-            ("removals", format!("{:?}", s.removals)),
-        ];
+        [
+            ("mission", "mission", self.id.clone()),
+            ("model", "model", self.model.clone()),
+            ("map", "map", self.map.clone()),
+            ("robots", "robots N", s.robots.to_string()),
+            ("delta", "δ (most neighbours)", s.delta.to_string()),
+            ("horizon", "horizon T", s.horizon.to_string()),
+            ("range", "range (px)", s.range.to_string()),
+            ("speed", "speed (px/step)", s.speed.to_string()),
+            ("view", "view (px)", s.view.size.to_string()),
+            ("seed", "seed", s.seed.to_string()),
+            ("policy", "policy", format!("{:?}", s.policy).to_lowercase()),
+            ("communication", "communication", format!("{:?}", s.comm).to_lowercase()),
+            ("removals", "removals", format!("{:?}", s.removals)),
+        ]
+    }
+
+    fn settings_markdown(&self) -> String {
         let mut md = format!("**Mission {}**\n\n| setting | value |\n|---|---|\n", self.id);
-        for (k, v) in rows {
-            md.push_str(&format!("| {k} | {v} |\n"));
+        for (_, label, value) in self.settings() {
+            md.push_str(&format!("| {label} | {value} |\n"));
         }
         md
+    }
+
+    /// The settings as the recording's properties (the viewer shows them with the recording).
+    fn properties(&self) -> rerun::AnyValues {
+        self.settings()
+            .into_iter()
+            .fold(rerun::AnyValues::default(), |values, (name, _, value)| {
+                values.with_component_from_data(
+                    name,
+                    std::sync::Arc::new(rerun::external::arrow::array::StringArray::from(vec![value])),
+                )
+            })
     }
 }
 
@@ -164,6 +181,7 @@ impl Recorder {
             rec.record_msg(msg.clone());
         }
         rec.send_recording_name(format!("{} · {} · {} robots", header.model, header.map, header.settings.robots))?;
+        rec.send_property("mission", &header.properties())?;
         rec.log_static(
             entity::SETTINGS,
             &rerun::TextDocument::new(header.settings_markdown()).with_media_type(rerun::MediaType::markdown()),

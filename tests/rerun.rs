@@ -71,6 +71,11 @@ fn everything_a_recording_draws_is_in_the_maps_2d_space_with_a_layout() {
     }
     assert_eq!(summary.entities.iter().filter(|e| e.starts_with("beliefs/")).count(), 2);
     assert!(summary.blueprint, "the recording brings its layout");
+    assert!(
+        summary.entities.iter().any(|e| e.starts_with("__properties/mission")),
+        "the settings are recording properties: {:?}",
+        summary.entities
+    );
     assert_eq!(summary.steps.len(), 6);
     s.stop();
 }
