@@ -527,7 +527,6 @@ fn main() -> anyhow::Result<()> {
                         model: model.name.clone(),
                         map: format!("{} {} #{}", a.dataset, a.split, a.index),
                         settings: s.clone(),
-                        class_names: card.classes.clone(),
                     };
                     Some(mapswarm::record::Recorder::create(
                         p,

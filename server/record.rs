@@ -70,7 +70,6 @@ pub struct MissionHeader {
     /// e.g. `mnist test #3`, or `uploaded map map-…`.
     pub map: String,
     pub settings: MissionSettings,
-    pub class_names: Vec<String>,
 }
 
 impl MissionHeader {

@@ -15,14 +15,7 @@ use common::Server;
 fn dashboard_runs_a_mission_and_draws_an_evaluation_in_chromium() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let script = root.join("tests/browser/dashboard.mjs");
-    let have_browser =
-        std::path::Path::new("/usr/bin/chromium").exists() && root.join("tests/browser/node_modules/playwright-core").is_dir();
-    if !have_browser {
-        assert!(
-            std::env::var("CI").is_err(),
-            "CI must install chromium and tests/browser/node_modules (see .ci/run)"
-        );
-        eprintln!("skipping: install chromium and run `npm ci` in tests/browser (as .ci/run does)");
+    if !common::have_browser() {
         return;
     }
     let data = tempfile::tempdir().unwrap();

@@ -41,7 +41,6 @@ fn making_a_recording_no_longer_leaks_its_blueprint() {
             model: "mnist-star4".into(),
             map: "mnist test #0".into(),
             settings: settings.clone(),
-            class_names: vec![],
         };
         let path = dir.path().join(format!("{}.rrd", k % 3));
         let mut recorder = mapswarm::record::Recorder::create(&path, &header, &map, Some(1), None).unwrap();

@@ -162,17 +162,10 @@ fn robot_coloured_pixels(png: &std::path::Path) -> usize {
 
 #[test]
 fn the_web_viewer_draws_a_missions_robots_over_its_map_in_chromium() {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let have_browser =
-        std::path::Path::new("/usr/bin/chromium").exists() && root.join("tests/browser/node_modules/playwright-core").is_dir();
-    if !have_browser {
-        assert!(
-            std::env::var("CI").is_err(),
-            "CI must install chromium and tests/browser/node_modules"
-        );
-        eprintln!("skipping: no chromium");
+    if !have_browser() {
         return;
     }
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let data = tempfile::tempdir().unwrap();
     let s = Server::start(data.path(), 1, 4, None);
     let (code, acc) = post_json(&s, "/api/missions", &json!({"robots": 10, "horizon": 12, "index": 3, "seed": 1}));

@@ -71,7 +71,10 @@ fn resources() -> (Router<AppState>, utoipa::openapi::OpenApi) {
 /// The OpenAPI 3 document, with the bearer scheme; `token_required` puts it on every
 /// operation but the public ones.
 pub fn openapi(token_required: bool) -> utoipa::openapi::OpenApi {
-    let (_, mut doc) = resources();
+    with_bearer(resources().1, token_required)
+}
+
+fn with_bearer(mut doc: utoipa::openapi::OpenApi, token_required: bool) -> utoipa::openapi::OpenApi {
     let components = doc.components.get_or_insert_with(Default::default);
     components.add_security_scheme(
         "bearer",
@@ -105,8 +108,12 @@ async fn not_found() -> ApiError {
 
 /// The whole HTTP surface of a server with `state`.
 pub fn app(state: AppState) -> Router {
-    let (api, _) = resources();
-    let doc = Arc::new(openapi(state.security.token.is_some()).to_json().unwrap_or_else(|_| "{}".into()));
+    let (api, doc) = resources();
+    let doc = Arc::new(
+        with_bearer(doc, state.security.token.is_some())
+            .to_json()
+            .unwrap_or_else(|_| "{}".into()),
+    );
     let doc_route = get(move || {
         let doc = doc.clone();
         async move { ([(header::CONTENT_TYPE, "application/json")], (*doc).clone()) }

@@ -205,7 +205,6 @@ fn mission_header(id: &str, spec: &MissionSpec) -> MissionHeader {
         model: spec.model.clone(),
         map,
         settings: spec.settings.clone(),
-        class_names: spec.class_names.clone(),
     }
 }
 

@@ -4,23 +4,14 @@
 // With TOKEN, the server was started with --token: the dashboard must ask for it once and
 // keep it for the tab. A Content-Security-Policy violation is a failure.
 // Usage: node dashboard.mjs BASE_URL OUT_DIR [TOKEN]
-import { chromium } from 'playwright-core';
-import { mkdtempSync, mkdirSync } from 'node:fs';
-import { tmpdir } from 'node:os';
+import { mkdirSync } from 'node:fs';
 import { join } from 'node:path';
+import { fail, launch } from './launch.mjs';
 
 const [base, outDir, token] = process.argv.slice(2);
 mkdirSync(outDir, { recursive: true });
-const fail = (msg) => { console.error(`FAIL: ${msg}`); process.exit(1); };
 
-const context = await chromium.launchPersistentContext(mkdtempSync(join(tmpdir(), 'mapswarm-chromium-')), {
-  executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
-  headless: true,
-  viewport: { width: 1400, height: 900 },
-  args: ['--headless', '--no-sandbox', '--disable-gpu', '--no-first-run', '--disable-background-networking',
-         '--disable-component-update', '--disable-sync', '--disable-quic'],
-});
-const page = context.pages()[0] || await context.newPage();
+const { context, page } = await launch(['--disable-gpu', '--disable-quic']);
 const errors = [];
 page.on('pageerror', e => errors.push(String(e)));
 page.on('console', m => { if (/Content Security Policy/i.test(m.text())) errors.push(m.text()); });

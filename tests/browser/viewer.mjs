@@ -2,23 +2,13 @@
 // headless Chromium (SwiftShader WebGL; the viewer takes 30–60 s to load there), and waits
 // until the robots' colours are on screen; then saves the screenshot.
 // Usage: node viewer.mjs VIEWER_URL OUT_PNG '[[r,g,b], …]'
-import { chromium } from 'playwright-core';
-import { mkdtempSync, writeFileSync } from 'node:fs';
-import { tmpdir } from 'node:os';
-import { join } from 'node:path';
+import { writeFileSync } from 'node:fs';
+import { fail, launch } from './launch.mjs';
 
 const [url, out, coloursJson] = process.argv.slice(2);
 const colours = JSON.parse(coloursJson);
-const fail = (msg) => { console.error(`FAIL: ${msg}`); process.exit(1); };
 
-const context = await chromium.launchPersistentContext(mkdtempSync(join(tmpdir(), 'mapswarm-viewer-')), {
-  executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
-  headless: true,
-  viewport: { width: 1400, height: 900 },
-  args: ['--headless', '--no-sandbox', '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist',
-         '--enable-webgl', '--no-first-run', '--disable-background-networking', '--disable-component-update', '--disable-sync'],
-});
-const page = context.pages()[0] || await context.newPage();
+const { context, page } = await launch(['--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist', '--enable-webgl']);
 const csp = [];
 // The page's own scripts must run; its web fonts come from the internet, which it cannot
 // reach from here anyway, so that refusal is expected.

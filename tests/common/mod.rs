@@ -22,8 +22,8 @@ impl Server {
     }
 
     pub fn start_with_models(data: &Path, models: &Path, workers: usize, queue: usize, token: Option<&str>) -> Self {
-        let mut opts = StateOptions::new(data.to_path_buf(), models.to_path_buf());
-        opts.assets = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets");
+        let mut opts = Self::options(data);
+        opts.models = models.to_path_buf();
         opts.security.token = token.map(str::to_string);
         opts.workers = workers;
         opts.limits.queue = queue;
@@ -157,6 +157,21 @@ pub fn raw_post(s: &Server, path: &str, content_type: &str, body: &[u8]) -> (u16
         _ => body,
     };
     (status, body)
+}
+
+/// Whether Debian's Chromium and the node driver are installed (`.ci/run` installs both;
+/// in CI their absence is a failure, elsewhere the browser tests say so and pass).
+pub fn have_browser() -> bool {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let have = Path::new("/usr/bin/chromium").exists() && root.join("tests/browser/node_modules/playwright-core").is_dir();
+    if !have {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI must install chromium and tests/browser/node_modules (see .ci/run)"
+        );
+        eprintln!("skipping: install chromium and run `npm ci` in tests/browser (as .ci/run does)");
+    }
+    have
 }
 
 /// Waits until `base` answers `/api/health` with 200.
