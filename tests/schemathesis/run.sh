@@ -5,9 +5,13 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 binary="$1"
-if ! command -v st >/dev/null 2>&1; then
-  python3 -m pip install --quiet --disable-pip-version-check 'schemathesis==4.32.5'
+# Its own virtual environment (kept under ~/.cache between runs): no system pip needed.
+venv="${HOME}/.cache/mapswarm-schemathesis"
+if [ ! -x "$venv/bin/st" ]; then
+  python3 -m venv "$venv"
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check 'schemathesis==4.32.5'
 fi
+st() { "$venv/bin/st" "$@"; }
 data=$(mktemp -d)
 port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 MAPSWARM_ASSETS="$(cd ../.. && pwd)/assets" "$binary" serve --bind "127.0.0.1:$port" --data "$data" \
