@@ -14,7 +14,7 @@ use serde::Serialize;
 use crate::brain::{BrainConfig, LoadedModel, load_model};
 use crate::eval::{Parallelism, team_accuracy, team_accuracy_with};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch, run_one};
-use crate::train::{TrainOptions, adam, train_step};
+use crate::train::{TrainOptions, TrainingConfig, train_step};
 use crate::world::{Dataset, DatasetSpec, MapImage, MnistDataset, SensedMap, Split};
 
 /// Resets the kernel's peak-RSS mark for this process (Linux ≥ 4.0), after handing the heap
@@ -303,7 +303,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
         reset_peak();
         let ad = device.clone().autodiff();
         let mut train_brain = cfg.init(&ad);
-        let mut optim = adam(5.0);
+        let mut optim = TrainingConfig::default_optimizer().init();
         let (obs, enc, range, speed, grid) = DatasetSpec::Mnist.world_defaults();
         let opts = TrainOptions {
             dataset: DatasetSpec::Mnist,
@@ -317,11 +317,8 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
             speed,
             goal_grid: grid,
             fusion: cfg.fusion,
-            epochs: 1,
-            phase1_epochs: 0,
-            batch: 64,
-            lr: 1e-3,
-            seed: 0,
+            training: TrainingConfig::new().with_epochs(1).with_phase1_epochs(0),
+            validation_team_sizes: vec![],
             limit: None,
             validation: 0,
             resume: false,

@@ -10,7 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use mapswarm::brain::{FusionKind, load_model};
 use mapswarm::eval::{EvalControl, EvalRequest, Experiment, run_eval};
 use mapswarm::mission::{MissionSettings, Removal, run_one};
-use mapswarm::train::{EpochStats, TrainOptions, TrainProgress, train_central, train_team};
+use mapswarm::train::{EpochStats, TrainOptions, TrainProgress, TrainingConfig, train_central, train_team};
 use mapswarm::world::{DatasetSpec, Split, open_dataset};
 
 #[derive(Parser)]
@@ -59,6 +59,9 @@ struct ServeArgs {
     /// Worker threads for evaluations (their own queue: missions never wait for them).
     #[arg(long, default_value_t = 1)]
     eval_workers: usize,
+    /// Trainings run at the same time (each on one thread).
+    #[arg(long, default_value_t = 1)]
+    training_workers: usize,
     /// Jobs each queue holds waiting before it answers 429.
     #[arg(long, default_value_t = 32)]
     queue: usize,
@@ -106,11 +109,13 @@ impl ServeArgs {
         });
         state.workers = self.workers.max(1);
         state.eval_workers = self.eval_workers.max(1);
+        state.training_workers = self.training_workers.max(1);
         state.limits = mapswarm::api::Limits {
             max_job_robot_steps: self.max_job_robot_steps,
             disk_quota_bytes: self.disk_quota_mb.saturating_mul(1 << 20),
             upload_pixel_budget: self.upload_megapixels.clamp(17, 4095) << 20,
             queue: self.queue.max(1),
+            dataset_upload: Default::default(),
         };
         mapswarm::api::ServeOptions { bind: self.bind, state }
     }
@@ -150,8 +155,21 @@ struct TrainArgs {
     batch: usize,
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
+    /// Learning rate of the last step, reached on a cosine from --lr (default: --lr throughout).
+    #[arg(long)]
+    lr_final: Option<f64>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Team sizes phase 2 draws each batch's from, e.g. 1-10 or 1,5,10 (default: --robots).
+    #[arg(long, value_parser = team_sizes)]
+    team_sizes: Option<TeamSizes>,
+    /// Team sizes scored on the validation maps after each epoch; their mean is the epoch's
+    /// validation accuracy (default: --robots).
+    #[arg(long, value_parser = team_sizes)]
+    validation_robots: Option<TeamSizes>,
+    /// Central CNN: shift each training map by up to this many pixels (seeded), 0 = off.
+    #[arg(long, default_value_t = 0)]
+    augment_shift: usize,
     /// Use only the first N training maps.
     #[arg(long)]
     limit: Option<usize>,
@@ -166,6 +184,28 @@ struct TrainArgs {
     shards: usize,
     #[arg(long)]
     out: PathBuf,
+}
+
+/// A list of team sizes from the command line.
+#[derive(Clone, Debug)]
+struct TeamSizes(Vec<usize>);
+
+/// `1-10` (a range) or `1,5,10` (a list).
+fn team_sizes(s: &str) -> Result<TeamSizes, String> {
+    let sizes: Vec<usize> = match s.split_once('-') {
+        Some((a, b)) => {
+            let (a, b): (usize, usize) = (
+                a.trim().parse().map_err(|_| format!("'{a}' is not a number"))?,
+                b.trim().parse().map_err(|_| format!("'{b}' is not a number"))?,
+            );
+            (a..=b).collect()
+        }
+        None => list(s)?,
+    };
+    if sizes.is_empty() || sizes.iter().any(|&n| n == 0 || n > 1000) {
+        return Err(format!("'{s}': team sizes are 1..=1000"));
+    }
+    Ok(TeamSizes(sizes))
 }
 
 fn list<T: std::str::FromStr>(s: &str) -> Result<Vec<T>, String> {
@@ -385,11 +425,16 @@ fn main() -> anyhow::Result<()> {
                 } else {
                     FusionKind::Star
                 },
-                epochs: a.epochs,
-                phase1_epochs: a.phase1,
-                batch: a.batch,
-                lr: a.lr,
-                seed: a.seed,
+                training: TrainingConfig::new()
+                    .with_epochs(a.epochs)
+                    .with_phase1_epochs(a.phase1)
+                    .with_batch(a.batch)
+                    .with_lr(a.lr)
+                    .with_lr_final(a.lr_final)
+                    .with_seed(a.seed)
+                    .with_team_sizes(a.team_sizes.map(|t| t.0).unwrap_or_default())
+                    .with_augment_shift(a.augment_shift),
+                validation_team_sizes: a.validation_robots.map(|t| t.0).unwrap_or_default(),
                 limit: a.limit,
                 validation: a.validation,
                 resume: a.resume,

@@ -560,10 +560,7 @@ fn fill_final(out: &mut [Vec<Vec<f32>>], q: &[f32], n: usize, classes: usize) {
     }
 }
 
-/// argmax of a belief vector.
-pub fn argmax(q: &[f32]) -> usize {
-    q.iter().enumerate().fold(0, |best, (k, v)| if *v > q[best] { k } else { best })
-}
+pub use crate::brain::argmax;
 
 /// Mean belief of the active robots: the team's answer.
 pub fn team_belief(beliefs: &[Vec<f32>], active: &[bool]) -> Vec<f32> {

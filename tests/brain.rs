@@ -4,7 +4,7 @@ use burn::prelude::*;
 use mapswarm::brain::*;
 use mapswarm::eval::{EvalControl, EvalRequest, run_eval};
 use mapswarm::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch};
-use mapswarm::train::{Quiet, TrainOptions, train_team};
+use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, train_team};
 use mapswarm::world::*;
 
 /// MNIST's 4×4 views.
@@ -220,11 +220,13 @@ fn small_options(out: &std::path::Path, epochs: usize, resume: bool) -> TrainOpt
         speed: 6.0,
         goal_grid: [7, 7],
         fusion: FusionKind::Star,
-        epochs,
-        phase1_epochs: 2,
-        batch: 32,
-        lr: 3e-3,
-        seed: 11,
+        training: TrainingConfig::new()
+            .with_epochs(epochs)
+            .with_phase1_epochs(2)
+            .with_batch(32)
+            .with_lr(3e-3)
+            .with_seed(11),
+        validation_team_sizes: vec![],
         limit: Some(6500),
         validation: 500,
         resume,

@@ -1,6 +1,8 @@
 //! The dashboard in a real headless Chromium (Debian's, driven by playwright-core from
 //! node): a 10-robot mission from the form to the end, then an evaluation plot, on a server
-//! with a token (the page asks for it once) and under the server's Content-Security-Policy.
+//! with a token (the page asks for it once) and under the server's Content-Security-Policy;
+//! and the Training page: a dataset dropped and checked, a model trained with its curves
+//! drawn live, then flown.
 //! Screenshots land in `target/screenshots/`. `.ci/run` installs chromium and the node
 //! package; elsewhere, without them, the test says so and passes only outside CI.
 
@@ -10,6 +12,7 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use common::Server;
+use common::patterns::{pattern_dataset, zip_of};
 
 #[test]
 fn dashboard_runs_a_mission_and_draws_an_evaluation_in_chromium() {
@@ -32,5 +35,36 @@ fn dashboard_runs_a_mission_and_draws_an_evaluation_in_chromium() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "browser test failed\nstdout:\n{stdout}\nstderr:\n{stderr}");
     assert!(shots.join("mission.png").is_file() && shots.join("evaluation.png").is_file());
+    server.stop();
+}
+
+#[test]
+fn the_training_page_uploads_trains_draws_curves_and_flies_the_new_model_in_chromium() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let script = root.join("tests/browser/training.mjs");
+    if !common::have_browser() {
+        return;
+    }
+    let data = tempfile::tempdir().unwrap();
+    let zips = tempfile::tempdir().unwrap();
+    let good = zips.path().join("patterns.zip");
+    let bad = zips.path().join("one-class.zip");
+    std::fs::write(&good, zip_of(&pattern_dataset(60))).unwrap();
+    let one_class: Vec<_> = pattern_dataset(4).into_iter().filter(|(n, _)| n.contains("/stripes/")).collect();
+    std::fs::write(&bad, zip_of(&one_class)).unwrap();
+    let server = Server::start(data.path(), 2, 8, None);
+    let shots = root.join("target/screenshots");
+    let out = Command::new("node")
+        .arg(&script)
+        .arg(&server.base)
+        .arg(&shots)
+        .arg(&good)
+        .arg(&bad)
+        .output()
+        .expect("node runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "browser test failed\nstdout:\n{stdout}\nstderr:\n{stderr}");
+    assert!(shots.join("training.png").is_file() && shots.join("training-mission.png").is_file());
     server.stop();
 }

@@ -95,6 +95,7 @@ function showTab(name) {
   if (name === 'missions') loadMissions();
   if (name === 'evaluations') loadEvaluations();
   if (name === 'models') renderModels();
+  if (name === 'training') loadTrainingPage();
 }
 
 // ------------------------------------------------------------------ start-up
@@ -103,18 +104,29 @@ async function init() {
     const h = await api('/api/health');
     $('#health').textContent = `${h.status} · ${h.models} models · ${h.workers} workers`;
   } catch (e) { $('#health').textContent = 'server unreachable'; }
-  state.models = await api('/api/models');
-  state.datasets = await api('/api/datasets');
-  const teams = state.models.filter(m => m.kind === 'team');
-  for (const sel of [$('#mission-form [name=model]'), $('#eval-form [name=model]')]) {
-    sel.innerHTML = teams.map(m => `<option value="${m.name}">${m.name}</option>`).join('');
-    if (teams.some(m => m.name === 'mnist-star4')) sel.value = 'mnist-star4';
-  }
-  $('#mission-form [name=dataset]').innerHTML = state.datasets.map(d => `<option value="${d.name}">${d.name}</option>`).join('');
+  await refreshCatalogue();
   $('#mission-form [name=model]').addEventListener('change', applyModelDefaults);
   applyModelDefaults();
   const id = new URLSearchParams(location.search).get('mission');
   if (id) openMission(id);
+}
+
+// The models and datasets the forms offer; again after an upload or a finished training.
+async function refreshCatalogue(select) {
+  state.models = await api('/api/models');
+  state.datasets = await api('/api/datasets');
+  const teams = state.models.filter(m => m.kind === 'team');
+  for (const sel of [$('#mission-form [name=model]'), $('#eval-form [name=model]')]) {
+    const keep = select || sel.value;
+    sel.innerHTML = teams.map(m => `<option value="${m.name}">${m.name}</option>`).join('');
+    if (teams.some(m => m.name === keep)) sel.value = keep;
+    else if (teams.some(m => m.name === 'mnist-star4')) sel.value = 'mnist-star4';
+  }
+  const options = state.datasets.map(d => `<option value="${d.name}">${d.name}</option>`).join('');
+  $('#mission-form [name=dataset]').innerHTML = options;
+  const train = $('#train-form [name=dataset]'), keep = train.value;
+  train.innerHTML = options;
+  if (state.datasets.some(d => d.name === keep)) train.value = keep;
 }
 
 function applyModelDefaults() {
@@ -467,7 +479,9 @@ function plot(canvas, series, [xl, yl], hline, extra) {
     const y = y0 + (y1 - y0) * k / 4; ctx.fillText(y.toFixed(1), 8, Y(y) + 4);
     ctx.globalAlpha = 0.15; ctx.beginPath(); ctx.moveTo(L, Y(y)); ctx.lineTo(W - R, Y(y)); ctx.stroke(); ctx.globalAlpha = 1;
   }
-  [...new Set(xs)].forEach(x => ctx.fillText(String(x), X(x) - 6, H - B + 16));
+  // Many x values (a loss curve per batch): label only the whole ones.
+  const ticks = [...new Set(xs)];
+  (ticks.length > 12 ? ticks.filter(Number.isInteger) : ticks).forEach(x => ctx.fillText(String(x), X(x) - 6, H - B + 16));
   ctx.fillText(xl, (W - R) / 2, H - 8);
   ctx.save(); ctx.translate(14, H / 2 + 30); ctx.rotate(-Math.PI / 2); ctx.fillText(yl, 0, 0); ctx.restore();
   let points = 0, k = 0;
@@ -498,5 +512,169 @@ function renderModels() {
       `<td>${m.validation_accuracy !== null ? m.validation_accuracy.toFixed(2) + '%' : ''}</td><td>${test}</td></tr>`;
   }).join('');
 }
+
+// ------------------------------------------------------------------ training
+const training = { file: null, id: null, source: null, timer: null, batches: [], epochs: [] };
+
+function chooseDataset(file) {
+  training.file = file;
+  const zone = $('#drop-zone');
+  zone.classList.toggle('chosen', !!file);
+  zone.innerHTML = file ? `<strong>${file.name}</strong> · ${(file.size / 1024).toFixed(0)} KiB` : zone.innerHTML;
+  const name = $('#dataset-name');
+  if (file && !name.value) name.value = file.name.replace(/\.zip$/i, '').toLowerCase().replace(/[^a-z0-9-]+/g, '-').replace(/^-+/, '').slice(0, 48);
+}
+const zone = $('#drop-zone');
+zone.addEventListener('dragover', ev => { ev.preventDefault(); zone.classList.add('over'); });
+zone.addEventListener('dragleave', () => zone.classList.remove('over'));
+zone.addEventListener('drop', ev => {
+  ev.preventDefault(); zone.classList.remove('over');
+  if (ev.dataTransfer.files.length) chooseDataset(ev.dataTransfer.files[0]);
+});
+$('#dataset-file').addEventListener('change', ev => chooseDataset(ev.target.files[0]));
+
+$('#upload-dataset').addEventListener('click', async () => {
+  const panel = $('#dataset-panel');
+  clearErrors(panel);
+  if (!training.file) { $('#dataset-error').textContent = 'Drop or choose a .zip first.'; return; }
+  const name = $('#dataset-name').value.trim();
+  try {
+    const up = await api(`/api/datasets?name=${encodeURIComponent(name)}`,
+                         { method: 'POST', headers: { 'content-type': 'application/zip' }, body: training.file });
+    $('#dataset-error').textContent = '';
+    await refreshCatalogue();
+    $('#train-form [name=dataset]').value = up.name;
+    renderDatasets();
+  } catch (e) {
+    // The upload's checks answer on `dataset` (the zip) or `name`.
+    if (/^dataset: /.test(e.message)) $('#dataset-error').textContent = e.message.replace(/^dataset: /, '');
+    else showError(panel, e);
+  }
+});
+
+function renderDatasets() {
+  const rows = state.datasets.map(d => `<tr data-name="${d.name}"><td><img alt="" data-preview="${d.preview_url}"></td><td>${d.name}` +
+    `${d.origin === 'uploaded' ? ' <span class="badge">uploaded</span>' : ''}</td><td>${d.classes.length}: ${d.classes.slice(0, 6).join(', ')}${d.classes.length > 6 ? ', …' : ''}</td>` +
+    `<td>${d.train} / ${d.test}</td><td>${d.map_size[0]}×${d.map_size[1]}</td>` +
+    `<td>${d.origin === 'uploaded' ? `<button data-delete="${d.name}">delete</button>` : ''}</td></tr>`);
+  $('#datasets-table tbody').innerHTML = rows.join('');
+  $$('#datasets-table img[data-preview]').forEach(img => blobUrl(img.dataset.preview).then(u => { img.src = u; }).catch(() => {}));
+  $$('#datasets-table [data-delete]').forEach(b => b.addEventListener('click', async () => {
+    try { await api(`/api/datasets/${b.dataset.delete}`, { method: 'DELETE' }); } catch (e) { $('#dataset-error').textContent = e.message; }
+    await refreshCatalogue(); renderDatasets();
+  }));
+}
+
+$('#train-form').addEventListener('submit', async ev => {
+  ev.preventDefault();
+  const f = ev.target;
+  clearErrors(f);
+  const body = { dataset: f.dataset.value, name: f.name.value.trim() || undefined, central: f.central.checked,
+                 fusion: f.fusion.value, robots: num(f.robots.value), delta: num(f.delta.value), horizon: num(f.horizon.value),
+                 obs: num(f.obs.value), epochs: num(f.epochs.value), phase1: num(f.phase1.value), batch: num(f.batch.value),
+                 lr: num(f.lr.value), seed: num(f.seed.value) };
+  for (const k of Object.keys(body)) if (body[k] === undefined || Number.isNaN(body[k])) delete body[k];
+  try {
+    const res = await api('/api/trainings', { method: 'POST', headers: { 'content-type': 'application/json' }, body: JSON.stringify(body) });
+    await loadTrainings();
+    openTraining(res.id);
+  } catch (e) { showError(f, e); }
+});
+
+async function loadTrainingPage() {
+  await refreshCatalogue();
+  renderDatasets();
+  await loadTrainings();
+}
+
+async function loadTrainings() {
+  const list = await api('/api/trainings?limit=30');
+  $('#trainings-table tbody').innerHTML = list.map(t =>
+    `<tr data-id="${t.id}"><td>${t.id}</td><td>${t.spec.name}</td><td>${t.spec.dataset}</td>` +
+    `<td><progress max="1" value="${t.progress}"></progress></td><td>${t.status}${t.error ? ': ' + t.error : ''}</td>` +
+    `<td><button data-open="${t.id}">open</button></td></tr>`).join('');
+  $$('#trainings-table [data-open]').forEach(b => b.addEventListener('click', () => openTraining(b.dataset.open)));
+}
+
+function drawTrainingCurves() {
+  const loss = training.batches.map(b => [b.epoch - 1 + b.batch / b.batches, b.loss]);
+  plot($('#training-loss'), { 'training loss': loss }, ['epoch', 'loss'], null, {});
+  const acc = {
+    'train accuracy': training.epochs.map(e => [e.epoch, e.train_accuracy]),
+    'validation accuracy': training.epochs.map(e => [e.epoch, e.validation_accuracy]),
+  };
+  plot($('#training-accuracy'), acc, ['epoch', 'accuracy %'], null, {});
+}
+
+async function openTraining(id) {
+  if (training.source) training.source.close();
+  clearInterval(training.timer);
+  Object.assign(training, { id, batches: [], epochs: [] });
+  const t = await api(`/api/trainings/${id}`);
+  $('#training-title').textContent = `Training ${id} · ${t.spec.name} on ${t.spec.dataset}`;
+  $('#training-actions').hidden = true;
+  drawTrainingCurves();
+  training.source = streamEvents(t.events_url, {
+    progress: data => {
+      const p = JSON.parse(data);
+      if (p.kind === 'batch') training.batches.push(p);
+      if (p.kind === 'epoch') {
+        // A resumed run repeats the epoch it was stopped in: keep the finished one.
+        training.epochs = training.epochs.filter(e => e.epoch !== p.epoch).concat([p]);
+      }
+      drawTrainingCurves();
+    },
+    end: data => { showTrainingEnd(JSON.parse(data), t); },
+  });
+  const tick = async () => {
+    const now = await api(`/api/trainings/${id}`);
+    $('#training-status').textContent = `${now.status} · ${Math.round(100 * now.progress)}%`;
+    const row = $(`#trainings-table tr[data-id="${id}"]`);
+    if (row) { $('progress', row).value = now.progress; row.children[4].textContent = now.status; }
+    const running = now.status === 'queued' || now.status === 'running';
+    $('#training-cancel').hidden = !running;
+    if (running) $('#training-actions').hidden = false;
+    else clearInterval(training.timer);
+  };
+  await tick();
+  training.timer = setInterval(tick, 700);
+}
+
+async function showTrainingEnd(end, t) {
+  $('#training-status').textContent = end.status;
+  const done = end.status === 'done' && end.result;
+  $('#training-summary').textContent = done
+    ? `Model ${end.result.model}: validation accuracy ${end.result.validation_accuracy.toFixed(2)}% after ${end.result.epochs} epochs, ${end.result.wall_seconds.toFixed(1)} s.`
+    : `Ended ${end.status}${end.error ? ': ' + end.error : ''}.`;
+  $('#training-actions').hidden = !done;
+  $('#training-mission').hidden = !done || t.spec.central;
+  $('#training-eval').hidden = !done || t.spec.central;
+  $('#training-cancel').hidden = true;
+  if (done) await refreshCatalogue(end.result.model);
+  loadTrainings();
+}
+
+$('#training-cancel').addEventListener('click', async () => {
+  if (training.id) await api(`/api/trainings/${training.id}/cancel`, { method: 'POST' });
+});
+
+$('#training-mission').addEventListener('click', async () => {
+  const t = await api(`/api/trainings/${training.id}`);
+  const res = await api('/api/missions', { method: 'POST', headers: { 'content-type': 'application/json' },
+                                           body: JSON.stringify({ model: t.result.model, index: 0 }) });
+  await refreshCatalogue(t.result.model);
+  applyModelDefaults();
+  openMission(res.id);
+});
+
+$('#training-eval').addEventListener('click', async () => {
+  const t = await api(`/api/trainings/${training.id}`);
+  const robots = [...new Set([1, t.spec.robots])];
+  const res = await api('/api/evaluations', { method: 'POST', headers: { 'content-type': 'application/json' },
+                                              body: JSON.stringify({ model: t.result.model, robots, seeds: 1 }) });
+  await refreshCatalogue(t.result.model);
+  showTab('evaluations');
+  watchEvaluation(res.id);
+});
 
 init();

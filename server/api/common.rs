@@ -46,25 +46,47 @@ pub fn checked_id(id: &str) -> ApiResult<&str> {
     }
 }
 
+/// A user-chosen name (a dataset's, a trained model's): it becomes a folder name, so only
+/// `[a-z0-9-]`, starting with a letter or digit, at most 48 characters.
+pub fn checked_name<'a>(field: &str, name: &'a str) -> ApiResult<&'a str> {
+    let ok = !name.is_empty()
+        && name.len() <= 48
+        && !name.starts_with('-')
+        && name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
+    if ok {
+        Ok(name)
+    } else {
+        Err(ApiError::field(
+            field,
+            format!(
+                "'{}' is not a name: 1 to 48 of a-z, 0-9 and '-', not starting with '-'",
+                name.chars().take(48).collect::<String>()
+            ),
+        ))
+    }
+}
+
 /// A model by name, or the default team model.
 pub fn find_model(s: &AppState, name: Option<&str>, field: &str) -> ApiResult<Arc<LoadedModel>> {
     match name {
-        Some(n) => s.models.get(n).cloned().ok_or_else(|| {
+        Some(n) => s.model(n).ok_or_else(|| {
             ApiError::field(
                 field,
                 format!(
                     "unknown model '{}' (known: {})",
                     n.chars().take(64).collect::<String>(),
-                    s.models.keys().cloned().collect::<Vec<_>>().join(", ")
+                    s.models().keys().cloned().collect::<Vec<_>>().join(", ")
                 ),
             )
         }),
-        None => s
-            .models
-            .get("mnist-star4")
-            .or_else(|| s.models.values().find(|m| m.card.kind == ModelKind::Team))
-            .cloned()
-            .ok_or_else(|| ApiError::field(field, "no team model is loaded")),
+        None => {
+            let models = s.models();
+            models
+                .get("mnist-star4")
+                .or_else(|| models.values().find(|m| m.card.kind == ModelKind::Team))
+                .cloned()
+                .ok_or_else(|| ApiError::field(field, "no team model is loaded"))
+        }
     }
 }
 
@@ -96,10 +118,20 @@ pub struct Accepted {
 
 /// Stores and queues a job under a fresh id; a full queue answers 429 and stores nothing.
 pub fn queue_job(s: &AppState, kind: JobKind, request: &serde_json::Value, job: impl FnOnce(String) -> Job) -> ApiResult<Accepted> {
+    queue_job_as(s, new_id(kind.id_prefix()), kind, request, job)
+}
+
+/// [`queue_job`] under an id drawn beforehand.
+pub fn queue_job_as(
+    s: &AppState,
+    id: String,
+    kind: JobKind,
+    request: &serde_json::Value,
+    job: impl FnOnce(String) -> Job,
+) -> ApiResult<Accepted> {
     if s.is_stopping() {
         return Err(ApiError::Stopping);
     }
-    let id = new_id(kind.id_prefix());
     s.store.insert_job(&id, kind, request)?;
     s.insert_live(&id);
     if s.enqueue(job(id.clone())).is_err() {
@@ -110,12 +142,8 @@ pub fn queue_job(s: &AppState, kind: JobKind, request: &serde_json::Value, job: 
             capacity: s.queue(kind).capacity,
         });
     }
-    let collection = match kind {
-        JobKind::Mission => "missions",
-        JobKind::Evaluation => "evaluations",
-    };
     Ok(Accepted {
-        url: format!("/api/{collection}/{id}"),
+        url: format!("/api/{}/{id}", kind.collection()),
         id,
         status: JobStatus::Queued,
     })

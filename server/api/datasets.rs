@@ -1,69 +1,238 @@
-//! `/api/datasets`: the datasets the service serves, and any of their maps as a PNG.
+//! `/api/datasets`: the built-in datasets and the uploaded ones (ImageFolder zips, checked
+//! whole before anything is kept — see `dataset_upload`), any of their maps as a PNG, and
+//! deleting an uploaded one.
 
-use axum::extract::State;
-use axum::response::Response;
-use serde::Serialize;
-use utoipa::ToSchema;
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, FromRequest, Request, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::common::{json_bytes, png};
+use super::common::{checked_name, json_bytes, png};
+use super::dataset_upload::{DatasetSummary, UploadError, unpack_dataset};
 use super::error::{ApiError, ApiResult, ErrorBody};
-use super::extract::ApiPath;
+use super::extract::{ApiPath, ApiQuery, MAX_DATASET_ZIP_BYTES, body_rejection, content_type};
 use super::params::{DatasetName, SplitName};
 use super::state::AppState;
 
 pub fn router() -> OpenApiRouter<AppState> {
-    OpenApiRouter::new().routes(routes!(list_datasets)).routes(routes!(dataset_image))
+    OpenApiRouter::new()
+        .routes(routes!(list_datasets, upload_dataset))
+        .layer(DefaultBodyLimit::max(MAX_DATASET_ZIP_BYTES))
+        .routes(routes!(delete_dataset))
+        .routes(routes!(dataset_image))
+}
+
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum DatasetOrigin {
+    BuiltIn,
+    Uploaded,
 }
 
 #[derive(Serialize, ToSchema)]
 pub struct DatasetInfo {
-    pub name: DatasetName,
+    pub name: String,
+    pub origin: DatasetOrigin,
     pub description: String,
     pub classes: Vec<String>,
     pub map_size: [usize; 2],
     pub channels: usize,
     pub train: usize,
     pub test: usize,
+    /// Uploaded datasets: images per class in the upload's train (or only) part.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub train_counts: Option<Vec<usize>>,
+    /// The first training map, as a PNG.
+    pub preview_url: String,
+}
+
+fn info(s: &AppState, name: &str, origin: DatasetOrigin, description: String, counts: Option<Vec<usize>>) -> Option<DatasetInfo> {
+    let (Ok(train), Ok(test)) = (s.dataset(name, SplitName::Train.into()), s.dataset(name, SplitName::Test.into())) else {
+        return None;
+    };
+    let (w, h) = test.map_size();
+    Some(DatasetInfo {
+        name: name.to_string(),
+        origin,
+        description,
+        classes: test.class_names().to_vec(),
+        map_size: [w, h],
+        channels: test.channels(),
+        train: train.len(),
+        test: test.len(),
+        train_counts: counts,
+        preview_url: format!("/api/datasets/{name}/train/0.png"),
+    })
 }
 
 #[utoipa::path(get, path = "/api/datasets", tag = "datasets", responses((status = 200, body = [DatasetInfo]), (status = 401, body = ErrorBody)))]
 pub async fn list_datasets(State(s): State<AppState>) -> ApiResult<Response> {
     s.blocking(|s| {
-        let mut out = Vec::new();
-        for name in DatasetName::ALL {
-            let (Ok(train), Ok(test)) = (
-                s.dataset(name.as_str(), SplitName::Train.into()),
-                s.dataset(name.as_str(), SplitName::Test.into()),
-            ) else {
-                continue;
-            };
-            let (w, h) = test.map_size();
-            out.push(DatasetInfo {
-                name,
-                description: name.description().into(),
-                classes: test.class_names().to_vec(),
-                map_size: [w, h],
-                channels: test.channels(),
-                train: train.len(),
-                test: test.len(),
-            });
+        let mut out: Vec<DatasetInfo> = DatasetName::ALL
+            .iter()
+            .filter_map(|d| info(s, d.as_str(), DatasetOrigin::BuiltIn, d.description().into(), None))
+            .collect();
+        for (name, summary, _) in s.store.datasets()? {
+            let counts = serde_json::from_value::<Vec<usize>>(summary["train_counts"].clone()).ok();
+            out.extend(info(s, &name, DatasetOrigin::Uploaded, "uploaded ImageFolder".into(), counts));
         }
         json_bytes(&out)
     })
     .await
 }
 
+/// The dataset's name in `POST /api/datasets?name=…`.
+#[derive(Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct UploadQuery {
+    /// Lowercase letters, digits and dashes; not a built-in dataset's name.
+    #[param(pattern = "^[a-z0-9][a-z0-9-]{0,47}$")]
+    pub name: String,
+}
+
+/// A dataset upload's body: `Content-Type: application/zip`, not empty.
+pub struct ZipBody(pub Bytes);
+
+impl<S: Send + Sync> FromRequest<S> for ZipBody {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
+        if !matches!(
+            content_type(req.headers()).as_deref(),
+            Some("application/zip" | "application/x-zip-compressed")
+        ) {
+            return Err(ApiError::UnsupportedMediaType(
+                "send the dataset as 'Content-Type: application/zip'".into(),
+            ));
+        }
+        let bytes = Bytes::from_request(req, state).await.map_err(body_rejection)?;
+        if bytes.is_empty() {
+            return Err(ApiError::BadRequest("the body must be a zip of an ImageFolder tree".into()));
+        }
+        Ok(ZipBody(bytes))
+    }
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct UploadedDataset {
+    pub name: String,
+    pub summary: DatasetSummary,
+    pub preview_url: String,
+}
+
+impl From<UploadError> for ApiError {
+    fn from(e: UploadError) -> Self {
+        match e {
+            UploadError::Io(io) => ApiError::Io(io),
+            other => ApiError::field("dataset", other),
+        }
+    }
+}
+
+#[utoipa::path(post, path = "/api/datasets", tag = "datasets", params(UploadQuery),
+    request_body(content = Vec<u8>, content_type = "application/zip",
+        description = "a zip of `<class>/*.png|jpg` (or `train/<class>/…` and `test/<class>/…`), at least two classes"),
+    responses(
+        (status = 201, body = UploadedDataset),
+        (status = 401, body = ErrorBody),
+        (status = 409, description = "a dataset of that name exists", body = ErrorBody),
+        (status = 413, body = ErrorBody),
+        (status = 415, body = ErrorBody),
+        (status = 422, description = "the zip failed a check; nothing was kept", body = ErrorBody),
+        (status = 507, description = "over the disk quota; nothing was kept", body = ErrorBody)))]
+pub async fn upload_dataset(State(s): State<AppState>, ApiQuery(q): ApiQuery<UploadQuery>, ZipBody(zip): ZipBody) -> ApiResult<Response> {
+    let name = checked_name("name", &q.name)?.to_string();
+    if DatasetName::ALL.iter().any(|d| d.as_str() == name) || name.parse::<crate::world::DatasetSpec>().is_ok() {
+        return Err(ApiError::Conflict(format!("'{name}' is a built-in dataset")));
+    }
+    // One upload's images are decoded one at a time: it holds at most one of the largest.
+    let side = s.limits.dataset_upload.max_image_side;
+    let permit = s
+        .upload_pixels
+        .clone()
+        .try_acquire_many_owned(side.saturating_mul(side))
+        .map_err(|_| ApiError::Busy("other uploads are being decoded; retry shortly".into()))?;
+    let uploaded = s
+        .blocking(move |s| {
+            let _permit = permit;
+            store_dataset(s, &name, &zip)
+        })
+        .await?;
+    Ok((StatusCode::CREATED, axum::Json(uploaded)).into_response())
+}
+
+fn store_dataset(s: &AppState, name: &str, zip: &[u8]) -> ApiResult<UploadedDataset> {
+    let dest = s.store.dataset_dir(name);
+    if s.store.has_dataset(name) || dest.exists() {
+        return Err(ApiError::Conflict(format!("a dataset '{name}' exists; delete it first")));
+    }
+    let summary = unpack_dataset(zip, &dest, &s.limits.dataset_upload)?;
+    let used = s.disk_used.fetch_add(summary.bytes, std::sync::atomic::Ordering::SeqCst) + summary.bytes;
+    let kept = if used > s.limits.disk_quota_bytes {
+        Err(ApiError::InsufficientStorage(format!(
+            "the dataset's {} bytes would put the server over its disk quota",
+            summary.bytes
+        )))
+    } else {
+        s.store
+            .insert_dataset(name, &serde_json::to_value(&summary).map_err(anyhow::Error::from)?)
+            .map_err(ApiError::from)
+    };
+    if let Err(e) = kept {
+        let _ = std::fs::remove_dir_all(&dest);
+        s.release_disk(summary.bytes);
+        return Err(e);
+    }
+    Ok(UploadedDataset {
+        preview_url: format!("/api/datasets/{name}/train/0.png"),
+        name: name.to_string(),
+        summary,
+    })
+}
+
+#[utoipa::path(delete, path = "/api/datasets/{name}", tag = "datasets",
+    params(("name" = String, Path, pattern = "^[a-z0-9][a-z0-9-]{0,47}$")),
+    responses(
+        (status = 204, description = "deleted"),
+        (status = 401, body = ErrorBody),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "built in, or an unfinished training reads it", body = ErrorBody)))]
+pub async fn delete_dataset(State(s): State<AppState>, ApiPath(name): ApiPath<String>) -> ApiResult<StatusCode> {
+    s.blocking(move |s| {
+        if DatasetName::ALL.iter().any(|d| d.as_str() == name) {
+            return Err(ApiError::Conflict(format!("'{name}' is built in")));
+        }
+        let name = checked_name("name", &name)
+            .map_err(|_| ApiError::NotFound(format!("no dataset '{}'", name.chars().take(48).collect::<String>())))?;
+        if !s.store.has_dataset(name) {
+            return Err(ApiError::NotFound(format!("no dataset '{name}'")));
+        }
+        if s.store.training_reads(name)? {
+            return Err(ApiError::Conflict(format!("a training is reading '{name}': cancel it first")));
+        }
+        s.forget_dataset(name);
+        let summary = s.store.datasets()?.into_iter().find(|d| d.0 == name).map(|d| d.1);
+        s.store.delete_dataset(name)?;
+        let _ = std::fs::remove_dir_all(s.store.dataset_dir(name));
+        s.release_disk(summary.and_then(|v| v["bytes"].as_u64()).unwrap_or(0));
+        Ok(StatusCode::NO_CONTENT)
+    })
+    .await
+}
+
 #[utoipa::path(get, path = "/api/datasets/{name}/{split}/{file}", tag = "datasets",
-    params(("name" = DatasetName, Path), ("split" = SplitName, Path), ("file" = String, Path, description = "INDEX.png", pattern = "^[0-9]{1,9}\\.png$")),
+    params(("name" = String, Path, pattern = "^[a-z0-9][a-z0-9-]{0,47}$"), ("split" = SplitName, Path), ("file" = String, Path, description = "INDEX.png", pattern = "^[0-9]{1,9}\\.png$")),
     responses(
         (status = 200, content_type = "image/png", body = Vec<u8>),
         (status = 401, body = ErrorBody),
         (status = 404, description = "no such dataset, split or index", body = ErrorBody)))]
 pub async fn dataset_image(
     State(s): State<AppState>,
-    ApiPath((name, split, file)): ApiPath<(DatasetName, SplitName, String)>,
+    ApiPath((name, split, file)): ApiPath<(String, SplitName, String)>,
 ) -> ApiResult<Response> {
     let index: usize = file
         .strip_suffix(".png")
@@ -71,9 +240,7 @@ pub async fn dataset_image(
         .and_then(|i| i.parse().ok())
         .ok_or_else(|| ApiError::NotFound("expected INDEX.png".into()))?;
     s.blocking(move |s| {
-        let ds = s
-            .dataset(name.as_str(), split.into())
-            .map_err(|e| ApiError::NotFound(e.to_string()))?;
+        let ds = s.dataset(&name, split.into()).map_err(|e| ApiError::NotFound(e.to_string()))?;
         let sample = ds.get(index).map_err(|e| ApiError::NotFound(e.to_string()))?;
         Ok(png(sample.image.to_png()))
     })

@@ -18,7 +18,7 @@ use super::common::{
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::jobs::{EvalSpec, Job, JobKind, JobStatus};
-use super::params::{DatasetName, ExperimentName, PolicyName, SplitName};
+use super::params::{ExperimentName, PolicyName, SplitName};
 use super::state::AppState;
 use super::store::JobRow;
 use crate::brain::{FusionKind, LoadedModel, ModelKind};
@@ -49,7 +49,9 @@ const MAX_LIST: usize = 20;
 pub struct EvaluationRequest {
     #[schema(max_length = 200)]
     pub model: Option<String>,
-    pub dataset: Option<DatasetName>,
+    /// Dataset, built-in or uploaded (default: the model's).
+    #[schema(pattern = "^[a-z0-9][a-z0-9-]{0,47}$", max_length = 48)]
+    pub dataset: Option<String>,
     pub split: Option<SplitName>,
     pub experiment: Option<ExperimentName>,
     /// Team sizes, each 1..=1000.
@@ -129,7 +131,7 @@ fn compared_models(s: &AppState, r: &EvaluationRequest, model: &LoadedModel, exp
     match (&r.compare, experiment) {
         (Some(names), _) => team_models(s, names, model, "compare"),
         (None, Experiment::Scale) => Ok(s
-            .models
+            .models()
             .values()
             .filter(|m| {
                 m.name != model.name
@@ -152,7 +154,7 @@ fn central_model(s: &AppState, r: &EvaluationRequest, model: &LoadedModel, exper
             Ok(Some(m))
         }
         (None, Experiment::Accuracy) => Ok(s
-            .models
+            .models()
             .values()
             .find(|m| m.card.kind == ModelKind::Central && m.card.dataset == model.card.dataset)
             .cloned()),
@@ -201,10 +203,7 @@ pub fn validate_evaluation(s: &AppState, r: &EvaluationRequest) -> ApiResult<(Ev
     if !(target.is_finite() && (0.0..=100.0).contains(&target)) {
         return Err(ApiError::field("target", format!("{target} is not a percentage")));
     }
-    let dataset = r
-        .dataset
-        .map(|d| d.as_str().to_string())
-        .unwrap_or_else(|| model.card.dataset.clone());
+    let dataset = r.dataset.clone().unwrap_or_else(|| model.card.dataset.clone());
     let split: Split = r.split.unwrap_or(SplitName::Test).into();
     in_range("samples", r.samples, 1, 1, 1_000_000)?;
     let compare = compared_models(s, r, &model, experiment)?;
@@ -231,7 +230,7 @@ pub fn validate_evaluation(s: &AppState, r: &EvaluationRequest) -> ApiResult<(Ev
     s.limits.check_job_size("samples", work)?;
     let request = EvalRequest {
         experiment,
-        dataset: ds.name(),
+        dataset: dataset.clone(),
         split,
         robots,
         horizon,

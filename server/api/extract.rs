@@ -13,13 +13,15 @@ use super::error::ApiError;
 
 /// Largest accepted request body (map uploads included).
 pub const MAX_BODY_BYTES: usize = 8 << 20;
+/// Largest dataset zip `POST /api/datasets` takes.
+pub const MAX_DATASET_ZIP_BYTES: usize = 64 << 20;
 
-fn content_type(headers: &HeaderMap) -> Option<String> {
+pub fn content_type(headers: &HeaderMap) -> Option<String> {
     let value = headers.get(header::CONTENT_TYPE)?.to_str().ok()?;
     Some(value.split(';').next().unwrap_or("").trim().to_ascii_lowercase())
 }
 
-fn body_rejection(rej: BytesRejection) -> ApiError {
+pub fn body_rejection(rej: BytesRejection) -> ApiError {
     if rej.status() == StatusCode::PAYLOAD_TOO_LARGE {
         ApiError::TooLarge(format!("the body is over the {} MiB limit", MAX_BODY_BYTES >> 20))
     } else {

@@ -84,7 +84,7 @@ pub async fn health(State(s): State<AppState>, headers: HeaderMap) -> Json<Healt
             ServerStatus::Ok
         },
         version: env!("CARGO_PKG_VERSION").into(),
-        models: s.models.len(),
+        models: s.models().len(),
         workers: s.missions.workers,
         queue_capacity: s.missions.capacity,
         missions: (&s.missions).into(),

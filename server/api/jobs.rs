@@ -1,4 +1,4 @@
-//! What a job is, as data: its kind, its status, why it was stopped, the validated specs
+//! What a job is, as data: its kind (mission, evaluation, training), its status, why it was stopped, the validated specs
 //! stored in the `request` column, and the live view of a job while it is queued or
 //! running. The workers that run jobs are in `workers.rs`; the store keeps the rows.
 
@@ -14,12 +14,13 @@ use crate::eval::EvalRequest;
 use crate::mission::MissionSettings;
 use crate::world::Split;
 
-/// The two kinds of job, each with its own queue and workers so neither waits for the other.
+/// The kinds of job, each with its own queue and workers so none waits for another.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum JobKind {
     Mission,
     Evaluation,
+    Training,
 }
 
 impl JobKind {
@@ -27,6 +28,15 @@ impl JobKind {
         match self {
             JobKind::Mission => "mission",
             JobKind::Evaluation => "evaluation",
+            JobKind::Training => "training",
+        }
+    }
+    /// The API collection of this kind's jobs (`/api/<collection>/<id>`).
+    pub fn collection(self) -> &'static str {
+        match self {
+            JobKind::Mission => "missions",
+            JobKind::Evaluation => "evaluations",
+            JobKind::Training => "trainings",
         }
     }
     /// The id prefix of this kind's jobs.
@@ -34,6 +44,7 @@ impl JobKind {
         match self {
             JobKind::Mission => "m",
             JobKind::Evaluation => "e",
+            JobKind::Training => "t",
         }
     }
 }
@@ -44,6 +55,7 @@ impl FromStr for JobKind {
         match s {
             "mission" => Ok(JobKind::Mission),
             "evaluation" => Ok(JobKind::Evaluation),
+            "training" => Ok(JobKind::Training),
             other => Err(format!("unknown job kind '{other}'")),
         }
     }
@@ -160,6 +172,31 @@ pub struct EvalSpec {
     pub request: EvalRequest,
 }
 
+/// A validated training, as stored in the `request` column: the model it makes and every
+/// setting of `mapswarm train`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainingSpec {
+    /// The model's name once trained (`/api/models`).
+    pub name: String,
+    /// The service's name of the dataset (built-in or uploaded).
+    pub dataset: String,
+    pub central: bool,
+    pub fusion: crate::brain::FusionKind,
+    pub robots: usize,
+    pub delta: usize,
+    pub horizon: usize,
+    pub obs: usize,
+    pub encoder_size: usize,
+    pub range: f32,
+    pub speed: f32,
+    pub goal_grid: [usize; 2],
+    pub training: crate::train::TrainingConfig,
+    pub validation: usize,
+    pub limit: Option<usize>,
+    /// Robot-steps of the whole run (what the job-size budget was checked against).
+    pub robot_steps: u64,
+}
+
 /// A job as a worker receives it: the spec and the models it needs, already loaded.
 pub enum Job {
     Mission {
@@ -174,18 +211,23 @@ pub enum Job {
         compare: Vec<Arc<LoadedModel>>,
         central: Option<Arc<LoadedModel>>,
     },
+    Training {
+        id: String,
+        spec: Box<TrainingSpec>,
+    },
 }
 
 impl Job {
     pub fn id(&self) -> &str {
         match self {
-            Job::Mission { id, .. } | Job::Evaluation { id, .. } => id,
+            Job::Mission { id, .. } | Job::Evaluation { id, .. } | Job::Training { id, .. } => id,
         }
     }
     pub fn kind(&self) -> JobKind {
         match self {
             Job::Mission { .. } => JobKind::Mission,
             Job::Evaluation { .. } => JobKind::Evaluation,
+            Job::Training { .. } => JobKind::Training,
         }
     }
 }
@@ -239,6 +281,10 @@ impl LiveJob {
     }
     pub fn steps(&self) -> usize {
         self.steps.load(Ordering::SeqCst)
+    }
+    /// A resumed job's step file already holds `n` lines.
+    pub fn set_steps(&self, n: usize) {
+        self.steps.store(n, Ordering::SeqCst);
     }
     /// One more step is in the step file.
     pub fn step_written(&self) {

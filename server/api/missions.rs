@@ -4,7 +4,6 @@
 //! their map and their Rerun recording.
 
 use std::convert::Infallible;
-use std::path::PathBuf;
 use std::sync::Arc;
 
 use axum::extract::State;
@@ -13,7 +12,6 @@ use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use futures::Stream;
 use serde::{Deserialize, Serialize};
-use tokio::io::AsyncBufReadExt;
 use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -24,8 +22,9 @@ use super::common::{
 };
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
-use super::jobs::{Job, JobKind, JobStatus, LiveJob, MissionSpec, end_event};
-use super::params::{DatasetName, PolicyName, SplitName};
+use super::feed::JobFeed;
+use super::jobs::{Job, JobKind, JobStatus, MissionSpec};
+use super::params::{PolicyName, SplitName};
 use super::state::AppState;
 use super::store::JobRow;
 use super::workers::mission_map;
@@ -62,7 +61,8 @@ pub struct MissionRequest {
     #[schema(max_length = 200)]
     pub model: Option<String>,
     /// Dataset (default: the model's).
-    pub dataset: Option<DatasetName>,
+    #[schema(pattern = "^[a-z0-9][a-z0-9-]{0,47}$", max_length = 48)]
+    pub dataset: Option<String>,
     /// Default `test`.
     pub split: Option<SplitName>,
     /// Map index in the split (below its size); with neither `index` nor `map_id`, one is drawn from `seed`.
@@ -143,10 +143,7 @@ fn checked_map(
     seed: u64,
 ) -> ApiResult<(String, Split, Option<usize>, Option<String>)> {
     let team = &model.card.team;
-    let dataset = r
-        .dataset
-        .map(|d| d.as_str().to_string())
-        .unwrap_or_else(|| model.card.dataset.clone());
+    let dataset = r.dataset.clone().unwrap_or_else(|| model.card.dataset.clone());
     let split: Split = r.split.unwrap_or(SplitName::Test).into();
     match (&r.map_id, r.index) {
         (Some(_), Some(_)) => Err(ApiError::field("map_id", "give index or map_id, not both")),
@@ -390,129 +387,16 @@ pub async fn mission_events(
     State(s): State<AppState>,
     ApiPath(id): ApiPath<String>,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
-    let feed = s.blocking(move |s| StepFeed::open(s, &id)).await?;
-    let stream = futures::stream::unfold(feed, |mut feed| async move {
-        let event = feed.next_event().await?;
-        Some((Ok(event), feed))
-    });
-    Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
-}
-
-/// The kinds of event in a mission's stream.
-#[derive(Serialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum MissionEventName {
-    Step,
-    End,
-}
-
-impl MissionEventName {
-    fn event(self, data: &str) -> Event {
-        let name = match self {
-            MissionEventName::Step => "step",
-            MissionEventName::End => "end",
-        };
-        Event::default().event(name).data(data)
-    }
+    let feed = s.blocking(move |s| JobFeed::open(s, &id, JobKind::Mission, "step")).await?;
+    Ok(Sse::new(feed.into_stream()).keep_alive(KeepAlive::default()))
 }
 
 /// One Server-Sent Event of a mission: `step` (data: the step as JSON — positions, links,
 /// stars, goals, beliefs) or, last, `end` (data: `{status, error, result}`).
 #[derive(Serialize, ToSchema)]
 pub struct MissionEvent {
-    pub event: MissionEventName,
+    /// `step` or `end`.
+    pub event: String,
     /// JSON text.
     pub data: String,
-}
-
-type StepLines = tokio::io::Lines<tokio::io::BufReader<tokio::fs::File>>;
-
-/// A mission's event stream: the step file's lines as `step` events — waiting for each
-/// new one while the mission runs — then the `end` event.
-struct StepFeed {
-    path: PathBuf,
-    lines: Option<StepLines>,
-    sent: usize,
-    /// Set while the mission runs.
-    live: Option<(Arc<LiveJob>, tokio::sync::watch::Receiver<usize>)>,
-    /// The end event of a finished mission.
-    stored_end: String,
-    finished: bool,
-}
-
-impl StepFeed {
-    fn open(s: &AppState, id: &str) -> ApiResult<Self> {
-        let mut row = job_row(s, id, JobKind::Mission)?;
-        let live = s.live_job(&row.id);
-        if live.is_none() && !row.status.is_finished() {
-            // It ended between the two reads: its row has its end now.
-            row = job_row(s, id, JobKind::Mission)?;
-        }
-        let path = s.store.steps_path(&row.id);
-        if live.is_none() && row.steps > 0 && !path.exists() {
-            return Err(ApiError::Gone("this mission's step log was evicted by the disk quota".into()));
-        }
-        Ok(Self {
-            path,
-            lines: None,
-            sent: 0,
-            live: live.map(|l| {
-                let rx = l.tx.subscribe();
-                (l, rx)
-            }),
-            stored_end: end_event(row.status, row.error.as_deref(), row.result.as_ref()),
-            finished: false,
-        })
-    }
-
-    async fn next_line(&mut self) -> Option<String> {
-        if self.lines.is_none() {
-            let file = tokio::fs::File::open(&self.path).await.ok()?;
-            self.lines = Some(tokio::io::BufReader::new(file).lines());
-        }
-        self.lines.as_mut()?.next_line().await.ok().flatten()
-    }
-
-    fn end(&mut self, data: String) -> Option<Event> {
-        self.finished = true;
-        Some(MissionEventName::End.event(&data))
-    }
-
-    async fn next_event(&mut self) -> Option<Event> {
-        if self.finished {
-            return None;
-        }
-        if self.live.is_none() {
-            return match self.next_line().await {
-                Some(line) => Some(MissionEventName::Step.event(&line)),
-                None => {
-                    let end = std::mem::take(&mut self.stored_end);
-                    self.end(end)
-                }
-            };
-        }
-        loop {
-            let (live, written, done) = {
-                let (live, rx) = self.live.as_mut()?;
-                rx.borrow_and_update();
-                (live.clone(), live.steps(), live.is_done())
-            };
-            if self.sent < written {
-                if let Some(line) = self.next_line().await {
-                    self.sent += 1;
-                    return Some(MissionEventName::Step.event(&line));
-                }
-                // Counted but not readable yet: look again shortly.
-                tokio::time::sleep(std::time::Duration::from_millis(20)).await;
-                continue;
-            }
-            if done {
-                return self.end(live.end().unwrap_or_default());
-            }
-            let (_, rx) = self.live.as_mut()?;
-            if rx.changed().await.is_err() {
-                return self.end(end_event(JobStatus::Failed, Some("stopped"), None));
-            }
-        }
-    }
 }

@@ -8,10 +8,12 @@
 //! The API never runs models, SQLite or large serialisation on the async threads.
 
 mod common;
+mod dataset_upload;
 mod datasets;
 mod error;
 mod evaluations;
 mod extract;
+mod feed;
 mod health;
 mod jobs;
 mod live;
@@ -22,12 +24,15 @@ mod params;
 mod security;
 mod state;
 mod store;
+mod training_runs;
+mod trainings;
 mod viewer;
 mod workers;
 
+pub use dataset_upload::{DatasetSummary, UploadError, UploadLimits, unpack_dataset};
 pub use error::{ApiError, ErrorBody};
 pub use extract::MAX_BODY_BYTES;
-pub use jobs::{CancelReason, EvalSpec, JobKind, JobStatus, MissionOutcome, MissionSpec};
+pub use jobs::{CancelReason, EvalSpec, JobKind, JobStatus, MissionOutcome, MissionSpec, TrainingSpec};
 pub use live::LiveOptions;
 pub use maps::MAX_MAP_SIDE;
 pub use state::{AppState, Limits, Security, StateOptions};
@@ -65,6 +70,7 @@ fn resources() -> (Router<AppState>, utoipa::openapi::OpenApi) {
         .merge(maps::router())
         .merge(missions::router())
         .merge(evaluations::router())
+        .merge(trainings::router())
         .split_for_parts()
 }
 
@@ -184,7 +190,7 @@ pub async fn serve(o: ServeOptions) -> anyhow::Result<()> {
     let state = tokio::task::spawn_blocking(move || start(&opts)).await??;
     tracing::info!(
         "mapswarm serving {} model(s) on http://{addr} (data in {})",
-        state.models.len(),
+        state.models().len(),
         state.store.dir.display()
     );
     let (signalled_tx, signalled_rx) = tokio::sync::oneshot::channel::<()>();

@@ -101,6 +101,6 @@ fn model_info(m: &LoadedModel) -> ModelInfo {
 
 #[utoipa::path(get, path = "/api/models", tag = "service", responses((status = 200, body = [ModelInfo]), (status = 401, body = ErrorBody)))]
 pub async fn list_models(State(s): State<AppState>) -> ApiResult<Response> {
-    s.blocking(|s| json_bytes(&s.models.values().map(|m| model_info(m)).collect::<Vec<_>>()))
+    s.blocking(|s| json_bytes(&s.models().values().map(|m| model_info(m)).collect::<Vec<_>>()))
         .await
 }

@@ -1,5 +1,6 @@
-//! What a running server holds, as data: the models, the datasets (each opened once), the
-//! store, the two job queues, the live view of unfinished jobs, the limits and budgets,
+//! What a running server holds, as data: the models (the shipped ones and those its
+//! trainings made, added while it runs), the datasets (built-in and uploaded, each opened
+//! once), the store, the three job queues, the live view of unfinished jobs, the limits and budgets,
 //! and the security settings. The worker threads that take from the queues are in
 //! `workers.rs`; nothing here runs a job.
 
@@ -7,10 +8,11 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock, RwLock};
 
 use burn::prelude::Device;
 
+use super::dataset_upload::UploadLimits;
 use super::error::{ApiError, ApiResult};
 use super::jobs::{Job, JobKind, LiveJob};
 use super::live::{LiveOptions, LiveProxy};
@@ -30,6 +32,8 @@ pub struct Limits {
     pub upload_pixel_budget: u32,
     /// Jobs each queue may hold waiting; one more answers 429.
     pub queue: usize,
+    /// What an uploaded dataset may hold once inflated.
+    pub dataset_upload: UploadLimits,
 }
 
 impl Default for Limits {
@@ -39,6 +43,7 @@ impl Default for Limits {
             disk_quota_bytes: 4 << 30,
             upload_pixel_budget: 64 << 20,
             queue: 32,
+            dataset_upload: UploadLimits::default(),
         }
     }
 }
@@ -82,6 +87,8 @@ pub struct StateOptions {
     pub workers: usize,
     /// Worker threads for evaluations.
     pub eval_workers: usize,
+    /// Trainings run at the same time.
+    pub training_workers: usize,
     pub limits: Limits,
     /// The Rerun gRPC proxy running missions stream into (off: `None`).
     pub live: Option<LiveOptions>,
@@ -97,6 +104,7 @@ impl StateOptions {
             security: Security::default(),
             workers: 2,
             eval_workers: 1,
+            training_workers: 1,
             limits: Limits::default(),
             live: None,
         }
@@ -114,7 +122,8 @@ type DatasetCell = Arc<OnceLock<Result<Arc<dyn Dataset>, WorldError>>>;
 
 pub struct Inner {
     pub store: Store,
-    pub models: BTreeMap<String, Arc<LoadedModel>>,
+    /// Read through [`AppState::models`]; a finished training adds its model.
+    model_table: RwLock<BTreeMap<String, Arc<LoadedModel>>>,
     pub security: Security,
     pub limits: Limits,
     pub assets: PathBuf,
@@ -126,6 +135,7 @@ pub struct Inner {
     pub live: Mutex<HashMap<String, Arc<LiveJob>>>,
     pub missions: JobQueue,
     pub evaluations: JobQueue,
+    pub trainings: JobQueue,
     pub shutting_down: AtomicBool,
     pub shutdown_tx: tokio::sync::watch::Sender<bool>,
     pub workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
@@ -151,10 +161,11 @@ impl std::ops::Deref for AppState {
     }
 }
 
-/// The receiving ends of the two queues, for the workers.
+/// The receiving ends of the queues, for the workers.
 pub struct QueueReceivers {
     pub missions: Receiver<Job>,
     pub evaluations: Receiver<Job>,
+    pub trainings: Receiver<Job>,
 }
 
 /// Loads every model directory under `dir` (those with a config.json); a broken one is
@@ -186,10 +197,15 @@ impl AppState {
     pub fn new(opts: &StateOptions) -> anyhow::Result<(Self, QueueReceivers)> {
         let device = Device::flex();
         let store = Store::open(&opts.data)?;
-        let models = load_models(&opts.models, &device);
+        let mut models = load_models(&opts.models, &device);
+        // Trained here: they never replace a shipped model of the same name.
+        for (name, m) in load_models(&store.trained_models_dir(), &device) {
+            models.entry(name).or_insert(m);
+        }
         let capacity = opts.limits.queue.max(1);
         let (mission_tx, mission_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
         let (eval_tx, eval_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
+        let (training_tx, training_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
         let disk_used = AtomicU64::new(store.files_bytes());
         let live_proxy = opts.live.as_ref().and_then(|o| match LiveProxy::start(o) {
             Ok(p) => {
@@ -203,7 +219,7 @@ impl AppState {
         });
         let inner = Inner {
             store,
-            models,
+            model_table: RwLock::new(models),
             security: opts.security.clone(),
             limits: opts.limits.clone(),
             assets: opts.assets.clone(),
@@ -221,6 +237,11 @@ impl AppState {
                 capacity,
                 workers: opts.eval_workers.max(1),
             },
+            trainings: JobQueue {
+                sender: training_tx,
+                capacity,
+                workers: opts.training_workers.max(1),
+            },
             shutting_down: AtomicBool::new(false),
             shutdown_tx: tokio::sync::watch::channel(false).0,
             workers: Mutex::new(Vec::new()),
@@ -233,16 +254,54 @@ impl AppState {
         let receivers = QueueReceivers {
             missions: mission_rx,
             evaluations: eval_rx,
+            trainings: training_rx,
         };
         Ok((Self(Arc::new(inner)), receivers))
     }
 
+    /// Every model by name (a snapshot: cheap, the models are shared).
+    pub fn models(&self) -> BTreeMap<String, Arc<LoadedModel>> {
+        self.model_table.read().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    pub fn model(&self, name: &str) -> Option<Arc<LoadedModel>> {
+        self.model_table.read().unwrap_or_else(|p| p.into_inner()).get(name).cloned()
+    }
+
+    /// Serves a model from now on (a finished training's).
+    pub fn add_model(&self, model: LoadedModel) {
+        self.model_table
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(model.name.clone(), Arc::new(model));
+    }
+
+    /// How the world opens the dataset the service calls `name`: a built-in one, or an
+    /// uploaded one (a folder under the data directory). Paths are never accepted.
+    pub fn dataset_spec(&self, name: &str) -> Result<DatasetSpec, WorldError> {
+        if self.store.has_dataset(name) {
+            return Ok(DatasetSpec::Folder(self.store.dataset_dir(name)));
+        }
+        match name.parse::<DatasetSpec>()? {
+            DatasetSpec::Folder(_) => Err(WorldError::UnknownDataset(format!("{name} (folders are not served over the API)"))),
+            spec => Ok(spec),
+        }
+    }
+
+    /// Forgets the opened splits of a dataset (it was deleted).
+    pub fn forget_dataset(&self, name: &str) {
+        if let Ok(spec) = self.dataset_spec(name) {
+            let key = spec.to_string();
+            self.datasets
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .retain(|(k, _), _| *k != key);
+        }
+    }
+
     /// A dataset split, opened once however many requests ask for it at the same time.
     pub fn dataset(&self, name: &str, split: Split) -> Result<Arc<dyn Dataset>, WorldError> {
-        let spec: DatasetSpec = name.parse()?;
-        if matches!(spec, DatasetSpec::Folder(_)) {
-            return Err(WorldError::UnknownDataset(format!("{name} (folders are not served over the API)")));
-        }
+        let spec = self.dataset_spec(name)?;
         let cell = self
             .datasets
             .lock()
@@ -268,6 +327,7 @@ impl AppState {
         match kind {
             JobKind::Mission => &self.missions,
             JobKind::Evaluation => &self.evaluations,
+            JobKind::Training => &self.trainings,
         }
     }
 

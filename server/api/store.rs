@@ -1,7 +1,9 @@
-//! Persistence: one SQLite file (`mapswarm.db`) in the data folder holds jobs (missions and
-//! evaluations: request, status, result or report), uploaded maps and settings; recordings
-//! (`recordings/<id>.rrd`), step logs (`steps/<id>.jsonl`) and uploads (`maps/<id>.png`)
-//! are files beside it. Opening the store marks jobs that were queued or running when the
+//! Persistence: one SQLite file (`mapswarm.db`) in the data folder holds jobs (missions,
+//! evaluations and trainings: request, status, result or report), uploaded maps, uploaded
+//! datasets and settings; recordings (`recordings/<id>.rrd`), step logs (`steps/<id>.jsonl`,
+//! a training's progress lines too), uploads (`maps/<id>.png`), uploaded datasets
+//! (`datasets/<name>/`), trainings in progress (`trainings/<id>/`, with their checkpoint)
+//! and the models they made (`models/<name>/`) are files beside it. Opening the store marks jobs that were queued or running when the
 //! last process died as `failed: interrupted` and remembers which missions those were, so
 //! that their recordings can be repaired. Every call blocks: handlers make them through
 //! `AppState::blocking`, off the async threads.
@@ -70,7 +72,7 @@ const UNFINISHED: &str = "status IN ('queued', 'running')";
 
 impl Store {
     pub fn open(dir: &Path) -> anyhow::Result<Self> {
-        for sub in ["recordings", "steps", "maps"] {
+        for sub in ["recordings", "steps", "maps", "datasets", "trainings", "models"] {
             std::fs::create_dir_all(dir.join(sub))?;
         }
         let conn = Connection::open(dir.join("mapswarm.db"))?;
@@ -86,6 +88,8 @@ impl Store {
              CREATE TABLE IF NOT EXISTS maps (
                 id TEXT PRIMARY KEY, width INTEGER NOT NULL, height INTEGER NOT NULL,
                 bytes INTEGER NOT NULL, created REAL NOT NULL);
+             CREATE TABLE IF NOT EXISTS datasets (
+                name TEXT PRIMARY KEY, summary TEXT NOT NULL, created REAL NOT NULL);
              CREATE TABLE IF NOT EXISTS settings (key TEXT PRIMARY KEY, value TEXT NOT NULL);
              INSERT OR IGNORE INTO settings(key, value) VALUES ('schema', '1');",
         )?;
@@ -182,6 +186,83 @@ impl Store {
         rows.collect()
     }
 
+    /// Trainings the last process stopped (shutdown or crash) before they finished: they
+    /// are queued again, to resume from their last checkpoint.
+    pub fn requeue_interrupted_trainings(&self) -> rusqlite::Result<Vec<JobRow>> {
+        let conn = self.conn();
+        let rows: Vec<JobRow> = {
+            let mut stmt = conn.prepare(&format!(
+                "SELECT {COLUMNS} FROM jobs WHERE kind = 'training' AND status = 'failed' AND error = ?1 ORDER BY created ASC"
+            ))?;
+            stmt.query_map(params![INTERRUPTED], row_to_job)?.collect::<rusqlite::Result<_>>()?
+        };
+        for r in &rows {
+            conn.execute(
+                "UPDATE jobs SET status='queued', error=NULL, updated=?2 WHERE id=?1",
+                params![r.id, now()],
+            )?;
+        }
+        Ok(rows)
+    }
+
+    /// Whether an unfinished training will make a model called `name`.
+    pub fn training_makes(&self, name: &str) -> rusqlite::Result<bool> {
+        Ok(self
+            .conn()
+            .query_row(
+                &format!("SELECT 1 FROM jobs WHERE kind = 'training' AND {UNFINISHED} AND json_extract(request, '$.name') = ?1"),
+                params![name],
+                |_| Ok(()),
+            )
+            .optional()?
+            .is_some())
+    }
+
+    /// Whether an unfinished training reads dataset `name`.
+    pub fn training_reads(&self, name: &str) -> rusqlite::Result<bool> {
+        Ok(self
+            .conn()
+            .query_row(
+                &format!("SELECT 1 FROM jobs WHERE kind = 'training' AND {UNFINISHED} AND json_extract(request, '$.dataset') = ?1"),
+                params![name],
+                |_| Ok(()),
+            )
+            .optional()?
+            .is_some())
+    }
+
+    pub fn insert_dataset(&self, name: &str, summary: &serde_json::Value) -> rusqlite::Result<()> {
+        self.conn().execute(
+            "INSERT INTO datasets(name, summary, created) VALUES (?1, ?2, ?3)",
+            params![name, summary.to_string(), now()],
+        )?;
+        Ok(())
+    }
+
+    /// Uploaded datasets, oldest first: (name, summary, created).
+    pub fn datasets(&self) -> rusqlite::Result<Vec<(String, serde_json::Value, f64)>> {
+        let conn = self.conn();
+        let mut stmt = conn.prepare("SELECT name, summary, created FROM datasets ORDER BY created ASC")?;
+        let rows = stmt.query_map([], |r| {
+            let summary: String = r.get(1)?;
+            Ok((r.get(0)?, serde_json::from_str(&summary).unwrap_or_default(), r.get(2)?))
+        })?;
+        rows.collect()
+    }
+
+    pub fn has_dataset(&self, name: &str) -> bool {
+        self.conn()
+            .query_row("SELECT 1 FROM datasets WHERE name = ?1", params![name], |_| Ok(()))
+            .optional()
+            .ok()
+            .flatten()
+            .is_some()
+    }
+
+    pub fn delete_dataset(&self, name: &str) -> rusqlite::Result<bool> {
+        Ok(self.conn().execute("DELETE FROM datasets WHERE name = ?1", params![name])? > 0)
+    }
+
     /// Marks every unfinished job as failed: interrupted (shutdown).
     pub fn interrupt_unfinished(&self) -> rusqlite::Result<usize> {
         self.conn().execute(
@@ -214,6 +295,18 @@ impl Store {
     }
     pub fn map_path(&self, id: &str) -> PathBuf {
         self.dir.join("maps").join(format!("{id}.png"))
+    }
+    /// An uploaded dataset's ImageFolder tree (names are checked before they get here).
+    pub fn dataset_dir(&self, name: &str) -> PathBuf {
+        self.dir.join("datasets").join(name)
+    }
+    /// Where a training writes its model and checkpoint while it runs.
+    pub fn training_dir(&self, id: &str) -> PathBuf {
+        self.dir.join("trainings").join(id)
+    }
+    /// The models trainings made, one folder each, loaded at start.
+    pub fn trained_models_dir(&self) -> PathBuf {
+        self.dir.join("models")
     }
 
     /// Bytes of every file the store keeps beside the database (recordings, steps, maps).

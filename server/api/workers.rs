@@ -1,6 +1,6 @@
-//! The worker pool: plain threads (models never run on the async runtime), one set for
-//! missions and one for evaluations, each taking from its own bounded queue so that a long
-//! evaluation never holds up a mission. A mission is the one mission loop
+//! The worker pool: plain threads (models never run on the async runtime), one set each for
+//! missions, evaluations and trainings (`training_runs.rs`), each taking from its own
+//! bounded queue so that a long evaluation or training never holds up a mission. A mission is the one mission loop
 //! ([`crate::mission::run_one`]) with two consumers on its step stream: the step file
 //! (which live event streams and replays both read) and the Rerun recorder. Also here:
 //! repairing what a crash left behind, the disk quota, and shutdown.
@@ -33,6 +33,7 @@ pub fn start(opts: &StateOptions) -> anyhow::Result<AppState> {
     let pools = [
         ("mission", state.missions.workers, receivers.missions),
         ("evaluation", state.evaluations.workers, receivers.evaluations),
+        ("training", state.trainings.workers, receivers.trainings),
     ];
     let mut handles = Vec::new();
     for (name, count, rx) in pools {
@@ -47,6 +48,7 @@ pub fn start(opts: &StateOptions) -> anyhow::Result<AppState> {
         }
     }
     *state.workers.lock().unwrap_or_else(|p| p.into_inner()) = handles;
+    super::training_runs::resume_interrupted(&state);
     Ok(state)
 }
 
@@ -104,6 +106,7 @@ fn run_job(state: &AppState, job: Job) {
             central,
             ..
         } => run_evaluation(state, spec, model, compare, central.as_deref(), &live),
+        Job::Training { spec, .. } => super::training_runs::run_training(state, &id, spec, &live),
     };
     let reason = live.cancel_reason();
     match outcome {
@@ -133,7 +136,7 @@ pub fn mission_map(state: &AppState, spec: &MissionSpec) -> anyhow::Result<(MapI
     if let Some(map_id) = &spec.map_id {
         let bytes = std::fs::read(state.store.map_path(map_id)).context("reading the uploaded map")?;
         let channels = state
-            .models
+            .models()
             .get(&spec.model)
             .and_then(|m| m.card.brain.as_ref().map(|b| b.channels))
             .unwrap_or(3);

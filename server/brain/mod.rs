@@ -1,8 +1,8 @@
 //! The learned parts of a robot (section V of the paper), as burn modules: encoders V and G1
 //! (eqs. 2–3), memory F (eq. 4, one LSTM step), the star message-processor library
 //! {H_k, H̄_k} (Algorithm 1) or the Complete-⟨N⟩ baseline fusion, goal head G2 and classifier
-//! C; the centralized full-image CNN baseline; and model directories (config.json, weights,
-//! training.csv). Every robot of a team runs the same [`Brain`].
+//! C; the centralized full-image CNN baseline; and model directories (config.json with the
+//! [`TrainingConfig`] that made them, weights, training.csv). Every robot of a team runs the same [`Brain`].
 //!
 //! This module owns no robots, maps or randomness: the mission loop feeds it tensors.
 
@@ -13,12 +13,16 @@ pub mod fastmath;
 mod fusion;
 mod lstm;
 mod model_dir;
+mod training_config;
 
-pub use central::{CentralCnn, CentralCnnConfig};
+pub use central::{CentralCnn, CentralCnnConfig, central_input, central_pixels, central_predict, central_scale};
 pub use encoders::{PatchEncoder, PatchEncoderConfig};
 pub use fusion::{CompleteFusion, CompleteFusionConfig, DegreeGroup, StarLibrary, StarLibraryConfig, StarProcessor};
 pub use lstm::{LstmCell, LstmCellConfig, gate_fused, gate_ops, shared_gate_fused, shared_gate_ops};
-pub use model_dir::{LoadedModel, ModelCard, ModelError, ModelKind, Net, TeamSettings, TrainingRecord, load_model, read_card, save_model};
+pub use model_dir::{
+    LoadedModel, ModelCard, ModelError, ModelKind, Net, TeamSettings, TrainingRecord, load_model, read_card, save_card, save_model,
+};
+pub use training_config::{AdvantageScaling, TrainingConfig};
 
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
@@ -157,4 +161,9 @@ impl Brain {
         let split = self.hidden - self.goal_hidden;
         self.g2.forward(m_hat.narrow(1, split, self.goal_hidden))
     }
+}
+
+/// argmax of a belief vector.
+pub fn argmax(q: &[f32]) -> usize {
+    q.iter().enumerate().fold(0, |best, (k, v)| if *v > q[best] { k } else { best })
 }

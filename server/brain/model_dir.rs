@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{Brain, BrainConfig, CentralCnn, CentralCnnConfig};
+use super::{Brain, BrainConfig, CentralCnn, CentralCnnConfig, TrainingConfig};
 use crate::world::ViewSpec;
 
 pub const CONFIG_FILE: &str = "config.json";
@@ -52,7 +52,7 @@ pub struct TeamSettings {
 }
 
 /// How the weights were made.
-#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Default)]
+#[derive(Serialize, Deserialize, Clone, Debug, Default)]
 pub struct TrainingRecord {
     /// The exact `mapswarm train …` command line.
     pub command: String,
@@ -73,6 +73,16 @@ pub struct TrainingRecord {
     /// model trained before the option was.
     #[serde(default = "one_shard")]
     pub shards: usize,
+    /// Every setting of the run (absent in models trained before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub settings: Option<TrainingConfig>,
+    /// Team sizes scored on the validation maps after each epoch (`validation_accuracy` is
+    /// their mean); empty: the card's `robots`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub validation_team_sizes: Vec<usize>,
+    /// The last epoch's validation accuracy (%) per team size, `(robots, accuracy)`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub validation_by_robots: Vec<(usize, f64)>,
 }
 
 fn one_shard() -> usize {
@@ -180,6 +190,11 @@ pub fn save_model(dir: &Path, card: &ModelCard, net: &Net) -> Result<(), ModelEr
     };
     result.map_err(|e| invalid(&weights, format!("cannot save weights: {e}")))?;
     std::fs::rename(&tmp, &weights).map_err(|e| invalid(&weights, e))?;
+    save_card(dir, card)
+}
+
+/// Writes `dir/config.json` alone.
+pub fn save_card(dir: &Path, card: &ModelCard) -> Result<(), ModelError> {
     let text = serde_json::to_string_pretty(card).expect("a card always serializes");
     std::fs::write(dir.join(CONFIG_FILE), text + "\n").map_err(|e| invalid(&dir.join(CONFIG_FILE), e))
 }

@@ -14,8 +14,8 @@ use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::brain::{Brain, FusionKind, LoadedModel, ModelKind, Net};
+use crate::brain::{central_predict, central_scale};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch_until, team_belief};
-use crate::train::{central_predict, central_scale};
 use crate::world::{Dataset, MapImage, SensedMap, Split, load_maps_with};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

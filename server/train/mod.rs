@@ -1,9 +1,11 @@
 //! Offline training (section VI-B of the paper). A team model trains in two phases:
 //! phase 1 with communication off, so that each robot learns to look and classify alone;
 //! phase 2 with the star library (or the Complete-⟨N⟩ fusion) switched on, all weights
-//! training. The loss is the cross-entropy of the beliefs (every step, and the final one
-//! again) plus REINFORCE for G2's goals: reward `J = −CE(q(i,T))` averaged over the map's
-//! robots (the paper's J), baseline the batch mean, an entropy bonus. Adam throughout.
+//! training, each batch on a team size drawn from [`TrainingConfig::team_sizes`]. The loss is
+//! the cross-entropy of the beliefs (the mean over steps and the final one, weighted) plus
+//! REINFORCE for G2's goals: reward `J = −CE(q(i,T))` averaged over the map's robots (the
+//! paper's J), baseline the batch mean, an entropy bonus. Adam throughout, its rate on a
+//! cosine. Every one of these constants is a field of [`TrainingConfig`].
 //!
 //! Rollouts are the one mission loop ([`crate::mission::run_batch`]) in training mode.
 //! The last `validation` maps of the training split are held out and scored after every
@@ -11,19 +13,19 @@
 
 mod central;
 
-pub use central::{central_input, central_predict, central_scale, train_central};
+pub use crate::brain::{AdvantageScaling, TrainingConfig};
+pub use central::{CENTRAL_DROPOUT, CENTRAL_HIDDEN, train_central};
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
-use burn::grad_clipping::GradientClippingConfig;
-use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
-use rand::SeedableRng;
 use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
@@ -31,7 +33,8 @@ use crate::brain::{Brain, BrainConfig, FusionKind, ModelCard, ModelKind, Net, Te
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, argmax, run_batch};
 use crate::world::{DatasetSpec, MapImage, SensedMap, Split, ViewSpec, load_maps_with, open_dataset};
 
-/// Everything `mapswarm train` takes.
+/// Everything `mapswarm train` takes: the world the team is trained in, the training
+/// settings, and how this run is carried out.
 #[derive(Clone, Debug)]
 pub struct TrainOptions {
     pub dataset: DatasetSpec,
@@ -47,11 +50,10 @@ pub struct TrainOptions {
     pub speed: f32,
     pub goal_grid: [usize; 2],
     pub fusion: FusionKind,
-    pub epochs: usize,
-    pub phase1_epochs: usize,
-    pub batch: usize,
-    pub lr: f64,
-    pub seed: u64,
+    pub training: TrainingConfig,
+    /// Team sizes scored on the validation maps after each epoch; the epoch's validation
+    /// accuracy is their mean. Empty: `robots`.
+    pub validation_team_sizes: Vec<usize>,
     /// Use only the first `limit` training maps (smoke tests).
     pub limit: Option<usize>,
     /// Held-out maps at the end of the training split.
@@ -61,6 +63,16 @@ pub struct TrainOptions {
     pub shards: usize,
     /// The command line, recorded in config.json.
     pub command: String,
+}
+
+impl TrainOptions {
+    fn validation_sizes(&self) -> Vec<usize> {
+        if self.validation_team_sizes.is_empty() {
+            vec![self.robots]
+        } else {
+            self.validation_team_sizes.clone()
+        }
+    }
 }
 
 impl DatasetSpec {
@@ -87,33 +99,93 @@ pub struct EpochStats {
     pub train_accuracy: f64,
     pub validation_accuracy: f64,
     pub seconds: f64,
+    /// Validation accuracy (%) per team size scored, `(robots, accuracy)`.
+    pub validation_by_robots: Vec<(usize, f64)>,
 }
 
-/// Progress callbacks (the CLI draws a bar; tests stay quiet).
+const CSV_HEADER: &str = "epoch,phase,loss,train_accuracy,validation_accuracy,seconds,validation_by_robots\n";
+
+impl EpochStats {
+    fn csv_line(&self) -> String {
+        let by: Vec<String> = self.validation_by_robots.iter().map(|(n, a)| format!("{n}={a:.3}")).collect();
+        format!(
+            "{},{},{:.5},{:.3},{:.3},{:.1},{}\n",
+            self.epoch,
+            self.phase,
+            self.loss,
+            self.train_accuracy,
+            self.validation_accuracy,
+            self.seconds,
+            by.join(" ")
+        )
+    }
+}
+
+/// Progress callbacks (the CLI draws a bar; tests stay quiet; the service streams them).
 pub trait TrainProgress {
     fn batch(&mut self, _epoch: usize, _done: usize, _total: usize, _loss: f64, _accuracy: f64) {}
     fn epoch(&mut self, _stats: &EpochStats) {}
+    /// Asked before every batch: true ends the run at once with [`TrainingStopped`]; the
+    /// last finished epoch's checkpoint stays, for `resume`.
+    fn stop(&mut self) -> bool {
+        false
+    }
+}
+
+/// A run ended by [`TrainProgress::stop`].
+#[derive(Debug, thiserror::Error)]
+#[error("training stopped after epoch {epochs_done}")]
+pub struct TrainingStopped {
+    pub epochs_done: usize,
 }
 
 /// No output.
 pub struct Quiet;
 impl TrainProgress for Quiet {}
 
-pub fn adam(lr_clip: f32) -> ModuleOptimizer {
-    AdamConfig::new()
-        .with_grad_clipping(Some(GradientClippingConfig::Norm(lr_clip)))
-        .init()
-}
-
 pub use crate::eval::team_accuracy;
 
-/// Trains a team model into `opts.out`. Returns the final card.
-pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyhow::Result<ModelCard> {
-    if opts.robots == 0 || opts.horizon == 0 || opts.batch == 0 || opts.delta == 0 {
+/// Appends one epoch to training.csv (the header first, when the file is new).
+fn append_csv(out: &Path, stats: &EpochStats) -> anyhow::Result<()> {
+    let path = out.join("training.csv");
+    let mut csv = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
+    if csv.metadata()?.len() == 0 {
+        csv.write_all(CSV_HEADER.as_bytes())?;
+    }
+    csv.write_all(stats.csv_line().as_bytes())?;
+    Ok(())
+}
+
+/// Starts training.csv afresh (a run that does not resume).
+fn start_csv(out: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out)?;
+    std::fs::write(out.join("training.csv"), CSV_HEADER)?;
+    Ok(())
+}
+
+fn check_options(opts: &TrainOptions) -> anyhow::Result<()> {
+    let t = &opts.training;
+    if opts.robots == 0 || opts.horizon == 0 || t.batch == 0 || opts.delta == 0 {
         bail!("robots, horizon, batch and delta must be at least 1");
     }
-    let assets = crate::assets::assets_dir();
-    let ds = open_dataset(&opts.dataset, Split::Train, &assets)?;
+    if t.team_sizes.contains(&0) || opts.validation_team_sizes.contains(&0) {
+        bail!("team sizes must be at least 1");
+    }
+    Ok(())
+}
+
+/// The maps of one run, sensed once: training and held-out validation.
+struct RunMaps {
+    train: Vec<(SensedMap, usize)>,
+    validation: Vec<(SensedMap, usize)>,
+    map_size: [usize; 2],
+    channels: usize,
+    classes: Vec<String>,
+    name: String,
+}
+
+fn load_run_maps(opts: &TrainOptions, view: ViewSpec) -> anyhow::Result<RunMaps> {
+    let ds = open_dataset(&opts.dataset, Split::Train, &crate::assets::assets_dir())?;
     let (mw, mh) = ds.map_size();
     let n_total = opts.limit.unwrap_or(ds.len()).min(ds.len());
     if n_total <= opts.validation {
@@ -122,10 +194,6 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
             opts.validation
         );
     }
-    let view = ViewSpec {
-        size: opts.obs,
-        encoder_size: opts.encoder_size,
-    };
     eprintln!(
         "loading {} training and {} validation maps of {}",
         n_total - opts.validation,
@@ -133,74 +201,112 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
         ds.name()
     );
     let sense = |img: MapImage| SensedMap::new(&img, view);
-    let train_maps = load_maps_with(ds.as_ref(), 0..n_total - opts.validation, &sense)?;
-    let val_maps = load_maps_with(ds.as_ref(), n_total - opts.validation..n_total, &sense)?;
-    let brain_cfg = BrainConfig::new(
-        opts.encoder_size,
-        ds.channels(),
-        ds.class_names().len(),
-        opts.delta,
-        opts.goal_grid,
-        opts.fusion,
-    )
-    .with_complete_slots(opts.robots.saturating_sub(1).max(1));
-    let device = Device::flex();
-    device.seed(opts.seed);
-    let ad = device.clone().autodiff();
-    let mut brain = brain_cfg.init(&ad);
-    let mut optim = adam(5.0);
-    let ckpt = opts.out.join("checkpoint");
-    let mut record = TrainingRecord {
+    Ok(RunMaps {
+        train: load_maps_with(ds.as_ref(), 0..n_total - opts.validation, &sense)?,
+        validation: load_maps_with(ds.as_ref(), n_total - opts.validation..n_total, &sense)?,
+        map_size: [mw, mh],
+        channels: ds.channels(),
+        classes: ds.class_names().to_vec(),
+        name: ds.name().to_string(),
+    })
+}
+
+/// A team run's state between epochs: what a checkpoint holds.
+struct TeamRun {
+    brain: Brain,
+    optim: ModuleOptimizer,
+    card: ModelCard,
+}
+
+impl TeamRun {
+    /// A fresh run, or the one checkpointed in `opts.out` when resuming.
+    fn start(opts: &TrainOptions, maps: &RunMaps, view: ViewSpec, ad: &Device) -> anyhow::Result<TeamRun> {
+        let brain_cfg = BrainConfig::new(
+            opts.encoder_size,
+            maps.channels,
+            maps.classes.len(),
+            opts.delta,
+            opts.goal_grid,
+            opts.fusion,
+        )
+        .with_complete_slots(opts.robots.saturating_sub(1).max(1));
+        let t = &opts.training;
+        let mut run = TeamRun {
+            brain: brain_cfg.init(ad),
+            optim: t.optimizer.init(),
+            card: ModelCard {
+                kind: ModelKind::Team,
+                dataset: opts.dataset.to_string(),
+                classes: maps.classes.clone(),
+                brain: Some(brain_cfg),
+                central: None,
+                team: TeamSettings {
+                    robots: opts.robots,
+                    delta: opts.delta,
+                    horizon: opts.horizon,
+                    view,
+                    range: opts.range,
+                    speed: opts.speed,
+                    map_size: maps.map_size,
+                },
+                training: training_record(opts, maps),
+            },
+        };
+        let ckpt = opts.out.join("checkpoint");
+        if opts.resume && ckpt.join("model.bpk").is_file() {
+            let done = crate::brain::read_card(&opts.out)?.training;
+            run.brain = run.brain.load_file(ckpt.join("model.bpk"));
+            run.optim = run.optim.load(ckpt.join("optim.bpk")).context("loading the optimizer checkpoint")?;
+            let r = &mut run.card.training;
+            r.epochs_done = done.epochs_done;
+            r.wall_seconds = done.wall_seconds;
+            r.degree_histogram = done.degree_histogram;
+            r.validation_accuracy = done.validation_accuracy;
+            eprintln!("resuming after epoch {}", r.epochs_done);
+        } else {
+            start_csv(&opts.out)?;
+        }
+        Ok(run)
+    }
+
+    /// Writes the model and the checkpoint (weights and optimizer) after an epoch.
+    fn save(&self, opts: &TrainOptions) -> anyhow::Result<()> {
+        save_model(&opts.out, &self.card, &Net::Team(self.brain.clone()))?;
+        let ckpt = opts.out.join("checkpoint");
+        std::fs::create_dir_all(&ckpt)?;
+        self.brain
+            .clone()
+            .save_file(ckpt.join("model.bpk"))
+            .map_err(|e| anyhow::anyhow!("saving checkpoint: {e}"))?;
+        self.optim
+            .save(ckpt.join("optim.bpk"))
+            .map_err(|e| anyhow::anyhow!("saving optimizer: {e}"))?;
+        Ok(())
+    }
+}
+
+fn training_record(opts: &TrainOptions, maps: &RunMaps) -> TrainingRecord {
+    let t = &opts.training;
+    TrainingRecord {
         command: opts.command.clone(),
-        seed: opts.seed,
-        epochs: opts.epochs,
-        phase1_epochs: opts.phase1_epochs,
-        batch: opts.batch,
-        lr: opts.lr,
-        train_maps: train_maps.len(),
-        validation_maps: val_maps.len(),
+        seed: t.seed,
+        epochs: t.epochs,
+        phase1_epochs: t.phase1_epochs,
+        batch: t.batch,
+        lr: t.lr,
+        train_maps: maps.train.len(),
+        validation_maps: maps.validation.len(),
         degree_histogram: vec![0; opts.delta + 1],
         shards: opts.shards.max(1),
+        settings: Some(t.clone()),
+        validation_team_sizes: opts.validation_sizes(),
         ..Default::default()
-    };
-    if opts.resume && ckpt.join("model.bpk").is_file() {
-        let card = crate::brain::read_card(&opts.out)?;
-        brain = brain.load_file(ckpt.join("model.bpk"));
-        optim = optim.load(ckpt.join("optim.bpk")).context("loading the optimizer checkpoint")?;
-        record.epochs_done = card.training.epochs_done;
-        record.wall_seconds = card.training.wall_seconds;
-        record.degree_histogram = card.training.degree_histogram.clone();
-        eprintln!("resuming after epoch {}", record.epochs_done);
-    } else {
-        std::fs::create_dir_all(&opts.out)?;
-        std::fs::write(
-            opts.out.join("training.csv"),
-            "epoch,phase,loss,train_accuracy,validation_accuracy,seconds\n",
-        )?;
     }
-    let team = TeamSettings {
-        robots: opts.robots,
-        delta: opts.delta,
-        horizon: opts.horizon,
-        view,
-        range: opts.range,
-        speed: opts.speed,
-        map_size: [mw, mh],
-    };
-    let mut card = ModelCard {
-        kind: ModelKind::Team,
-        dataset: opts.dataset.to_string(),
-        classes: ds.class_names().to_vec(),
-        brain: Some(brain_cfg.clone()),
-        central: None,
-        team: team.clone(),
-        training: record.clone(),
-    };
-    let fused = match opts.fusion {
-        FusionKind::Star => Comm::Star,
-        FusionKind::Complete => Comm::Complete,
-    };
-    let base = MissionSettings {
+}
+
+/// The settings every rollout of this run shares; `robots`, `policy` and `comm` are set per use.
+fn base_settings(opts: &TrainOptions, view: ViewSpec) -> MissionSettings {
+    MissionSettings {
         robots: opts.robots,
         horizon: opts.horizon,
         delta: opts.delta,
@@ -210,84 +316,129 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
         policy: Policy::Sample,
         comm: Comm::Off,
         removals: vec![],
-        seed: opts.seed,
+        seed: opts.training.seed,
+    }
+}
+
+fn fused_comm(fusion: FusionKind) -> Comm {
+    match fusion {
+        FusionKind::Star => Comm::Star,
+        FusionKind::Complete => Comm::Complete,
+    }
+}
+
+/// Trains a team model into `opts.out`. Returns the final card.
+pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyhow::Result<ModelCard> {
+    check_options(opts)?;
+    let view = ViewSpec {
+        size: opts.obs,
+        encoder_size: opts.encoder_size,
     };
-    for epoch in record.epochs_done..opts.epochs {
+    let maps = load_run_maps(opts, view)?;
+    let device = Device::flex();
+    device.seed(opts.training.seed);
+    let ad = device.clone().autodiff();
+    let mut run = TeamRun::start(opts, &maps, view, &ad)?;
+    eprintln!("training {} on {}", opts.out.display(), maps.name);
+    for epoch in run.card.training.epochs_done..opts.training.epochs {
         let started = Instant::now();
-        let phase = if epoch < opts.phase1_epochs { 1 } else { 2 };
-        let comm = if phase == 1 { Comm::Off } else { fused };
-        let mut order: Vec<usize> = (0..train_maps.len()).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(crate::mix_seed(opts.seed, epoch as u64)));
-        let batches = order.len().div_ceil(opts.batch);
-        let (mut loss_sum, mut correct, mut seen) = (0.0, 0usize, 0usize);
-        for (k, chunk) in order.chunks(opts.batch).enumerate() {
-            let maps: Vec<MissionMap> = chunk
-                .iter()
-                .map(|&i| MissionMap {
-                    sensed: &train_maps[i].0,
-                    label: train_maps[i].1,
-                    key: (epoch * 10_000_000 + i) as u64,
-                })
-                .collect();
-            let s = MissionSettings {
-                policy: Policy::Sample,
-                comm,
-                ..base.clone()
-            };
-            let (loss, acc, hist) = train_step(&mut brain, &mut optim, opts, &maps, &s, &ad);
-            if phase == 2 {
-                for (h, v) in record.degree_histogram.iter_mut().zip(hist) {
-                    *h += v;
-                }
-            }
-            loss_sum += loss * chunk.len() as f64;
-            correct += (acc * (chunk.len() * opts.robots) as f64).round() as usize;
-            seen += chunk.len();
-            progress.batch(
-                epoch,
-                k + 1,
-                batches,
-                loss_sum / seen as f64,
-                100.0 * correct as f64 / (seen * opts.robots) as f64,
-            );
-        }
-        let val_settings = MissionSettings {
-            policy: Policy::Learned,
-            comm,
-            ..base.clone()
-        };
-        let valid = brain.valid();
-        let val_acc = team_accuracy(&valid, opts.goal_grid, &val_maps, &val_settings, &device);
+        let phase = if epoch < opts.training.phase1_epochs { 1 } else { 2 };
+        let comm = if phase == 1 { Comm::Off } else { fused_comm(opts.fusion) };
+        let (loss, train_accuracy) = train_epoch(&mut run, opts, &maps, view, epoch, comm, &ad, progress)?;
+        let by_robots = validate(&run.brain.valid(), opts, &maps, view, comm, &device);
         let stats = EpochStats {
             epoch: epoch + 1,
             phase,
-            loss: loss_sum / seen.max(1) as f64,
-            train_accuracy: 100.0 * correct as f64 / (seen * opts.robots).max(1) as f64,
-            validation_accuracy: val_acc,
+            loss,
+            train_accuracy,
+            validation_accuracy: by_robots.iter().map(|(_, a)| a).sum::<f64>() / by_robots.len() as f64,
             seconds: started.elapsed().as_secs_f64(),
+            validation_by_robots: by_robots,
         };
         progress.epoch(&stats);
-        let mut csv = std::fs::OpenOptions::new().append(true).open(opts.out.join("training.csv"))?;
-        writeln!(
-            csv,
-            "{},{},{:.5},{:.3},{:.3},{:.1}",
-            stats.epoch, stats.phase, stats.loss, stats.train_accuracy, stats.validation_accuracy, stats.seconds
-        )?;
-        record.epochs_done = epoch + 1;
-        record.wall_seconds += stats.seconds;
-        record.validation_accuracy = Some(val_acc);
-        card.training = record.clone();
-        save_model(&opts.out, &card, &Net::Team(brain.clone()))?;
-        std::fs::create_dir_all(&ckpt)?;
-        brain
-            .clone()
-            .save_file(ckpt.join("model.bpk"))
-            .map_err(|e| anyhow::anyhow!("saving checkpoint: {e}"))?;
-        optim
-            .save(ckpt.join("optim.bpk"))
-            .map_err(|e| anyhow::anyhow!("saving optimizer: {e}"))?;
+        append_csv(&opts.out, &stats)?;
+        let r = &mut run.card.training;
+        r.epochs_done = epoch + 1;
+        r.wall_seconds += stats.seconds;
+        r.validation_accuracy = Some(stats.validation_accuracy);
+        r.validation_by_robots = stats.validation_by_robots.clone();
+        run.save(opts)?;
     }
-    Ok(card)
+    Ok(run.card)
+}
+
+/// One epoch of batches over the shuffled training maps; returns (loss, train accuracy %).
+#[allow(clippy::too_many_arguments)]
+fn train_epoch(
+    run: &mut TeamRun,
+    opts: &TrainOptions,
+    maps: &RunMaps,
+    view: ViewSpec,
+    epoch: usize,
+    comm: Comm,
+    ad: &Device,
+    progress: &mut dyn TrainProgress,
+) -> anyhow::Result<(f64, f64)> {
+    let t = &opts.training;
+    let mut order: Vec<usize> = (0..maps.train.len()).collect();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(crate::mix_seed(t.seed, epoch as u64)));
+    let batches = order.len().div_ceil(t.batch);
+    let sizes = if comm == Comm::Off {
+        vec![opts.robots]
+    } else {
+        t.phase2_team_sizes(opts.robots)
+    };
+    let (mut loss_sum, mut correct, mut seen, mut rows) = (0.0, 0usize, 0usize, 0usize);
+    for (k, chunk) in order.chunks(t.batch).enumerate() {
+        if progress.stop() {
+            return Err(TrainingStopped { epochs_done: epoch }.into());
+        }
+        let batch: Vec<MissionMap> = chunk
+            .iter()
+            .map(|&i| MissionMap {
+                sensed: &maps.train[i].0,
+                label: maps.train[i].1,
+                key: epoch as u64 * t.map_key_epoch_stride + i as u64,
+            })
+            .collect();
+        let step = epoch * batches + k;
+        let mut pick = ChaCha8Rng::seed_from_u64(crate::mix_seed(t.seed ^ 0x7EA5_512E, step as u64));
+        let s = MissionSettings {
+            robots: sizes[pick.gen_range(0..sizes.len())],
+            comm,
+            ..base_settings(opts, view)
+        };
+        let lr = t.lr_at(step, batches * t.epochs);
+        let g = batch_gradients(&run.brain, opts, &batch, &s, ad);
+        run.brain = run.optim.step(lr, run.brain.clone(), g.grads);
+        if comm != Comm::Off {
+            for (h, v) in run.card.training.degree_histogram.iter_mut().zip(g.degree_histogram) {
+                *h += v;
+            }
+        }
+        loss_sum += g.loss * chunk.len() as f64;
+        correct += g.correct;
+        seen += chunk.len();
+        rows += chunk.len() * s.robots;
+        progress.batch(epoch, k + 1, batches, loss_sum / seen as f64, 100.0 * correct as f64 / rows as f64);
+    }
+    Ok((loss_sum / seen.max(1) as f64, 100.0 * correct as f64 / rows.max(1) as f64))
+}
+
+/// Validation accuracy (%) at each team size of [`TrainOptions::validation_team_sizes`].
+fn validate(brain: &Brain, opts: &TrainOptions, maps: &RunMaps, view: ViewSpec, comm: Comm, device: &Device) -> Vec<(usize, f64)> {
+    opts.validation_sizes()
+        .into_iter()
+        .map(|robots| {
+            let s = MissionSettings {
+                robots,
+                policy: Policy::Learned,
+                comm,
+                ..base_settings(opts, view)
+            };
+            (robots, team_accuracy(brain, opts.goal_grid, &maps.validation, &s, device))
+        })
+        .collect()
 }
 
 /// Cross-entropy `[rows]` of logits against targets.
@@ -357,20 +508,21 @@ fn rollout(brain: &Brain, opts: &TrainOptions, maps: &[MissionMap], s: &MissionS
 /// A shard's part of the batch loss, weighted by its share `weight` of the batch's rows (so
 /// the shards' gradients add up to the batch's), and its gradients. `adv`: the advantage of
 /// each of its rows.
-fn shard_gradients(r: ShardRollout, adv: Vec<f32>, weight: f32, device: &Device) -> (GradientsParams, f64) {
+fn shard_gradients(r: ShardRollout, adv: Vec<f32>, weight: f32, t: &TrainingConfig, device: &Device) -> (GradientsParams, f64) {
     let tt = r.tensors;
     let rows = adv.len();
     let steps = r.ce.len();
     let final_ce = r.ce[steps - 1].clone();
     let mean_ce = Tensor::stack::<2>(r.ce, 0).mean(); // over steps and rows
-    let cls_loss = (mean_ce + final_ce.mean()) * 0.5;
+    let w = t.final_belief_weight;
+    let cls_loss = mean_ce * (1.0 - w) + final_ce.mean() * w;
     let mut loss = cls_loss.clone();
     if !tt.log_probs.is_empty() {
         let adv = Tensor::<1>::from_data(TensorData::new(adv, [rows]), device);
         let lp: Tensor<1> = Tensor::stack::<2>(tt.log_probs, 0).sum_dim(0).reshape([rows]); // [rows]
         let pg = (lp * adv).mean().neg() / (steps as f32);
         let ent = Tensor::stack::<2>(tt.entropies, 0).mean();
-        loss = loss + pg - ent * 0.01;
+        loss = loss + pg * t.policy_weight - ent * t.entropy_weight;
     }
     if weight != 1.0 {
         loss = loss * weight;
@@ -396,8 +548,13 @@ pub fn batch_gradients(brain: &Brain, opts: &TrainOptions, maps: &[MissionMap], 
     let final_ce: Vec<f32> = rollouts.iter().flat_map(|r| r.final_ce_host.iter().copied()).collect();
     let rewards: Vec<f32> = final_ce.chunks(n).map(|c| -c.iter().sum::<f32>() / n as f32).collect();
     let mean_r = rewards.iter().sum::<f32>() / rewards.len() as f32;
-    let std_r = (rewards.iter().map(|r| (r - mean_r).powi(2)).sum::<f32>() / rewards.len() as f32).sqrt() + 1e-3;
-    let mut adv = rewards.iter().map(|r| (r - mean_r) / std_r);
+    let scale = match opts.training.advantage_scaling {
+        AdvantageScaling::BatchStd => {
+            (rewards.iter().map(|r| (r - mean_r).powi(2)).sum::<f32>() / rewards.len() as f32).sqrt() + opts.training.advantage_std_floor
+        }
+        AdvantageScaling::None => 1.0,
+    };
+    let mut adv = rewards.iter().map(|r| (r - mean_r) / scale);
 
     let total_rows = (maps.len() * n) as f32;
     let mut correct = 0;
@@ -413,7 +570,7 @@ pub fn batch_gradients(brain: &Brain, opts: &TrainOptions, maps: &[MissionMap], 
         let weight = if fork { rows as f32 / total_rows } else { 1.0 };
         jobs.push((r, a, weight));
     }
-    let parts: Vec<(GradientsParams, f64)> = crate::on_threads(jobs, |(r, a, w)| shard_gradients(r, a, w, device));
+    let parts: Vec<(GradientsParams, f64)> = crate::on_threads(jobs, |(r, a, w)| shard_gradients(r, a, w, &opts.training, device));
     let mut sum = GradientsAccumulator::<Brain>::new();
     let mut loss = 0.0;
     for (g, v) in parts {
@@ -439,7 +596,7 @@ pub fn train_step(
     device: &Device,
 ) -> (f64, f64, Vec<u64>) {
     let g = batch_gradients(brain, opts, maps, s, device);
-    *brain = optim.step(opts.lr, brain.clone(), g.grads);
+    *brain = optim.step(opts.training.lr, brain.clone(), g.grads);
     let rows = maps.len() * s.robots;
     (g.loss, g.correct as f64 / rows as f64, g.degree_histogram)
 }

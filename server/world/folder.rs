@@ -1,6 +1,9 @@
 //! A folder of user images in the torchvision ImageFolder layout, `root/<class>/*.png|jpg`,
 //! either with `train/` and `test/` sub-roots or split 80/20 by a seeded shuffle. Every map
 //! is resized to the size of the first image so that one model can fly over all of them.
+//! A split's maps are in a seeded shuffled order, so that any run of indexes (training's
+//! held-out validation maps are the last ones) mixes the classes. A `classes.json` beside
+//! the class folders (what the service writes for an upload) names the classes.
 
 use std::path::{Path, PathBuf};
 
@@ -69,10 +72,19 @@ impl FolderDataset {
         if files.is_empty() {
             return Err(WorldError::Io(format!("{}: no images in the {split} split", root.display())));
         }
+        files.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(crate::mix_seed(seed, 0xF0_1DE5)));
+        let mut names: Vec<String> = classes.into_iter().map(|c| c.0).collect();
+        if let Some(named) = std::fs::read(root.join("classes.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice::<Vec<String>>(&b).ok())
+            .filter(|n| n.len() == names.len())
+        {
+            names = named;
+        }
         let first = load(&files[0].0)?;
         Ok(Self {
             name: format!("folder:{}", root.display()),
-            classes: classes.into_iter().map(|c| c.0).collect(),
+            classes: names,
             size: (first.width, first.height),
             files,
         })

@@ -1,6 +1,8 @@
 //! A real server on an ephemeral TCP port, with a real SQLite file in a temp dir.
 #![allow(dead_code)]
 
+pub mod patterns;
+
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 

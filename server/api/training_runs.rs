@@ -1,0 +1,201 @@
+//! A training job on the worker pool: the project's own `train` (team or central) on the
+//! job's [`TrainingSpec`], writing into `trainings/<id>/` with a checkpoint per epoch. Its
+//! progress goes to the job's step file (a line every few batches and one per epoch), which
+//! the event stream reads; a cancel or a shutdown stops it before the next batch. When it
+//! finishes, its model folder moves to `models/<name>/` with `config.json`, `model.bpk`,
+//! `training.csv` and `validation.json`, and the server serves it from then on.
+
+use std::io::Write;
+
+use anyhow::Context;
+use serde_json::json;
+
+use super::jobs::{Job, LiveJob, TrainingSpec};
+use super::state::AppState;
+use crate::brain::{ModelCard, load_model, read_card, save_card};
+use crate::train::{EpochStats, TrainOptions, TrainProgress, train_central, train_team};
+
+/// Progress lines an epoch writes at most, besides its own line.
+const BATCH_LINES_PER_EPOCH: usize = 50;
+
+/// The service's [`TrainProgress`]: lines to the step file, progress and cancel on the live job.
+struct JobProgress<'a> {
+    live: &'a LiveJob,
+    file: std::io::BufWriter<std::fs::File>,
+    epochs: usize,
+    error: Option<std::io::Error>,
+}
+
+impl JobProgress<'_> {
+    fn line(&mut self, value: serde_json::Value) {
+        let written = writeln!(self.file, "{value}").and_then(|_| self.file.flush());
+        match written {
+            Ok(()) => self.live.step_written(),
+            Err(e) => {
+                self.error.get_or_insert(e);
+            }
+        }
+    }
+}
+
+impl TrainProgress for JobProgress<'_> {
+    fn batch(&mut self, epoch: usize, done: usize, total: usize, loss: f64, accuracy: f64) {
+        self.live
+            .set_progress((epoch as f64 + done as f64 / total.max(1) as f64) / self.epochs.max(1) as f64);
+        let every = total.div_ceil(BATCH_LINES_PER_EPOCH).max(1);
+        if done.is_multiple_of(every) || done == total {
+            self.line(
+                json!({"kind": "batch", "epoch": epoch + 1, "batch": done, "batches": total, "loss": loss, "train_accuracy": accuracy}),
+            );
+        }
+    }
+
+    fn epoch(&mut self, stats: &EpochStats) {
+        let mut v = serde_json::to_value(stats).unwrap_or_default();
+        v["kind"] = json!("epoch");
+        self.line(v);
+    }
+
+    fn stop(&mut self) -> bool {
+        self.live.cancelled() || self.error.is_some()
+    }
+}
+
+/// A step file's whole lines (a crash may have cut the last one): they stay, and counting
+/// goes on after them.
+fn whole_lines(path: &std::path::Path) -> std::io::Result<usize> {
+    let Ok(mut text) = std::fs::read(path) else {
+        return Ok(0);
+    };
+    let whole = text.iter().rposition(|&b| b == b'\n').map(|k| k + 1).unwrap_or(0);
+    text.truncate(whole);
+    std::fs::write(path, &text)?;
+    Ok(text.iter().filter(|&&b| b == b'\n').count())
+}
+
+fn train_options(state: &AppState, id: &str, spec: &TrainingSpec) -> anyhow::Result<TrainOptions> {
+    let out = state.store.training_dir(id);
+    Ok(TrainOptions {
+        dataset: state.dataset_spec(&spec.dataset)?,
+        resume: out.join("checkpoint").join("model.bpk").is_file(),
+        out,
+        robots: spec.robots,
+        delta: spec.delta,
+        horizon: spec.horizon,
+        obs: spec.obs,
+        encoder_size: spec.encoder_size,
+        range: spec.range,
+        speed: spec.speed,
+        goal_grid: spec.goal_grid,
+        fusion: spec.fusion,
+        training: spec.training.clone(),
+        validation_team_sizes: vec![],
+        limit: spec.limit,
+        validation: spec.validation,
+        shards: 1,
+        command: format!("POST /api/trainings {}", serde_json::to_string(spec)?),
+    })
+}
+
+pub fn run_training(state: &AppState, id: &str, spec: &TrainingSpec, live: &LiveJob) -> anyhow::Result<serde_json::Value> {
+    let opts = train_options(state, id, spec)?;
+    std::fs::create_dir_all(&opts.out)?;
+    let steps_path = state.store.steps_path(id);
+    live.set_steps(whole_lines(&steps_path)?);
+    let file = std::fs::OpenOptions::new().create(true).append(true).open(&steps_path)?;
+    let mut progress = JobProgress {
+        live,
+        file: std::io::BufWriter::new(file),
+        epochs: spec.training.epochs,
+        error: None,
+    };
+    let card = if spec.central {
+        train_central(&opts, &mut progress)
+    } else {
+        train_team(&opts, &mut progress)
+    };
+    if let Some(e) = progress.error {
+        return Err(anyhow::Error::from(e).context("writing the training's progress"));
+    }
+    install_model(state, id, spec, card?)
+}
+
+/// Moves the finished model to `models/<name>/` (without its checkpoint), writes its
+/// validation report, and serves it.
+fn install_model(state: &AppState, id: &str, spec: &TrainingSpec, mut card: ModelCard) -> anyhow::Result<serde_json::Value> {
+    let out = state.store.training_dir(id);
+    let dest = state.store.trained_models_dir().join(&spec.name);
+    anyhow::ensure!(
+        !dest.exists() && state.model(&spec.name).is_none(),
+        "a model '{}' appeared meanwhile",
+        spec.name
+    );
+    card.dataset = spec.dataset.clone();
+    save_card(&out, &card)?;
+    let csv = std::fs::read_to_string(out.join("training.csv")).unwrap_or_default();
+    let report = json!({
+        "model": spec.name,
+        "dataset": spec.dataset,
+        "validation_maps": card.training.validation_maps,
+        "validation_accuracy": card.training.validation_accuracy,
+        "validation_by_robots": card.training.validation_by_robots,
+        "epochs": card.training.epochs_done,
+        "seed": card.training.seed,
+        "curve": csv.lines().skip(1).collect::<Vec<_>>(),
+    });
+    std::fs::write(out.join("validation.json"), serde_json::to_vec_pretty(&report)?)?;
+    let _ = std::fs::remove_dir_all(out.join("checkpoint"));
+    std::fs::rename(&out, &dest).with_context(|| format!("moving the model to {}", dest.display()))?;
+    let model = load_model(&dest, &state.device).context("loading the trained model")?;
+    debug_assert_eq!(read_card(&dest).map(|c| c.dataset).ok().as_deref(), Some(spec.dataset.as_str()));
+    state.add_model(model);
+    Ok(json!({
+        "model": spec.name,
+        "validation_accuracy": card.training.validation_accuracy,
+        "epochs": card.training.epochs_done,
+        "wall_seconds": card.training.wall_seconds,
+        "model_url": "/api/models",
+    }))
+}
+
+/// Queues again the trainings the last process stopped, to resume from their checkpoints.
+pub fn resume_interrupted(state: &AppState) {
+    let rows = match state.store.requeue_interrupted_trainings() {
+        Ok(rows) => rows,
+        Err(e) => {
+            tracing::error!("cannot list interrupted trainings: {e}");
+            return;
+        }
+    };
+    for row in rows {
+        let spec: TrainingSpec = match serde_json::from_value(row.request) {
+            Ok(spec) => spec,
+            Err(e) => {
+                let _ = state.store.finish(
+                    &row.id,
+                    super::jobs::JobStatus::Failed,
+                    None,
+                    Some(&format!("unreadable request: {e}")),
+                    0,
+                );
+                continue;
+            }
+        };
+        state.insert_live(&row.id);
+        let job = Job::Training {
+            id: row.id.clone(),
+            spec: Box::new(spec),
+        };
+        if state.enqueue(job).is_err() {
+            state.remove_live(&row.id);
+            let _ = state
+                .store
+                .finish(&row.id, super::jobs::JobStatus::Failed, None, Some(super::jobs::INTERRUPTED), 0);
+        } else {
+            tracing::info!(
+                training = row.id,
+                "interrupted training queued again: it resumes from its checkpoint"
+            );
+        }
+    }
+}
