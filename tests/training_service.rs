@@ -254,3 +254,36 @@ fn bad_uploads_and_trainings_are_refused_and_nothing_is_stored() {
     assert!(get_json(&s, "/api/trainings").as_array().unwrap().is_empty());
     s.stop();
 }
+
+#[test]
+fn a_cancelled_training_ends_cancelled_and_serves_no_model() {
+    let data = tempfile::tempdir().unwrap();
+    let s = Server::start(data.path(), 1, 8, None);
+    assert_eq!(upload(&s, "patterns", &zip_of(&pattern_dataset(150))).0, 201);
+    let request = json!({"dataset": "patterns", "name": "never", "robots": 3, "horizon": 6, "epochs": 200, "batch": 8});
+    let (code, accepted) = post_json(&s, "/api/trainings", &request);
+    assert_eq!(code, 202, "{accepted}");
+    let id = accepted["id"].as_str().unwrap().to_string();
+    let steps = data.path().join(format!("steps/{id}.jsonl"));
+    let started = std::time::Instant::now();
+    while std::fs::read_to_string(&steps).map(|t| t.lines().count()).unwrap_or(0) < 3 {
+        assert!(started.elapsed() < Duration::from_secs(120), "no progress");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(
+        post_json(&s, "/api/trainings/never-an-id/cancel", &json!({})).0,
+        404,
+        "an unknown training"
+    );
+    let (code, c) = post_json(&s, &format!("/api/trainings/{id}/cancel"), &json!({}));
+    assert_eq!(code, 200, "{c}");
+    let done = wait_job(&s, &format!("/api/trainings/{id}"), Duration::from_secs(30));
+    assert_eq!(done["status"], "cancelled", "{done}");
+    assert!(done["progress"].as_f64().unwrap() < 0.5, "it stopped early: {done}");
+    assert!(!get_json(&s, "/api/models").as_array().unwrap().iter().any(|m| m["name"] == "never"));
+    // The name is free again, and the finished job can be deleted.
+    let (code, _) = call(agent().delete(&s.url(&format!("/api/trainings/{id}"))), None);
+    assert_eq!(code, 204);
+    assert!(!data.path().join(format!("trainings/{id}")).exists());
+    s.stop();
+}

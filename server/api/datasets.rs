@@ -87,6 +87,7 @@ pub async fn list_datasets(State(s): State<AppState>) -> ApiResult<Response> {
 
 /// The dataset's name in `POST /api/datasets?name=…`.
 #[derive(Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct UploadQuery {
     /// Lowercase letters, digits and dashes; not a built-in dataset's name.
@@ -94,7 +95,8 @@ pub struct UploadQuery {
     pub name: String,
 }
 
-/// A dataset upload's body: `Content-Type: application/zip`, not empty.
+/// A dataset upload's body: `Content-Type: application/zip` (or `application/octet-stream`,
+/// what a plain binary upload sends), not empty.
 pub struct ZipBody(pub Bytes);
 
 impl<S: Send + Sync> FromRequest<S> for ZipBody {
@@ -103,10 +105,10 @@ impl<S: Send + Sync> FromRequest<S> for ZipBody {
     async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
         if !matches!(
             content_type(req.headers()).as_deref(),
-            Some("application/zip" | "application/x-zip-compressed")
+            Some("application/zip" | "application/x-zip-compressed" | "application/octet-stream")
         ) {
             return Err(ApiError::UnsupportedMediaType(
-                "send the dataset as 'Content-Type: application/zip'".into(),
+                "send the dataset as 'Content-Type: application/zip' (or application/octet-stream)".into(),
             ));
         }
         let bytes = Bytes::from_request(req, state).await.map_err(body_rejection)?;
@@ -134,10 +136,11 @@ impl From<UploadError> for ApiError {
 }
 
 #[utoipa::path(post, path = "/api/datasets", tag = "datasets", params(UploadQuery),
-    request_body(content = Vec<u8>, content_type = "application/zip",
-        description = "a zip of `<class>/*.png|jpg` (or `train/<class>/…` and `test/<class>/…`), at least two classes"),
+    request_body(description = "a zip of `<class>/*.png|jpg` (or `train/<class>/…` and `test/<class>/…`), at least two classes, at most 64 MiB",
+        content((Vec<u8> = "application/zip"), (Vec<u8> = "application/octet-stream"))),
     responses(
         (status = 201, body = UploadedDataset),
+        (status = 400, description = "no `name` in the query, or an empty body", body = ErrorBody),
         (status = 401, body = ErrorBody),
         (status = 409, description = "a dataset of that name exists", body = ErrorBody),
         (status = 413, body = ErrorBody),
