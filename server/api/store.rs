@@ -5,7 +5,8 @@
 //! (`datasets/<name>/`), trainings in progress (`trainings/<id>/`, with their checkpoint)
 //! and the models they made (`models/<name>/`) are files beside it. Opening the store marks jobs that were queued or running when the
 //! last process died as `failed: interrupted` and remembers which missions those were, so
-//! that their recordings can be repaired. Every call blocks: handlers make them through
+//! that their recordings can be repaired. The schema is versioned: numbered migrations
+//! (`migrations/*.sql`, `PRAGMA user_version`) run in order at open. Every call blocks: handlers make them through
 //! `AppState::blocking`, off the async threads.
 
 use std::path::{Path, PathBuf};
@@ -67,6 +68,33 @@ fn row_to_job(r: &rusqlite::Row) -> rusqlite::Result<JobRow> {
     })
 }
 
+/// The schema's versions, in order: migration k (1-based) brings a database from version
+/// k − 1 to k. A database's version is its `PRAGMA user_version`; each migration runs in
+/// one transaction with the version bump, so a crash leaves the old version or the new.
+const MIGRATIONS: &[(&str, &str)] = &[
+    ("jobs, maps, settings", include_str!("migrations/0001_jobs_maps_settings.sql")),
+    ("datasets", include_str!("migrations/0002_datasets.sql")),
+];
+
+/// Applies the migrations a database has not had; refuses one newer than this binary.
+pub fn migrate(conn: &mut Connection) -> anyhow::Result<usize> {
+    let version: usize = conn.query_row("PRAGMA user_version", [], |r| r.get::<_, i64>(0))?.max(0) as usize;
+    anyhow::ensure!(
+        version <= MIGRATIONS.len(),
+        "the database is at schema version {version}, newer than this mapswarm ({}): upgrade mapswarm",
+        MIGRATIONS.len()
+    );
+    for (k, (name, sql)) in MIGRATIONS.iter().enumerate().skip(version) {
+        let tx = conn.transaction()?;
+        tx.execute_batch(sql)
+            .map_err(|e| anyhow::anyhow!("migration {} ({name}): {e}", k + 1))?;
+        tx.pragma_update(None, "user_version", (k + 1) as i64)?;
+        tx.commit()?;
+        tracing::info!("database migrated to schema version {} ({name})", k + 1);
+    }
+    Ok(MIGRATIONS.len())
+}
+
 const COLUMNS: &str = "id, kind, status, request, result, error, progress, steps, created, updated";
 const UNFINISHED: &str = "status IN ('queued', 'running')";
 
@@ -75,24 +103,9 @@ impl Store {
         for sub in ["recordings", "steps", "maps", "datasets", "trainings", "models"] {
             std::fs::create_dir_all(dir.join(sub))?;
         }
-        let conn = Connection::open(dir.join("mapswarm.db"))?;
-        conn.execute_batch(
-            "PRAGMA journal_mode=WAL;
-             PRAGMA busy_timeout=5000;
-             CREATE TABLE IF NOT EXISTS jobs (
-                id TEXT PRIMARY KEY, kind TEXT NOT NULL, status TEXT NOT NULL,
-                request TEXT NOT NULL, result TEXT, error TEXT,
-                progress REAL NOT NULL DEFAULT 0, steps INTEGER NOT NULL DEFAULT 0,
-                created REAL NOT NULL, updated REAL NOT NULL);
-             CREATE INDEX IF NOT EXISTS jobs_kind_created ON jobs(kind, created);
-             CREATE TABLE IF NOT EXISTS maps (
-                id TEXT PRIMARY KEY, width INTEGER NOT NULL, height INTEGER NOT NULL,
-                bytes INTEGER NOT NULL, created REAL NOT NULL);
-             CREATE TABLE IF NOT EXISTS datasets (
-                name TEXT PRIMARY KEY, summary TEXT NOT NULL, created REAL NOT NULL);
-             CREATE TABLE IF NOT EXISTS settings (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-             INSERT OR IGNORE INTO settings(key, value) VALUES ('schema', '1');",
-        )?;
+        let mut conn = Connection::open(dir.join("mapswarm.db"))?;
+        conn.execute_batch("PRAGMA journal_mode=WAL; PRAGMA busy_timeout=5000;")?;
+        migrate(&mut conn)?;
         let interrupted: Vec<String> = {
             let mut stmt = conn.prepare(&format!("SELECT id FROM jobs WHERE kind = 'mission' AND {UNFINISHED}"))?;
             stmt.query_map([], |r| r.get(0))?.collect::<rusqlite::Result<_>>()?
@@ -317,5 +330,51 @@ impl Store {
             .flat_map(|entries| entries.filter_map(|e| e.ok()?.metadata().ok()))
             .map(|m| m.len())
             .sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tables(conn: &Connection) -> Vec<String> {
+        let mut stmt = conn
+            .prepare("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name")
+            .unwrap();
+        stmt.query_map([], |r| r.get(0)).unwrap().map(|r| r.unwrap()).collect()
+    }
+
+    #[test]
+    fn a_new_database_gets_every_migration_and_a_second_run_changes_nothing() {
+        let mut conn = Connection::open_in_memory().unwrap();
+        assert_eq!(migrate(&mut conn).unwrap(), MIGRATIONS.len());
+        let version: i64 = conn.query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
+        assert_eq!(version as usize, MIGRATIONS.len());
+        assert_eq!(tables(&conn), ["datasets", "jobs", "maps", "settings"]);
+        migrate(&mut conn).unwrap();
+        assert_eq!(tables(&conn), ["datasets", "jobs", "maps", "settings"]);
+    }
+
+    #[test]
+    fn a_database_from_before_numbered_migrations_keeps_its_rows() {
+        let mut conn = Connection::open_in_memory().unwrap();
+        conn.execute_batch(MIGRATIONS[0].1).unwrap(); // what the old binary made, version 0
+        conn.execute(
+            "INSERT INTO jobs(id, kind, status, request, created, updated) VALUES ('m-1', 'mission', 'done', '{}', 1, 1)",
+            [],
+        )
+        .unwrap();
+        migrate(&mut conn).unwrap();
+        let n: i64 = conn.query_row("SELECT count(*) FROM jobs", [], |r| r.get(0)).unwrap();
+        assert_eq!(n, 1);
+        assert!(tables(&conn).contains(&"datasets".to_string()));
+    }
+
+    #[test]
+    fn a_database_newer_than_the_binary_is_refused() {
+        let mut conn = Connection::open_in_memory().unwrap();
+        conn.pragma_update(None, "user_version", 99i64).unwrap();
+        let err = migrate(&mut conn).unwrap_err().to_string();
+        assert!(err.contains("newer than this mapswarm"), "{err}");
     }
 }
