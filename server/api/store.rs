@@ -1,13 +1,14 @@
 //! Persistence: one SQLite file (`mapswarm.db`) in the data folder holds jobs (missions,
 //! evaluations and trainings: request, status, result or report), uploaded maps, uploaded
-//! datasets and settings; recordings (`recordings/<id>.rrd`), step logs (`steps/<id>.jsonl`,
-//! a training's progress lines too), uploads (`maps/<id>.png`), uploaded datasets
-//! (`datasets/<name>/`), trainings in progress (`trainings/<id>/`, with their checkpoint)
-//! and the models they made (`models/<name>/`) are files beside it. Opening the store marks jobs that were queued or running when the
-//! last process died as `failed: interrupted` and remembers which missions those were, so
-//! that their recordings can be repaired. The schema is versioned: numbered migrations
-//! (`migrations/*.sql`, `PRAGMA user_version`) run in order at open. Every call blocks: handlers make them through
-//! `AppState::blocking`, off the async threads.
+//! datasets and settings; recordings (`recordings/<id>.rrd`), step logs
+//! (`steps/<id>.jsonl`, a training's progress lines too), uploads (`maps/<id>.png`),
+//! uploaded datasets (`datasets/<name>/`), trainings in progress (`trainings/<id>/`, with
+//! their checkpoint) and the models they made (`models/<name>/`) are files beside it.
+//! Opening the store marks jobs that were queued or running when the last process died as
+//! `failed: interrupted` and remembers which missions those were, so that their recordings
+//! can be repaired. The schema is versioned: numbered migrations (`migrations/*.sql`,
+//! `PRAGMA user_version`) run in order at open. Every call blocks: handlers make them
+//! through `AppState::blocking`, off the async threads.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
