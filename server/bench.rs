@@ -322,6 +322,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
             limit: None,
             validation: 0,
             resume: false,
+            until_epoch: None,
             shards: 2,
             command: String::new(),
         };

@@ -178,6 +178,9 @@ struct TrainArgs {
     validation: usize,
     #[arg(long)]
     resume: bool,
+    /// Stop after this epoch, keeping the schedule of --epochs (a later --resume goes on).
+    #[arg(long)]
+    until_epoch: Option<usize>,
     /// Parts each batch's gradient is computed in, one thread each; the result depends on
     /// this number (float rounding), not on the cores (the models trained before it existed used 1).
     #[arg(long, default_value_t = 2)]
@@ -438,6 +441,7 @@ fn main() -> anyhow::Result<()> {
                 limit: a.limit,
                 validation: a.validation,
                 resume: a.resume,
+                until_epoch: a.until_epoch,
                 shards: a.shards.max(1),
                 command: command_line(),
             };

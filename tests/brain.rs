@@ -230,6 +230,7 @@ fn small_options(out: &std::path::Path, epochs: usize, resume: bool) -> TrainOpt
         limit: Some(6500),
         validation: 500,
         resume,
+        until_epoch: None,
         shards: 2,
         command: "test".into(),
     }

@@ -78,6 +78,7 @@ fn train_options(state: &AppState, id: &str, spec: &TrainingSpec) -> anyhow::Res
     Ok(TrainOptions {
         dataset: state.dataset_spec(&spec.dataset)?,
         resume: out.join("checkpoint").join("model.bpk").is_file(),
+        until_epoch: None,
         out,
         robots: spec.robots,
         delta: spec.delta,

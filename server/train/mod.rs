@@ -59,6 +59,9 @@ pub struct TrainOptions {
     /// Held-out maps at the end of the training split.
     pub validation: usize,
     pub resume: bool,
+    /// Stop after this epoch (the schedule, e.g. the cosine, is still that of all epochs);
+    /// `--resume` later goes on from there.
+    pub until_epoch: Option<usize>,
     /// Parts each batch's gradient is computed in, one thread each (see [`batch_gradients`]).
     pub shards: usize,
     /// The command line, recorded in config.json.
@@ -340,7 +343,8 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
     let ad = device.clone().autodiff();
     let mut run = TeamRun::start(opts, &maps, view, &ad)?;
     eprintln!("training {} on {}", opts.out.display(), maps.name);
-    for epoch in run.card.training.epochs_done..opts.training.epochs {
+    let last = opts.until_epoch.unwrap_or(usize::MAX).min(opts.training.epochs);
+    for epoch in run.card.training.epochs_done..last {
         let started = Instant::now();
         let phase = if epoch < opts.training.phase1_epochs { 1 } else { 2 };
         let comm = if phase == 1 { Comm::Off } else { fused_comm(opts.fusion) };
