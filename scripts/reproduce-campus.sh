@@ -16,9 +16,9 @@ $B train --dataset campus --robots 5 --delta 4 --horizon 15 --fusion star --epoc
 $B train --dataset campus --robots 5 --delta 4 --horizon 15 --fusion complete --epochs 6 --phase1 2 --batch 64 \
    --lr 3e-3 --seed 0 --shards 1 --limit 12000 --validation 1000 --out $M/campus-complete5 &
 wait
-# 128×128 views (2.08 %), also seen at 16×16: fewer maps and epochs (session time).
-$B train --dataset campus --robots 5 --delta 4 --horizon 15 --obs 128 --fusion star --epochs 4 --phase1 1 --batch 64 \
-   --lr 3e-3 --seed 0 --shards 1 --limit 8000 --validation 500 --out $M/campus-star4-obs128
+# 128×128 views (2.08 %), also seen at 16×16: the 64 px model's recipe.
+$B train --dataset campus --robots 5 --delta 4 --horizon 15 --obs 128 --fusion star --epochs 6 --phase1 2 --batch 64 \
+   --lr 3e-3 --seed 0 --shards 1 --limit 12000 --validation 1000 --out $M/campus-star4-obs128
 $B train --dataset campus --central --epochs 4 --batch 64 --lr 1e-3 --seed 0 --limit 5000 --validation 500 \
    --out $M/campus-central
 # Table I on the test split (2,000 maps): clouded and clear maps.
@@ -27,7 +27,7 @@ $B eval --model $M/campus-star4 --dataset campus --split test --robots 1,5,10 --
 $B eval --model $M/campus-star4 --dataset campus-clear --split test --robots 1,5,10 --horizon 15 --seeds 3 \
    --central $M/campus-central --out $R/campus-clear-accuracy.json
 for ds in campus campus-clear; do
-  $B eval --model $M/campus-star4-obs128 --dataset $ds --split test --robots 1,5,10 --horizon 15 --seeds 1 \
+  $B eval --model $M/campus-star4-obs128 --dataset $ds --split test --robots 1,5,10 --horizon 15 --seeds 3 \
      --out $R/$ds-obs128-accuracy.json
 done
 # Table II, the removal curve (first 1,000 test maps: session time) and the horizon needed for 97 %.

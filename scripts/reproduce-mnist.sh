@@ -1,17 +1,19 @@
 #!/usr/bin/env bash
 # Rebuilds the shipped MNIST models and their reports from scratch, exactly as committed.
-# `--shards 1`: these models were trained before `train --shards` (default 2) existed;
-# one shard is the computation they were trained with.
-# About 1 h 20 min on a 2-core machine (the two team models train in parallel, one core each).
+# `--shards 1`: the computation every shipped model was trained with (the default is 2).
+# mnist-star4: the 40-epoch schedule stopped after epoch UNTIL (see docs/RESULTS.md); the
+# star and central models train in parallel, one core each; about 3 h on 2 cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release
 B=${CARGO_TARGET_DIR:-target}/release/mapswarm
 M=assets/models
-$B train --dataset mnist --robots 5 --delta 4 --horizon 12 --obs 4 --epochs 5 --phase1 2 --batch 64 --lr 3e-3 --seed 0 --shards 1 --out $M/mnist-star4 &
+UNTIL=${UNTIL:-STAR4_EPOCHS}
+$B train --dataset mnist --robots 5 --delta 4 --horizon 12 --obs 4 --epochs 40 --phase1 12 --batch 64 --lr 3e-3 --lr-final 1e-4 \
+   --team-sizes 1-10 --validation-robots 1,5,10 --shards 1 --seed 0 --until-epoch "$UNTIL" --out $M/mnist-star4 &
+$B train --dataset mnist --central --epochs 30 --phase1 0 --batch 64 --lr 2e-3 --lr-final 5e-5 --augment-shift 2 --seed 0 --out $M/mnist-central &
 $B train --dataset mnist --robots 5 --delta 4 --horizon 12 --obs 4 --fusion complete --epochs 5 --phase1 2 --batch 64 --lr 3e-3 --seed 0 --shards 1 --out $M/mnist-complete5 &
 wait
-$B train --dataset mnist --central --epochs 3 --batch 64 --lr 1e-3 --seed 0 --out $M/mnist-central
 # Goal policy choice, on the training split's held-out validation maps (never the test split):
 for p in greedy sample; do
   $B eval --model $M/mnist-star4 --dataset mnist --split train --offset 55000 --samples 5000 \
