@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 cargo build --release
 B=${CARGO_TARGET_DIR:-target}/release/mapswarm
 M=assets/models
-UNTIL=${UNTIL:-STAR4_EPOCHS}
+UNTIL=${UNTIL:-32}
 $B train --dataset mnist --robots 5 --delta 4 --horizon 12 --obs 4 --epochs 40 --phase1 12 --batch 64 --lr 3e-3 --lr-final 1e-4 \
    --team-sizes 1-10 --validation-robots 1,5,10 --shards 1 --seed 0 --until-epoch "$UNTIL" --out $M/mnist-star4 &
 $B train --dataset mnist --central --epochs 30 --phase1 0 --batch 64 --lr 2e-3 --lr-final 5e-5 --augment-shift 2 --seed 0 --out $M/mnist-central &
