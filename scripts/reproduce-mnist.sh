@@ -23,8 +23,8 @@ done
 $B eval --model $M/mnist-star4 --dataset mnist --split test --robots 1,5,10 --horizon 12 --seeds 5 \
    --central $M/mnist-central --out $M/mnist-star4/report.json
 $B eval --model $M/mnist-star4 --compare $M/mnist-complete5 --experiment scale --dataset mnist --split test \
-   --robots 5,10,20,40,80 --horizon 12 --seeds 1 --samples 2000 --out docs/reports/mnist-scale.json
+   --robots 5,10,20,40,80 --horizon 12 --seeds 1 --out docs/reports/mnist-scale.json
 $B eval --model $M/mnist-star4 --experiment removal --dataset mnist --split test --robots 20 --horizon 10 \
    --removed 0,2,4,6,8,10,12,14,16,18 --seeds 1 --samples 2000 --out docs/reports/mnist-removal.json
-$B eval --model $M/mnist-star4 --experiment horizon --dataset mnist --split test --robots 1,2,5,10,20 --horizon 30 \
+$B eval --model $M/mnist-star4 --experiment horizon --dataset mnist --split test --robots 1,2,5,10,20 --horizon 200 \
    --target 97 --seeds 1 --samples 2000 --out docs/reports/mnist-horizon.json
