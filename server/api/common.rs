@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::error::{ApiError, ApiResult};
-use super::jobs::{CancelReason, Job, JobKind, JobStatus};
+use super::jobs::{CancelReason, Job, JobKind, JobStatus, LiveJob};
 use super::state::AppState;
 use super::store::JobRow;
 use crate::brain::{LoadedModel, ModelKind};
@@ -156,6 +156,27 @@ pub fn job_row(s: &AppState, id: &str, kind: JobKind) -> ApiResult<JobRow> {
         Some(row) if row.kind == kind => Ok(row),
         _ => Err(ApiError::NotFound(format!("no {} '{id}'", kind.as_str()))),
     }
+}
+
+/// A job's progress 0..1: its live counter while it runs, else the stored one (1 when done).
+pub fn job_progress(row: &JobRow, live: Option<&LiveJob>) -> f64 {
+    match (live, row.status) {
+        (_, JobStatus::Done) => 1.0,
+        (Some(l), _) => l.progress(),
+        _ => row.progress,
+    }
+}
+
+/// Cuts a job's step log to its last whole line (a crash may have cut the last one) and
+/// returns what is left.
+pub fn whole_lines(path: &std::path::Path) -> std::io::Result<Vec<u8>> {
+    let mut text = std::fs::read(path)?;
+    let whole = text.iter().rposition(|&b| b == b'\n').map(|k| k + 1).unwrap_or(0);
+    if whole < text.len() {
+        text.truncate(whole);
+        std::fs::write(path, &text)?;
+    }
+    Ok(text)
 }
 
 /// What cancelling a job answers.

@@ -13,7 +13,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::common::{
-    Accepted, Cancelled, ListQuery, MAX_SEED, cancel_job, delete_job, find_model, in_range, job_row, json_bytes, queue_job,
+    Accepted, Cancelled, ListQuery, MAX_SEED, cancel_job, delete_job, find_model, in_range, job_progress, job_row, json_bytes, queue_job,
 };
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
@@ -316,11 +316,7 @@ pub struct EvaluationView {
 }
 
 fn evaluation_view(s: &AppState, row: JobRow) -> EvaluationView {
-    let progress = match (s.live_job(&row.id), row.status) {
-        (_, JobStatus::Done) => 1.0,
-        (Some(l), _) => l.progress(),
-        _ => row.progress,
-    };
+    let progress = job_progress(&row, s.live_job(&row.id).as_deref());
     EvaluationView {
         csv_url: format!("/api/evaluations/{}/report.csv", row.id),
         id: row.id,

@@ -17,8 +17,8 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::common::{
-    Accepted, Cancelled, ListQuery, MAX_SEED, cancel_job, checked_id, delete_job, find_model, in_range, job_row, json_bytes, png, positive,
-    queue_job,
+    Accepted, Cancelled, ListQuery, MAX_SEED, cancel_job, checked_id, delete_job, find_model, in_range, job_progress, job_row, json_bytes,
+    png, positive, queue_job,
 };
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
@@ -268,11 +268,7 @@ pub struct MissionView {
 fn mission_view(s: &AppState, row: JobRow) -> MissionView {
     let live = s.live_job(&row.id).filter(|_| !row.status.is_finished());
     let steps = live.as_ref().map(|l| l.steps()).unwrap_or(row.steps.max(0) as usize);
-    let progress = match (&live, row.status) {
-        (_, JobStatus::Done) => 1.0,
-        (Some(l), _) => l.progress(),
-        _ => row.progress,
-    };
+    let progress = job_progress(&row, live.as_deref());
     let id = row.id.clone();
     MissionView {
         map_url: format!("/api/missions/{id}/map.png"),

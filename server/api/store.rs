@@ -221,28 +221,18 @@ impl Store {
 
     /// Whether an unfinished training will make a model called `name`.
     pub fn training_makes(&self, name: &str) -> rusqlite::Result<bool> {
-        Ok(self
-            .conn()
-            .query_row(
-                &format!("SELECT 1 FROM jobs WHERE kind = 'training' AND {UNFINISHED} AND json_extract(request, '$.name') = ?1"),
-                params![name],
-                |_| Ok(()),
-            )
-            .optional()?
-            .is_some())
+        self.unfinished_training_with("name", name)
     }
 
     /// Whether an unfinished training reads dataset `name`.
     pub fn training_reads(&self, name: &str) -> rusqlite::Result<bool> {
-        Ok(self
-            .conn()
-            .query_row(
-                &format!("SELECT 1 FROM jobs WHERE kind = 'training' AND {UNFINISHED} AND json_extract(request, '$.dataset') = ?1"),
-                params![name],
-                |_| Ok(()),
-            )
-            .optional()?
-            .is_some())
+        self.unfinished_training_with("dataset", name)
+    }
+
+    /// Whether an unfinished training's request has `field` (a fixed key) equal to `value`.
+    fn unfinished_training_with(&self, field: &'static str, value: &str) -> rusqlite::Result<bool> {
+        let sql = format!("SELECT 1 FROM jobs WHERE kind = 'training' AND {UNFINISHED} AND json_extract(request, '$.{field}') = ?1");
+        Ok(self.conn().query_row(&sql, params![value], |_| Ok(())).optional()?.is_some())
     }
 
     pub fn insert_dataset(&self, name: &str, summary: &serde_json::Value) -> rusqlite::Result<()> {

@@ -12,7 +12,7 @@ use serde_json::json;
 
 use super::jobs::{Job, LiveJob, TrainingSpec};
 use super::state::AppState;
-use crate::brain::{ModelCard, load_model, read_card, save_card};
+use crate::brain::{ModelCard, load_model, save_card};
 use crate::train::{EpochStats, TrainOptions, TrainProgress, train_central, train_team};
 
 /// Progress lines an epoch writes at most, besides its own line.
@@ -61,18 +61,6 @@ impl TrainProgress for JobProgress<'_> {
     }
 }
 
-/// A step file's whole lines (a crash may have cut the last one): they stay, and counting
-/// goes on after them.
-fn whole_lines(path: &std::path::Path) -> std::io::Result<usize> {
-    let Ok(mut text) = std::fs::read(path) else {
-        return Ok(0);
-    };
-    let whole = text.iter().rposition(|&b| b == b'\n').map(|k| k + 1).unwrap_or(0);
-    text.truncate(whole);
-    std::fs::write(path, &text)?;
-    Ok(text.iter().filter(|&&b| b == b'\n').count())
-}
-
 fn train_options(state: &AppState, id: &str, spec: &TrainingSpec) -> anyhow::Result<TrainOptions> {
     let out = state.store.training_dir(id);
     Ok(TrainOptions {
@@ -102,7 +90,12 @@ pub fn run_training(state: &AppState, id: &str, spec: &TrainingSpec, live: &Live
     let opts = train_options(state, id, spec)?;
     std::fs::create_dir_all(&opts.out)?;
     let steps_path = state.store.steps_path(id);
-    live.set_steps(whole_lines(&steps_path)?);
+    let done = match super::common::whole_lines(&steps_path) {
+        Ok(text) => text.iter().filter(|&&b| b == b'\n').count(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
+        Err(e) => return Err(e.into()),
+    };
+    live.set_steps(done);
     let file = std::fs::OpenOptions::new().create(true).append(true).open(&steps_path)?;
     let mut progress = JobProgress {
         live,
@@ -148,7 +141,6 @@ fn install_model(state: &AppState, id: &str, spec: &TrainingSpec, mut card: Mode
     let _ = std::fs::remove_dir_all(out.join("checkpoint"));
     std::fs::rename(&out, &dest).with_context(|| format!("moving the model to {}", dest.display()))?;
     let model = load_model(&dest, &state.device).context("loading the trained model")?;
-    debug_assert_eq!(read_card(&dest).map(|c| c.dataset).ok().as_deref(), Some(spec.dataset.as_str()));
     state.add_model(model);
     Ok(json!({
         "model": spec.name,

@@ -15,8 +15,8 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::common::{
-    Accepted, Cancelled, ListQuery, MAX_SEED, cancel_job, checked_id, checked_name, delete_job, in_range, job_row, json_bytes, new_id,
-    queue_job_as,
+    Accepted, Cancelled, ListQuery, MAX_SEED, cancel_job, checked_id, checked_name, delete_job, in_range, job_progress, job_row,
+    json_bytes, new_id, queue_job_as,
 };
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
@@ -227,16 +227,13 @@ pub struct TrainingView {
 fn training_view(s: &AppState, row: JobRow) -> TrainingView {
     let live = s.live_job(&row.id).filter(|_| !row.status.is_finished());
     let id = row.id.clone();
+    let progress = job_progress(&row, live.as_deref());
     TrainingView {
         events_url: format!("/api/trainings/{id}/events"),
         id,
         status: row.status,
         error: row.error,
-        progress: match (&live, row.status) {
-            (_, JobStatus::Done) => 1.0,
-            (Some(l), _) => l.progress(),
-            _ => row.progress,
-        },
+        progress,
         events: live.as_ref().map(|l| l.steps()).unwrap_or(row.steps.max(0) as usize),
         spec: row.request,
         result: row.result,

@@ -289,10 +289,7 @@ fn repair_interrupted_mission(state: &AppState, id: &str) {
 fn rebuild_from_steps(state: &AppState, id: &str) -> anyhow::Result<usize> {
     let steps_path = state.store.steps_path(id);
     anyhow::ensure!(file_len(&steps_path) <= REPAIR_MAX_BYTES, "its step log is too large to replay");
-    let mut text = std::fs::read(&steps_path).context("no step log")?;
-    let whole = text.iter().rposition(|&b| b == b'\n').map(|k| k + 1).unwrap_or(0);
-    text.truncate(whole);
-    std::fs::write(&steps_path, &text)?;
+    let text = super::common::whole_lines(&steps_path).context("no step log")?;
     let steps: Vec<Step> = text
         .split(|&b| b == b'\n')
         .filter(|l| !l.is_empty())
