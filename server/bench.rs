@@ -323,6 +323,8 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
             validation: 0,
             resume: false,
             until_epoch: None,
+            time_limit_s: None,
+            stop_at_validation: None,
             shards: 2,
             command: String::new(),
         };

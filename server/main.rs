@@ -38,6 +38,23 @@ enum Command {
     Recording(RecordingCommand),
     /// Measure throughput, latency, memory and the CPU's matmul limit.
     Bench(BenchArgs),
+    /// Table III: the training time Complete-⟨N⟩ runs needed to reach Star-⟨5⟩'s accuracy.
+    TrainingTime(TrainingTimeArgs),
+}
+
+#[derive(Args)]
+struct TrainingTimeArgs {
+    /// The star model whose training time is the reference.
+    #[arg(long)]
+    star: PathBuf,
+    /// Its `eval --experiment scale` report on the runs' validation maps (the targets).
+    #[arg(long)]
+    targets: PathBuf,
+    /// Output JSON.
+    #[arg(long)]
+    out: PathBuf,
+    /// The Complete-⟨N⟩ run folders (`train --stop-at-validation … --time-limit-min …`).
+    runs: Vec<PathBuf>,
 }
 
 #[derive(Args)]
@@ -181,6 +198,15 @@ struct TrainArgs {
     /// Stop after this epoch, keeping the schedule of --epochs (a later --resume goes on).
     #[arg(long)]
     until_epoch: Option<usize>,
+    /// Maps each epoch draws from the (shuffled) training maps; default all.
+    #[arg(long)]
+    epoch_maps: Option<usize>,
+    /// Stop after the first epoch that ends past this many minutes of training.
+    #[arg(long)]
+    time_limit_min: Option<f64>,
+    /// Stop after the first epoch whose validation accuracy (%) reaches this.
+    #[arg(long)]
+    stop_at_validation: Option<f64>,
     /// Parts each batch's gradient is computed in, one thread each; the result depends on
     /// this number (float rounding), not on the cores (the models trained before it existed used 1).
     #[arg(long, default_value_t = 2)]
@@ -436,12 +462,15 @@ fn main() -> anyhow::Result<()> {
                     .with_lr_final(a.lr_final)
                     .with_seed(a.seed)
                     .with_team_sizes(a.team_sizes.map(|t| t.0).unwrap_or_default())
-                    .with_augment_shift(a.augment_shift),
+                    .with_augment_shift(a.augment_shift)
+                    .with_epoch_maps(a.epoch_maps),
                 validation_team_sizes: a.validation_robots.map(|t| t.0).unwrap_or_default(),
                 limit: a.limit,
                 validation: a.validation,
                 resume: a.resume,
                 until_epoch: a.until_epoch,
+                time_limit_s: a.time_limit_min.map(|m| m * 60.0),
+                stop_at_validation: a.stop_at_validation,
                 shards: a.shards.max(1),
                 command: command_line(),
             };
@@ -677,6 +706,25 @@ fn main() -> anyhow::Result<()> {
         Command::Recording(RecordingCommand::Inspect { file }) => {
             let s = mapswarm::record::read_rrd(&file)?;
             println!("{}", serde_json::to_string_pretty(&s)?);
+            Ok(())
+        }
+        Command::TrainingTime(a) => {
+            let report = mapswarm::train::time_to_target(&a.star, &a.targets, &a.runs)?;
+            std::fs::write(&a.out, serde_json::to_string_pretty(&report)? + "\n")?;
+            for r in &report.rows {
+                let reached = r.seconds_to_target.map(|s| format!("{:.0} s", s));
+                let cap = r
+                    .cap_seconds
+                    .map(|c| format!("> {c:.0} s (cap)"))
+                    .unwrap_or_else(|| "not reached".into());
+                println!(
+                    "{} robots: target {:.2}%, best {:.2}%, {}",
+                    r.robots,
+                    r.target,
+                    r.best_validation,
+                    reached.unwrap_or(cap)
+                );
+            }
             Ok(())
         }
         Command::Bench(a) => mapswarm::bench::run_bench(a.model.as_deref(), a.quick, &a.backend, &a.only, &a.out),

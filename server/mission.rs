@@ -18,7 +18,8 @@ use std::ops::Range;
 
 use crate::brain::{Brain, DegreeGroup};
 use crate::world::{
-    CommGraph, MapImage, SensedMap, ViewSpec, complete_slots, crop_into, decompose, move_toward, start_positions, valid_box,
+    CommGraph, CompleteHearing, MapImage, SensedMap, ViewSpec, complete_slots, complete_width, crop_into, decompose, move_toward,
+    start_positions, valid_box,
 };
 
 /// How robots choose their goals.
@@ -68,8 +69,23 @@ pub enum Comm {
     Off,
     /// In-range neighbours, δ cap, star processors (the paper's method).
     Star,
-    /// Complete-⟨N⟩ baseline: fixed slots for the first N−1 other robots, any range.
+    /// Complete-⟨N⟩ baseline: every other robot heard, any range, folded onto the N−1
+    /// slots (the paper's complete graph).
     Complete,
+    /// Complete-⟨N⟩ baseline hearing only the first N−1 other robots, any range.
+    #[serde(rename = "complete_first")]
+    CompleteFirst,
+}
+
+impl Comm {
+    /// Whom a Complete-⟨N⟩ robot hears; `None` for the other kinds.
+    pub fn complete_hearing(self) -> Option<CompleteHearing> {
+        match self {
+            Comm::Complete => Some(CompleteHearing::AllOthers),
+            Comm::CompleteFirst => Some(CompleteHearing::FirstSlots),
+            Comm::Off | Comm::Star => None,
+        }
+    }
 }
 
 /// `count` robots, chosen at random, leave the mission at the start of step `step`.
@@ -213,7 +229,7 @@ fn alongside<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() ->
 enum Hearing {
     Off,
     Star(Vec<DegreeGroup>),
-    /// `slots` neighbour rows a row, `-1` empty.
+    /// A whole number of folds of the slots a row, neighbour rows, `-1` empty.
     Complete(Vec<i64>),
 }
 
@@ -284,17 +300,18 @@ fn listen(
                 })
                 .collect()
         }
-        Comm::Complete => {
+        Comm::Complete | Comm::CompleteFirst => {
             let fusion = brain.complete.as_ref().expect("Comm::Complete needs a Complete-⟨N⟩ model");
-            let mut slots = Vec::with_capacity(rows * fusion.slots);
+            let hearing = s.comm.complete_hearing().expect("a complete kind");
+            let per_row = complete_width(n, fusion.slots, hearing);
+            let mut slots = Vec::with_capacity(rows * per_row);
             for bi in 0..b {
-                for (i, list) in complete_slots(&active[bi], fusion.slots).into_iter().enumerate() {
+                for (i, list) in complete_slots(&active[bi], fusion.slots, per_row, hearing).into_iter().enumerate() {
                     star_lists[bi][i] = list.iter().flatten().copied().collect();
                     hist[star_lists[bi][i].len().min(s.delta)] += 1;
                     slots.extend(list.iter().map(|j| j.map(|j| (bi * n + j) as i64).unwrap_or(-1)));
                 }
             }
-            let per_row = fusion.slots;
             parts
                 .iter()
                 .map(|p| Hearing::Complete(slots[p.start * per_row..p.end * per_row].to_vec()))

@@ -118,6 +118,38 @@ fn complete_fusion_depends_on_slot_order() {
     assert!(a[..32].iter().zip(&b[..32]).any(|(x, y)| (x - y).abs() > 1e-4));
 }
 
+#[test]
+fn complete_fusion_hears_every_neighbour_folded_onto_its_slots() {
+    // Four neighbours on two slots: slot 1 sums H(m_1) + H(m_3), slot 2 H(m_2) + H(m_4), so
+    // the update is the two halves' updates added (the fuse layer is linear, its bias once).
+    let device = Device::flex();
+    let mut brain = tiny_brain(&device, FusionKind::Complete);
+    let c = brain.complete.as_mut().unwrap();
+    c.slots = 2;
+    c.fuse = burn::nn::LinearConfig::new(32 * 2, 32).init(&device);
+    let m = randn(5, 32, &device);
+    let w = randn(5, 32, &device);
+    let update = |heard: &[i64]| {
+        let own = host(m.clone().narrow(0, 0, 1));
+        let fused = host(c.fuse_rows(m.clone(), w.clone(), heard, 0..1));
+        fused.iter().zip(own).map(|(f, o)| f - o).collect::<Vec<f32>>()
+    };
+    let all = update(&[1, 2, 3, 4]);
+    let (a, b) = (update(&[1, 2]), update(&[3, 4]));
+    let bias = host(c.fuse.bias.as_ref().unwrap().val().reshape([1, 32]));
+    for k in 0..32 {
+        assert!(
+            (all[k] - (a[k] + b[k] - bias[k])).abs() < 1e-4,
+            "slot sums at {k}: {} vs {}",
+            all[k],
+            a[k] + b[k] - bias[k]
+        );
+    }
+    assert!(all.iter().zip(&a).any(|(x, y)| (x - y).abs() > 1e-3), "the second fold is heard");
+    // An empty entry of a fold adds nothing.
+    assert_eq!(update(&[1, 2, -1, -1]), a);
+}
+
 fn card(brain_cfg: BrainConfig) -> ModelCard {
     ModelCard {
         kind: ModelKind::Team,
@@ -231,6 +263,8 @@ fn small_options(out: &std::path::Path, epochs: usize, resume: bool) -> TrainOpt
         validation: 500,
         resume,
         until_epoch: None,
+        time_limit_s: None,
+        stop_at_validation: None,
         shards: 2,
         command: "test".into(),
     }

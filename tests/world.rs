@@ -129,11 +129,35 @@ fn motion_is_bounded_and_stays_in_the_map() {
 
 #[test]
 fn complete_slots_pad_and_truncate() {
-    let slots = complete_slots(&[true, true, true], 4);
+    let first = CompleteHearing::FirstSlots;
+    let slots = complete_slots(&[true, true, true], 4, 4, first);
     assert_eq!(slots[0], vec![Some(1), Some(2), None, None]);
-    let slots = complete_slots(&[true; 80], 4);
+    let slots = complete_slots(&[true; 80], 4, 4, first);
     assert_eq!(slots[79], vec![Some(0), Some(1), Some(2), Some(3)]);
     assert_eq!(slots[1], vec![Some(0), Some(2), Some(3), Some(4)]);
+}
+
+#[test]
+fn complete_hearing_all_others_lists_every_active_robot_in_whole_folds() {
+    let all = CompleteHearing::AllOthers;
+    assert_eq!(complete_width(80, 4, all), 80);
+    assert_eq!(complete_width(5, 4, all), 4);
+    assert_eq!(complete_width(7, 4, all), 8);
+    assert_eq!(complete_width(3, 4, all), 4);
+    assert_eq!(complete_width(80, 4, CompleteHearing::FirstSlots), 4);
+    let mut active = vec![true; 7];
+    active[3] = false;
+    let slots = complete_slots(&active, 4, complete_width(7, 4, all), all);
+    assert_eq!(slots[0], vec![Some(1), Some(2), Some(4), Some(5), Some(6), None, None, None]);
+    assert!(slots[3].iter().all(Option::is_none), "a removed robot hears nobody");
+    // With N−1 others or fewer, both readings hear the same robots.
+    for n in 2..=5 {
+        let active = vec![true; n];
+        assert_eq!(
+            complete_slots(&active, 4, 4, all),
+            complete_slots(&active, 4, 4, CompleteHearing::FirstSlots)
+        );
+    }
 }
 
 fn positions(n: usize, seed: u64) -> Vec<[f32; 2]> {

@@ -422,6 +422,24 @@ async function loadEvaluations() {
     `<td><progress max="1" value="${e.progress}"></progress></td><td>${e.status}${e.error ? ': ' + e.error : ''}</td>` +
     `<td><button data-open="${e.id}">open</button></td></tr>`).join('');
   $$('#evals-table [data-open]').forEach(b => b.addEventListener('click', () => watchEvaluation(b.dataset.open)));
+  loadTrainingTime();
+}
+
+// Table III: each Complete-⟨N⟩ run's validation accuracy against its training minutes, and
+// when (if ever, within its cap) it reached Star-⟨5⟩'s accuracy at N.
+async function loadTrainingTime() {
+  let r;
+  try { r = await api('/api/reports/training-time'); } catch (_) { $('#training-time-panel').hidden = true; return; }
+  $('#training-time-panel').hidden = false;
+  const series = {};
+  for (const row of r.rows) series[`Complete-⟨${row.robots}⟩`] = row.curve.map(([s, a]) => [Math.round(s / 6) / 10, a]);
+  const lowest = Math.min(...r.rows.map(x => x.target));
+  plot($('#training-time-plot'), series, ['training minutes', 'validation accuracy % at N'], { label: `Star-⟨5⟩ target ≥ ${lowest.toFixed(2)}%`, y: lowest }, {});
+  const min = s => (s / 60).toFixed(1);
+  $('#training-time-table').innerHTML = '<table><thead><tr><th>robots N</th><th>Star-⟨5⟩ target</th><th>best reached</th><th>training time to target</th></tr></thead><tbody>' +
+    r.rows.map(x => `<tr data-robots="${x.robots}"><td>${x.robots}</td><td>${x.target.toFixed(2)}%</td><td>${x.best_validation.toFixed(2)}%</td>` +
+      `<td>${x.seconds_to_target !== null && x.seconds_to_target !== undefined ? min(x.seconds_to_target) + ' min' : '> ' + min(x.cap_seconds || x.seconds_trained) + ' min (cap)'}</td></tr>`).join('') +
+    `</tbody></table><p class="muted">${r.validation} · ${r.star_model} itself trained ${min(r.star_training_seconds)} min</p>`;
 }
 
 async function watchEvaluation(id) {
@@ -446,17 +464,19 @@ function renderReport(e) {
   let series = {};
   const xKey = exp === 'removal' ? 'removed' : 'robots';
   const yKey = exp === 'horizon' ? 'horizon_needed' : 'accuracy';
+  const hearingLabel = { all_others: ' (hears all)', first_slots: ' (first N−1)' };
   for (const row of r.rows) {
-    (series[row.model] = series[row.model] || []).push([row[xKey], row[yKey]]);
+    const name = row.model + (hearingLabel[row.hearing] || '');
+    (series[name] = series[name] || []).push([row[xKey], row[yKey]]);
   }
   const labels = { accuracy: ['robots N', 'accuracy %'], scale: ['robots N', 'accuracy %'], removal: ['robots removed', 'accuracy %'], horizon: ['robots N', 'horizon T needed'] }[exp];
   const extra = exp === 'horizon' ? { 'N·T': r.rows.filter(x => x.robot_steps_needed).map(x => [x.robots, x.robot_steps_needed]) } : {};
   plot($('#plot'), series, labels, r.centralized ? { label: `${r.centralized.model} (full image)`, y: r.centralized.accuracy } : null, extra);
-  const cols = ['model', 'robots', 'horizon', 'removed', 'accuracy', 'std', 'team_accuracy', 'horizon_needed', 'robot_steps_needed'];
+  const cols = ['model', 'hearing', 'robots', 'horizon', 'removed', 'accuracy', 'std', 'team_accuracy', 'horizon_needed', 'robot_steps_needed'];
   const fmt = v => typeof v === 'number' && !Number.isInteger(v) ? v.toFixed(2) : (v ?? '');
   $('#report-table').innerHTML = `<table><thead><tr>${cols.map(c => `<th>${c}</th>`).join('')}</tr></thead><tbody>` +
     r.rows.map(row => `<tr>${cols.map(c => `<td>${fmt(row[c])}</td>`).join('')}</tr>`).join('') +
-    (r.centralized ? `<tr><td>${r.centralized.model}</td><td>full image</td><td></td><td></td><td>${r.centralized.accuracy.toFixed(2)}</td></tr>` : '') +
+    (r.centralized ? `<tr><td>${r.centralized.model}</td><td></td><td>full image</td><td></td><td></td><td>${r.centralized.accuracy.toFixed(2)}</td></tr>` : '') +
     `</tbody></table><p class="muted">${r.samples} ${r.dataset} ${r.split} maps · seeds ${r.seeds.join(', ')} · view ${r.observation_percent.toFixed(2)}% of the map · δ=${r.delta} · ${Math.round(r.robot_steps_per_s)} robot-steps/s</p>`;
   const a = $('#report-csv'); a.href = e.csv_url; a.dataset.download = e.csv_url; a.dataset.filename = `${e.id}.csv`; a.hidden = false;
 }

@@ -21,6 +21,7 @@ mod maps;
 mod missions;
 mod models;
 mod params;
+mod reports;
 mod security;
 mod state;
 mod store;
@@ -71,6 +72,7 @@ fn resources() -> (Router<AppState>, utoipa::openapi::OpenApi) {
         .merge(missions::router())
         .merge(evaluations::router())
         .merge(trainings::router())
+        .merge(reports::router())
         .split_for_parts()
 }
 

@@ -67,6 +67,8 @@ fn train_options(state: &AppState, id: &str, spec: &TrainingSpec) -> anyhow::Res
         dataset: state.dataset_spec(&spec.dataset)?,
         resume: out.join("checkpoint").join("model.bpk").is_file(),
         until_epoch: None,
+        time_limit_s: None,
+        stop_at_validation: None,
         out,
         robots: spec.robots,
         delta: spec.delta,

@@ -7,7 +7,9 @@
 //! phase-1 team and only adds to it. A robot with no neighbour keeps `m̂ = m`.
 //!
 //! [`CompleteFusion`] is the Complete-⟨N⟩ baseline: N−1 fixed slots in robot order,
-//! concatenated, so it is order dependent and does not transfer to other team sizes.
+//! concatenated, so it is order dependent and sized for one team: with more robots, the
+//! extra neighbours fold onto the slots cyclically (or, the second variant, only the first
+//! N−1 are heard, [`crate::world::CompleteHearing`]).
 
 use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::prelude::*;
@@ -164,31 +166,49 @@ impl CompleteFusionConfig {
 }
 
 impl CompleteFusion {
-    /// `slots[r]`: the `self.slots` neighbour rows of row r (`-1` = empty slot).
+    /// `heard[r]`: row r's neighbour rows, `folds · self.slots` of them (`-1` = nobody).
     ///
     /// # Shapes
     /// - m, w: `[rows, hidden]`; returns m̂ `[rows, hidden]`
-    pub fn fuse(&self, m: Tensor<2>, w: Tensor<2>, slots: &[i64]) -> Tensor<2> {
+    pub fn fuse(&self, m: Tensor<2>, w: Tensor<2>, heard: &[i64]) -> Tensor<2> {
         let rows = m.dims()[0];
-        self.fuse_rows(m, w, slots, 0..rows)
+        self.fuse_rows(m, w, heard, 0..rows)
     }
 
-    /// [`Self::fuse`] for the rows `part` only; `slots` are theirs (`part.len() · slots`).
+    /// [`Self::fuse`] for the rows `part` only; `heard` are theirs, `folds · slots` a row.
+    /// Neighbour number r of a row goes to slot `r mod slots`, and a slot holding several
+    /// neighbours sums their `H` outputs: `W·[Σ H(m_j∈slot 1); …]` = `Σ_j W_slot(j) H(m_j)`,
+    /// the paper's `W·[H(m_j1); …; H(m_j(N−1))]` for N−1 neighbours, and every neighbour
+    /// heard when there are more (see [`crate::world::complete_slots`]).
     ///
     /// # Shapes
     /// - m, w: `[rows, hidden]`; returns m̂ of the part `[part.len(), hidden]`
-    pub fn fuse_rows(&self, m: Tensor<2>, w: Tensor<2>, slots: &[i64], part: Range<usize>) -> Tensor<2> {
+    pub fn fuse_rows(&self, m: Tensor<2>, w: Tensor<2>, heard: &[i64], part: Range<usize>) -> Tensor<2> {
         let device = m.device();
         let hidden = m.dims()[1];
         let (rows, s) = (part.len(), self.slots);
-        let nb: Vec<i64> = slots.iter().map(|&j| j.max(0)).collect();
-        let mask: Vec<f32> = slots.iter().map(|&j| if j >= 0 { 1.0 } else { 0.0 }).collect();
-        let mask = Tensor::<3>::from_data(TensorData::new(mask, [rows, s, 1]), &device);
-        let m_nb = m.clone().select(0, index(&nb, &device)).reshape([rows, s, hidden]) * mask.clone(); // [rows, s, hidden]
+        let per_row = heard.len() / rows.max(1);
+        assert!(
+            per_row >= s && per_row % s == 0 && per_row * rows == heard.len(),
+            "{per_row} heard a row for {s} slots"
+        );
+        let folds = per_row / s;
+        let nb: Vec<i64> = heard.iter().map(|&j| j.max(0)).collect();
+        let mask: Vec<f32> = heard.iter().map(|&j| if j >= 0 { 1.0 } else { 0.0 }).collect();
+        let mask = Tensor::<3>::from_data(TensorData::new(mask, [rows, per_row, 1]), &device);
+        // H's input projection depends on the neighbour only: project each row of the step
+        // once and gather (at 80 robots every row is heard by 79); a row's product is the same
+        // however many rows a matmul has.
+        let proj = self.cell.input.forward(m.clone()); // [all rows, 4·hidden]
+        let x_proj = proj.select(0, index(&nb, &device)).reshape([rows, per_row, 4 * hidden]); // [rows, F·s, 4·hidden]
         let own = m.narrow(0, part.start, rows); // [rows, hidden]
         let w = w.narrow(0, part.start, rows);
-        let h = self.cell.step_shared_state(m_nb, own.clone(), w); // [rows, s, hidden]
-        let h = (h * mask).reshape([rows, s * hidden]); // [rows, s·hidden]
+        let h = self.cell.step_shared_state_projected(x_proj, own.clone(), w) * mask; // [rows, F·s, hidden]
+        let h = if folds == 1 {
+            h.reshape([rows, s * hidden])
+        } else {
+            h.reshape([rows, folds, s * hidden]).sum_dim(1).reshape([rows, s * hidden]) // [rows, s·hidden]
+        };
         own + self.fuse.forward(h)
     }
 }

@@ -39,6 +39,9 @@ pub struct TrainingConfig {
     /// Seeds the weights, the map order of every epoch, the team sizes and the rollouts.
     #[config(default = 0)]
     pub seed: u64,
+    /// Maps an epoch draws from the training maps, shuffled anew each epoch (all when
+    /// `None`): shorter epochs, so a slow run is validated and checkpointed more often.
+    pub epoch_maps: Option<usize>,
     /// Phase 2 draws each batch's team size from these (seeded per batch), so one model
     /// learns to serve all of them; empty: always the card's `robots`.
     #[config(default = "Vec::new()")]

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use crate::brain::{Brain, FusionKind, LoadedModel, ModelKind, Net};
 use crate::brain::{central_predict, central_scale};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch_until, team_belief};
-use crate::world::{Dataset, MapImage, SensedMap, Split, load_maps_with};
+use crate::world::{CompleteHearing, Dataset, MapImage, SensedMap, Split, load_maps_with};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -108,6 +108,9 @@ pub struct Row {
     /// Accuracy of the team's mean belief, percent.
     pub team_accuracy: f64,
     pub per_seed: Vec<f64>,
+    /// A Complete-⟨N⟩ model's rows: whom each robot heard.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub hearing: Option<CompleteHearing>,
     /// `horizon`: smallest T reaching the target (None: not within the longest T).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub horizon_needed: Option<usize>,
@@ -155,11 +158,16 @@ pub struct Report {
 impl Report {
     /// The table as CSV.
     pub fn to_csv(&self) -> String {
-        let mut out = String::from("model,robots,horizon,removed,accuracy,std,team_accuracy,horizon_needed,robot_steps_needed\n");
+        let mut out = String::from("model,robots,horizon,removed,accuracy,std,team_accuracy,horizon_needed,robot_steps_needed,hearing\n");
         for r in &self.rows {
             let opt = |v: Option<usize>| v.map(|v| v.to_string()).unwrap_or_default();
+            let hearing = match r.hearing {
+                Some(CompleteHearing::AllOthers) => "all_others",
+                Some(CompleteHearing::FirstSlots) => "first_slots",
+                None => "",
+            };
             out.push_str(&format!(
-                "{},{},{},{},{:.3},{:.3},{:.3},{},{}\n",
+                "{},{},{},{},{:.3},{:.3},{:.3},{},{},{hearing}\n",
                 r.model,
                 r.robots,
                 r.horizon,
@@ -172,7 +180,7 @@ impl Report {
             ));
         }
         if let Some(c) = &self.centralized {
-            out.push_str(&format!("{},full image,,,{:.3},,,,\n", c.model, c.accuracy));
+            out.push_str(&format!("{},full image,,,{:.3},,,,,\n", c.model, c.accuracy));
         }
         out
     }
@@ -470,13 +478,18 @@ pub fn run_eval(
     let chunks_of = |robots: usize| count.div_ceil((rows / robots.max(1)).max(1));
     let mut models: Vec<&LoadedModel> = vec![model];
     models.extend(compare.iter());
-    // Plan the runs: (model, robots, removed) × seeds.
-    let mut plan: Vec<(&LoadedModel, usize, usize)> = Vec::new();
+    // Plan the runs: (model, robots, removed, comm) × seeds.
+    let own = |m: &LoadedModel| settings_for(m, req, 1, 1, 0).comm;
+    let mut plan: Vec<(&LoadedModel, usize, usize, Comm)> = Vec::new();
     match req.experiment {
-        Experiment::Accuracy | Experiment::Horizon => plan.extend(req.robots.iter().map(|&n| (model, n, 0))),
+        Experiment::Accuracy | Experiment::Horizon => plan.extend(req.robots.iter().map(|&n| (model, n, 0, own(model)))),
         Experiment::Scale => {
             for m in &models {
-                plan.extend(req.robots.iter().map(|&n| (*m, n, 0)));
+                plan.extend(req.robots.iter().map(|&n| (*m, n, 0, own(m))));
+                // Table II's second reading of Complete-⟨N⟩: the first N−1 others only.
+                if own(m) == Comm::Complete {
+                    plan.extend(req.robots.iter().map(|&n| (*m, n, 0, Comm::CompleteFirst)));
+                }
             }
         }
         Experiment::Removal => {
@@ -489,19 +502,26 @@ pub fn run_eval(
             if let Some(bad) = removed.iter().find(|&&k| k >= n) {
                 bail!("cannot remove {bad} of {n} robots: at least one must stay");
             }
-            plan.extend(removed.into_iter().map(|k| (model, n, k)));
+            plan.extend(removed.into_iter().map(|k| (model, n, k, own(model))));
         }
     }
     let total_units: usize = plan.iter().map(|p| chunks_of(p.1) * req.seeds.len()).sum::<usize>().max(1);
     let done_units = std::sync::atomic::AtomicUsize::new(0);
     let mut rows = Vec::new();
     let mut robot_steps = 0u64;
-    for (m, n, removed) in plan {
+    for (m, n, removed, comm) in plan {
+        if let Some(same) = same_row_as_all_others(&rows, m, n, comm) {
+            rows.push(same);
+            continue;
+        }
         let mut per_seed = Vec::new();
         let mut team = Vec::new();
         let mut curve_sum = vec![0.0; req.horizon];
         for &seed in &req.seeds {
-            let mut s = settings_for(m, req, n, req.horizon, seed);
+            let mut s = MissionSettings {
+                comm,
+                ..settings_for(m, req, n, req.horizon, seed)
+            };
             if removed > 0 {
                 s.removals = vec![Removal {
                     step: req.removal_step.unwrap_or(req.horizon / 2).min(req.horizon - 1),
@@ -539,6 +559,7 @@ pub fn run_eval(
             std,
             team_accuracy: mean_std(&team).0,
             per_seed,
+            hearing: comm.complete_hearing(),
             horizon_needed,
             robot_steps_needed: horizon_needed.map(|t| t * n),
             curve,
@@ -577,6 +598,22 @@ pub fn run_eval(
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_secs())
             .unwrap_or(0),
+    })
+}
+
+/// Hearing the first N−1 others is hearing all of them when a robot has at most N−1: the
+/// row already computed for [`Comm::Complete`] at `n`, relabelled (the same bits).
+fn same_row_as_all_others(rows: &[Row], m: &LoadedModel, n: usize, comm: Comm) -> Option<Row> {
+    let slots = m.brain()?.complete.as_ref()?.slots;
+    if comm != Comm::CompleteFirst || n.saturating_sub(1) > slots {
+        return None;
+    }
+    let all = rows
+        .iter()
+        .find(|r| r.model == m.name && r.robots == n && r.hearing == Some(CompleteHearing::AllOthers))?;
+    Some(Row {
+        hearing: Some(CompleteHearing::FirstSlots),
+        ..all.clone()
     })
 }
 

@@ -12,9 +12,11 @@
 //! epoch; the test split is never touched here.
 
 mod central;
+mod time_to_target;
 
 pub use crate::brain::{AdvantageScaling, TrainingConfig};
 pub use central::{CENTRAL_DROPOUT, CENTRAL_HIDDEN, train_central};
+pub use time_to_target::{TimeToTargetReport, TimeToTargetRow, time_to_target};
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -62,6 +64,10 @@ pub struct TrainOptions {
     /// Stop after this epoch (the schedule, e.g. the cosine, is still that of all epochs);
     /// `--resume` later goes on from there.
     pub until_epoch: Option<usize>,
+    /// Stop after the first epoch that ends past this many seconds of training in all.
+    pub time_limit_s: Option<f64>,
+    /// Stop after the first epoch whose validation accuracy (%) reaches this.
+    pub stop_at_validation: Option<f64>,
     /// Parts each batch's gradient is computed in, one thread each (see [`batch_gradients`]).
     pub shards: usize,
     /// The command line, recorded in config.json.
@@ -173,6 +179,9 @@ fn check_options(opts: &TrainOptions) -> anyhow::Result<()> {
     }
     if t.team_sizes.contains(&0) || opts.validation_team_sizes.contains(&0) {
         bail!("team sizes must be at least 1");
+    }
+    if t.epoch_maps == Some(0) {
+        bail!("an epoch needs at least one map");
     }
     Ok(())
 }
@@ -367,8 +376,24 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
         r.validation_accuracy = Some(stats.validation_accuracy);
         r.validation_by_robots = stats.validation_by_robots.clone();
         run.save(opts)?;
+        if let Some(reason) = early_stop(opts, &run.card.training) {
+            eprintln!("stopping after epoch {}: {reason}", epoch + 1);
+            break;
+        }
     }
     Ok(run.card)
+}
+
+/// Why a run stops before its last epoch: `--stop-at-validation` reached, or
+/// `--time-limit` spent.
+fn early_stop(opts: &TrainOptions, done: &TrainingRecord) -> Option<String> {
+    let accuracy = done.validation_accuracy.unwrap_or(0.0);
+    if let Some(target) = opts.stop_at_validation.filter(|&t| accuracy >= t) {
+        return Some(format!("validation {accuracy:.2}% reached the target {target}%"));
+    }
+    opts.time_limit_s
+        .filter(|&cap| done.wall_seconds >= cap)
+        .map(|cap| format!("{:.0} s of training reached the time limit of {cap:.0} s", done.wall_seconds))
 }
 
 /// One epoch of batches over the shuffled training maps; returns (loss, train accuracy %).
@@ -386,6 +411,7 @@ fn train_epoch(
     let t = &opts.training;
     let mut order: Vec<usize> = (0..maps.train.len()).collect();
     order.shuffle(&mut ChaCha8Rng::seed_from_u64(crate::mix_seed(t.seed, epoch as u64)));
+    order.truncate(t.epoch_maps.unwrap_or(usize::MAX));
     let batches = order.len().div_ceil(t.batch);
     let sizes = if comm == Comm::Off {
         vec![opts.robots]

@@ -8,6 +8,7 @@ use std::collections::BTreeSet;
 
 use rand::Rng;
 use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
 
 /// Undirected communication graph among the active robots.
 #[derive(Clone, Debug, PartialEq)]
@@ -114,18 +115,43 @@ pub fn decompose(graph: &CappedGraph) -> Vec<Star> {
     stars
 }
 
-/// The Complete-⟨N⟩ baseline's fixed slots: robot `i` hears the first `slots` other active
-/// robots in index order (`None` pads the slots when there are fewer).
-pub fn complete_slots(active: &[bool], slots: usize) -> Vec<Vec<Option<usize>>> {
+/// Whom a Complete-⟨N⟩ robot hears when the team is not the N it was trained with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CompleteHearing {
+    /// Every other active robot, the paper's complete graph: neighbour number r (in robot
+    /// order) takes slot `r mod (N−1)`, a slot summing what it holds.
+    AllOthers,
+    /// Only the first N−1 other active robots in robot order; the rest are not heard.
+    FirstSlots,
+}
+
+/// The Complete-⟨N⟩ baseline's slots, `width` a robot (a multiple of `slots`): robot `i`
+/// lists the other active robots in index order, all of them ([`CompleteHearing::AllOthers`],
+/// up to `width`) or the first `slots`, `None` padding the rest.
+pub fn complete_slots(active: &[bool], slots: usize, width: usize, hearing: CompleteHearing) -> Vec<Vec<Option<usize>>> {
+    let heard = match hearing {
+        CompleteHearing::AllOthers => width,
+        CompleteHearing::FirstSlots => slots.min(width),
+    };
     (0..active.len())
         .map(|i| {
             let mut others: Vec<Option<usize>> = if active[i] {
-                (0..active.len()).filter(|&j| j != i && active[j]).take(slots).map(Some).collect()
+                (0..active.len()).filter(|&j| j != i && active[j]).take(heard).map(Some).collect()
             } else {
                 Vec::new()
             };
-            others.resize(slots, None);
+            others.resize(width, None);
             others
         })
         .collect()
+}
+
+/// Slots a robot lists among `robots` under `hearing` ([`complete_slots`]'s `width`): all
+/// `robots − 1` others rounded up to whole folds of `slots`, or just the `slots`.
+pub fn complete_width(robots: usize, slots: usize, hearing: CompleteHearing) -> usize {
+    match hearing {
+        CompleteHearing::AllOthers => robots.saturating_sub(1).div_ceil(slots).max(1) * slots,
+        CompleteHearing::FirstSlots => slots,
+    }
 }

@@ -16,7 +16,7 @@ mod robots;
 pub use campus::{CAMPUS_HEIGHT, CAMPUS_WIDTH, CampusDataset, Season, cloud_cover, render_campus};
 pub use dataset::{Dataset, DatasetSpec, Sample, Split, WorldError, load_maps_with, open_dataset};
 pub use folder::FolderDataset;
-pub use graph::{CappedGraph, CommGraph, Star, complete_slots, decompose};
+pub use graph::{CappedGraph, CommGraph, CompleteHearing, Star, complete_slots, complete_width, decompose};
 pub use image::MapImage;
 pub use mnist::{MnistDataset, read_idx_images, read_idx_labels};
 pub use robots::{SensedMap, ViewSpec, crop_into, move_toward, start_positions, valid_box};

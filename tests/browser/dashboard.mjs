@@ -81,6 +81,18 @@ await page.waitForFunction(() => /· done/.test(document.querySelector('#report-
 await page.waitForFunction(() => Number(document.querySelector('#plot').dataset.pointsDrawn) >= 3);
 const rows = await page.$$eval('#report-table tbody tr', r => r.length);
 if (rows < 3) fail(`report table has ${rows} rows`);
+
+// Table III, from the committed report: one curve point per epoch of every Complete-⟨N⟩ run
+// and one table row per N.
+const tableIII = await page.evaluate(async t => {
+  const r = await fetch('/api/reports/training-time', { headers: t ? { Authorization: `Bearer ${t}` } : {} });
+  return r.ok ? r.json() : null;
+}, token);
+if (!tableIII || tableIII.rows.length < 5) fail('no Table III report with five team sizes is served');
+const curvePoints = tableIII.rows.reduce((n, r) => n + r.curve.length, 0);
+await page.waitForFunction(n => Number(document.querySelector('#training-time-plot').dataset.pointsDrawn) >= n, curvePoints);
+const timeRows = await page.$$eval('#training-time-table tbody tr', r => r.map(x => x.dataset.robots));
+if (timeRows.join(',') !== tableIII.rows.map(r => r.robots).join(',')) fail(`Table III rows ${timeRows} on the page`);
 await page.screenshot({ path: join(outDir, 'evaluation.png'), fullPage: true });
 
 if (errors.length) fail(`page errors: ${errors.join('; ')}`);

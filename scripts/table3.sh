@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Table III: the training time a Complete-⟨N⟩ model needs, trained with N robots from
+# scratch, to reach Star-⟨5⟩'s accuracy at N robots on the same validation maps (the last
+# 1,000 of the training split, which no shipped model trained on). Each run stops at the
+# target or at the wall-time cap CAP_MIN, whichever comes first; the target is Star-⟨5⟩'s
+# accuracy from `eval --split train --offset 59000 --samples 1000` (TARGETS below, from
+# docs/reports/mnist-star4-validation-1000.json). Batches hold 25,600 robot pairs
+# (64 maps at N ≤ 20, 16 at 40, 4 at 80) so each fits in memory; every N sees the same
+# 10,240 maps of phase 1 (10 epochs of 1,024) before communication is switched on.
+# One core per run: RAYON_NUM_THREADS=1 taskset -c CORE scripts/table3.sh 5 10 20 40
+set -euo pipefail
+cd "$(dirname "$0")/.."
+B=${MAPSWARM:-${CARGO_TARGET_DIR:-target}/release/mapswarm}
+OUT=${OUT:-runs/table3}
+CAP_MIN=${CAP_MIN:-15}
+declare -A TARGET=([5]=98.84 [10]=99.27 [20]=99.22 [40]=99.218 [80]=99.272)
+declare -A BATCH=([5]=64 [10]=64 [20]=64 [40]=16 [80]=4)
+for n in "$@"; do
+  $B train --dataset mnist --robots "$n" --delta 4 --horizon 12 --obs 4 --fusion complete \
+    --epochs 1000 --phase1 10 --epoch-maps 1024 --batch "${BATCH[$n]}" --lr 2e-3 --validation 1000 \
+    --stop-at-validation "${TARGET[$n]}" --time-limit-min "$CAP_MIN" --shards 1 --seed 0 \
+    --out "$OUT/complete$n"
+done

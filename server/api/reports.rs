@@ -1,0 +1,34 @@
+//! `/api/reports`: the committed reports that no single evaluation job makes, read from
+//! `assets/reports/`: Table III's training time of Complete-⟨N⟩ against Star-⟨5⟩
+//! (`mapswarm training-time`, [`crate::train::TimeToTargetReport`]).
+
+use axum::extract::State;
+use axum::response::Response;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::common::json_bytes;
+use super::error::{ApiError, ApiResult, ErrorBody};
+use super::state::AppState;
+use crate::train::TimeToTargetReport;
+
+/// Where the committed Table III report lives under the assets.
+pub const TRAINING_TIME_REPORT: &str = "reports/mnist-training-time.json";
+
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new().routes(routes!(training_time))
+}
+
+/// Table III: the training time each Complete-⟨N⟩ model needed (or its cap, not reached) to
+/// reach Star-⟨5⟩'s validation accuracy at N robots.
+#[utoipa::path(get, path = "/api/reports/training-time", tag = "service", responses(
+    (status = 200, body = TimeToTargetReport), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn training_time(State(s): State<AppState>) -> ApiResult<Response> {
+    s.blocking(|_| {
+        let path = crate::assets::assets_dir().join(TRAINING_TIME_REPORT);
+        let text = std::fs::read_to_string(&path).map_err(|_| ApiError::NotFound("no training-time report is installed".into()))?;
+        let report: TimeToTargetReport = serde_json::from_str(&text).map_err(anyhow::Error::from)?;
+        json_bytes(&report)
+    })
+    .await
+}
