@@ -7,6 +7,7 @@
 # docs/reports/mnist-star4-validation-1000.json). Batches hold 25,600 robot pairs
 # (64 maps at N ≤ 20, 16 at 40, 4 at 80) so each fits in memory; every N sees the same
 # 10,240 maps of phase 1 (10 epochs of 1,024) before communication is switched on.
+# The cap is wall time, so where a run stops depends on the machine (and on what else runs).
 # One core per run: RAYON_NUM_THREADS=1 taskset -c CORE scripts/table3.sh 5 10 20 40
 set -euo pipefail
 cd "$(dirname "$0")/.."

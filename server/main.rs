@@ -710,7 +710,7 @@ fn main() -> anyhow::Result<()> {
         }
         Command::TrainingTime(a) => {
             let report = mapswarm::train::time_to_target(&a.star, &a.targets, &a.runs)?;
-            std::fs::write(&a.out, serde_json::to_string_pretty(&report)? + "\n")?;
+            std::fs::write(&a.out, serde_json::to_string(&report)? + "\n")?;
             for r in &report.rows {
                 let reached = r.seconds_to_target.map(|s| format!("{:.0} s", s));
                 let cap = r

@@ -17,6 +17,19 @@ fn a_mission_streams_records_and_survives_a_restart() {
     let models = get_json(&s, "/api/models");
     let names: Vec<&str> = models.as_array().unwrap().iter().map(|m| m["name"].as_str().unwrap()).collect();
     assert!(names.contains(&"mnist-star4"), "{names:?}");
+    // Table III as committed, served as it is in the assets.
+    let table3 = get_json(&s, "/api/reports/training-time");
+    let committed: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(mapswarm::assets::assets_dir().join("reports/mnist-training-time.json")).unwrap())
+            .unwrap();
+    assert_eq!(table3, committed);
+    let robots: Vec<u64> = table3["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["robots"].as_u64().unwrap())
+        .collect();
+    assert_eq!(robots, [5, 10, 20, 40, 80]);
     let spec = get_json(&s, "/api/openapi.json");
     assert!(spec["openapi"].as_str().unwrap().starts_with("3."));
     assert!(spec["paths"]["/api/missions"]["post"].is_object());

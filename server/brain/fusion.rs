@@ -189,7 +189,7 @@ impl CompleteFusion {
         let (rows, s) = (part.len(), self.slots);
         let per_row = heard.len() / rows.max(1);
         assert!(
-            per_row >= s && per_row % s == 0 && per_row * rows == heard.len(),
+            per_row >= s && per_row.is_multiple_of(s) && per_row * rows == heard.len(),
             "{per_row} heard a row for {s} slots"
         );
         let folds = per_row / s;
