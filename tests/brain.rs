@@ -534,3 +534,41 @@ fn gradients_in_two_shards_equal_one_shard_up_to_rounding_and_repeat_exactly() {
         assert!(worst <= 1e-4 * scale, "{name}: one shard vs two differ by {worst} (scale {scale})");
     }
 }
+
+#[test]
+fn a_run_stops_at_its_validation_target_or_its_time_limit_and_epochs_draw_epoch_maps() {
+    // Short epochs of 64 maps (2 batches): a target already met after epoch 1 stops the run
+    // there; so does a time limit of zero; without either, the run goes on to its last epoch.
+    let run = |stop_at_validation: Option<f64>, time_limit_s: Option<f64>| {
+        let dir = tempfile::tempdir().unwrap();
+        let mut opts = small_options(dir.path(), 4, false);
+        opts.training = opts.training.with_epoch_maps(Some(64)).with_phase1_epochs(1);
+        opts.stop_at_validation = stop_at_validation;
+        opts.time_limit_s = time_limit_s;
+        let mut batches = BatchesPerEpoch(0);
+        let card = train_team(&opts, &mut batches).unwrap();
+        assert_eq!(batches.0, 2, "an epoch of 64 maps is 2 batches of 32, of the 6,000 maps");
+        let csv = std::fs::read_to_string(dir.path().join("training.csv")).unwrap();
+        (card, csv.lines().count() - 1)
+    };
+    let (card, epochs) = run(Some(0.0), None);
+    assert_eq!((card.training.epochs_done, epochs), (1, 1));
+    assert_eq!(
+        card.training.settings.as_ref().unwrap().epoch_maps,
+        Some(64),
+        "config.json records it"
+    );
+    let (_, epochs) = run(None, Some(0.0));
+    assert_eq!(epochs, 1);
+    let (card, epochs) = run(Some(101.0), Some(3600.0));
+    assert_eq!((card.training.epochs_done, epochs), (4, 4));
+}
+
+/// The batches of an epoch, as the trainer reports them.
+struct BatchesPerEpoch(usize);
+
+impl mapswarm::train::TrainProgress for BatchesPerEpoch {
+    fn batch(&mut self, _epoch: usize, _done: usize, total: usize, _loss: f64, _accuracy: f64) {
+        self.0 = total;
+    }
+}
