@@ -481,6 +481,15 @@ function renderReport(e) {
   const a = $('#report-csv'); a.href = e.csv_url; a.dataset.download = e.csv_url; a.dataset.filename = `${e.id}.csv`; a.hidden = false;
 }
 
+// About eight round values (1, 2 or 5 × 10^k apart) between x0 and x1, for a dense axis.
+function roundTicks(x0, x1) {
+  const raw = (x1 - x0) / 8, mag = 10 ** Math.floor(Math.log10(raw || 1));
+  const step = [1, 2, 5, 10].map(m => m * mag).find(s => s >= raw) || 10 * mag;
+  const out = [];
+  for (let x = Math.ceil(x0 / step) * step; x <= x1 + 1e-9; x += step) out.push(Number(x.toFixed(6)));
+  return out;
+}
+
 function plot(canvas, series, [xl, yl], hline, extra) {
   const ctx = canvas.getContext('2d');
   const W = canvas.width, H = canvas.height, L = 60, R = 160, T = 20, B = 45;
@@ -501,7 +510,7 @@ function plot(canvas, series, [xl, yl], hline, extra) {
   }
   // Many x values (a loss curve per batch): label only the whole ones.
   const ticks = [...new Set(xs)];
-  (ticks.length > 12 ? ticks.filter(Number.isInteger) : ticks).forEach(x => ctx.fillText(String(x), X(x) - 6, H - B + 16));
+  (ticks.length > 12 ? roundTicks(x0, x1) : ticks).forEach(x => ctx.fillText(String(x), X(x) - 6, H - B + 16));
   ctx.fillText(xl, (W - R) / 2, H - 8);
   ctx.save(); ctx.translate(14, H / 2 + 30); ctx.rotate(-Math.PI / 2); ctx.fillText(yl, 0, 0); ctx.restore();
   let points = 0, k = 0;

@@ -55,8 +55,11 @@ pub fn time_to_target(star_model: &Path, targets: &Path, runs: &[PathBuf]) -> an
         star_model: targets.model.clone(),
         star_training_seconds: star.training.wall_seconds,
         validation: format!(
-            "{} split, {} maps from {} (held out by every model), seed {:?}",
-            targets.split, targets.samples, targets.request.offset, targets.seeds
+            "{} split, {} maps from {} (held out by every model), seed {}",
+            targets.split,
+            targets.samples,
+            targets.request.offset,
+            targets.seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")
         ),
         rows,
     })
