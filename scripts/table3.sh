@@ -3,8 +3,8 @@
 # scratch, to reach Star-⟨5⟩'s accuracy at N robots on the same validation maps (the last
 # 1,000 of the training split, which no shipped model trained on). Each run stops at the
 # target or at the wall-time cap CAP_MIN, whichever comes first; the target is Star-⟨5⟩'s
-# accuracy from `eval --split train --offset 59000 --samples 1000` (TARGETS below, from
-# docs/reports/mnist-star4-validation-1000.json). Batches hold 25,600 robot pairs
+# accuracy from `eval --split train --offset 59000 --samples 1000`, read from
+# docs/reports/mnist-star4-validation-1000.json. Batches hold 25,600 robot pairs
 # (64 maps at N ≤ 20, 16 at 40, 4 at 80) so each fits in memory; every N sees the same
 # 10,240 maps of phase 1 (10 epochs of 1,024) before communication is switched on.
 # The cap is wall time, so where a run stops depends on the machine (and on what else runs).
@@ -14,11 +14,12 @@ cd "$(dirname "$0")/.."
 B=${MAPSWARM:-${CARGO_TARGET_DIR:-target}/release/mapswarm}
 OUT=${OUT:-runs/table3}
 CAP_MIN=${CAP_MIN:-15}
-declare -A TARGET=([5]=98.84 [10]=99.27 [20]=99.22 [40]=99.218 [80]=99.272)
+TARGETS=${TARGETS:-docs/reports/mnist-star4-validation-1000.json}
+target() { python3 -c 'import json,sys; print(next(r["accuracy"] for r in json.load(open(sys.argv[1]))["rows"] if r["robots"] == int(sys.argv[2])))' "$TARGETS" "$1"; }
 declare -A BATCH=([5]=64 [10]=64 [20]=64 [40]=16 [80]=4)
 for n in "$@"; do
   $B train --dataset mnist --robots "$n" --delta 4 --horizon 12 --obs 4 --fusion complete \
     --epochs 1000 --phase1 10 --epoch-maps 1024 --batch "${BATCH[$n]}" --lr 2e-3 --validation 1000 \
-    --stop-at-validation "${TARGET[$n]}" --time-limit-min "$CAP_MIN" --shards 1 --seed 0 \
+    --stop-at-validation "$(target "$n")" --time-limit-min "$CAP_MIN" --shards 1 --seed 0 \
     --out "$OUT/complete$n"
 done

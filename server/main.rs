@@ -215,6 +215,24 @@ struct TrainArgs {
     out: PathBuf,
 }
 
+/// `mapswarm training-time`: writes Table III and prints a line per team size.
+fn training_time(a: &TrainingTimeArgs) -> anyhow::Result<()> {
+    let report = mapswarm::train::time_to_target(&a.star, &a.targets, &a.runs)?;
+    std::fs::write(&a.out, serde_json::to_string(&report)? + "\n")?;
+    for r in &report.rows {
+        let reached = match (r.seconds_to_target, r.cap_seconds) {
+            (Some(s), _) => format!("{s:.0} s"),
+            (None, Some(cap)) => format!("> {cap:.0} s (cap)"),
+            (None, None) => "not reached".into(),
+        };
+        println!(
+            "{} robots: target {:.2}%, best {:.2}%, {reached}",
+            r.robots, r.target, r.best_validation
+        );
+    }
+    Ok(())
+}
+
 /// A list of team sizes from the command line.
 #[derive(Clone, Debug)]
 struct TeamSizes(Vec<usize>);
@@ -708,25 +726,7 @@ fn main() -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&s)?);
             Ok(())
         }
-        Command::TrainingTime(a) => {
-            let report = mapswarm::train::time_to_target(&a.star, &a.targets, &a.runs)?;
-            std::fs::write(&a.out, serde_json::to_string(&report)? + "\n")?;
-            for r in &report.rows {
-                let reached = r.seconds_to_target.map(|s| format!("{:.0} s", s));
-                let cap = r
-                    .cap_seconds
-                    .map(|c| format!("> {c:.0} s (cap)"))
-                    .unwrap_or_else(|| "not reached".into());
-                println!(
-                    "{} robots: target {:.2}%, best {:.2}%, {}",
-                    r.robots,
-                    r.target,
-                    r.best_validation,
-                    reached.unwrap_or(cap)
-                );
-            }
-            Ok(())
-        }
+        Command::TrainingTime(a) => training_time(&a),
         Command::Bench(a) => mapswarm::bench::run_bench(a.model.as_deref(), a.quick, &a.backend, &a.only, &a.out),
     }
 }

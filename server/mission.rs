@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
 
-use crate::brain::{Brain, DegreeGroup};
+use crate::brain::{Brain, DegreeGroup, FusionKind, LoadedModel};
 use crate::world::{
     CommGraph, CompleteHearing, MapImage, SensedMap, ViewSpec, complete_slots, complete_width, crop_into, decompose, move_toward,
     start_positions, valid_box,
@@ -78,6 +78,20 @@ pub enum Comm {
 }
 
 impl Comm {
+    /// How a model with this fusion communicates once communication is on.
+    pub fn fused(fusion: FusionKind) -> Comm {
+        match fusion {
+            FusionKind::Star => Comm::Star,
+            FusionKind::Complete => Comm::Complete,
+        }
+    }
+
+    /// How a team model communicates in missions and evaluations (star for a card
+    /// without a team brain).
+    pub fn of_model(model: &LoadedModel) -> Comm {
+        model.card.brain.as_ref().map_or(Comm::Star, |b| Comm::fused(b.fusion))
+    }
+
     /// Whom a Complete-⟨N⟩ robot hears; `None` for the other kinds.
     pub fn complete_hearing(self) -> Option<CompleteHearing> {
         match self {

@@ -28,7 +28,7 @@ use super::params::{PolicyName, SplitName};
 use super::state::AppState;
 use super::store::JobRow;
 use super::workers::mission_map;
-use crate::brain::{FusionKind, LoadedModel, ModelKind};
+use crate::brain::{LoadedModel, ModelKind};
 use crate::mission::{Comm, MissionSettings, Policy, Removal};
 use crate::world::Split;
 
@@ -192,10 +192,7 @@ pub fn validate_mission(s: &AppState, r: &MissionRequest) -> ApiResult<(MissionS
     let policy: Policy = r.policy.unwrap_or(PolicyName::Learned).into();
     let removals = checked_removals(r, robots, horizon)?;
     let (dataset, split, index, map_id) = checked_map(s, r, &model, seed)?;
-    let comm = match model.card.brain.as_ref().map(|b| b.fusion) {
-        Some(FusionKind::Complete) => Comm::Complete,
-        _ => Comm::Star,
-    };
+    let comm = Comm::of_model(&model);
     let settings = MissionSettings {
         robots,
         horizon,

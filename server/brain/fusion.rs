@@ -196,11 +196,11 @@ impl CompleteFusion {
         let nb: Vec<i64> = heard.iter().map(|&j| j.max(0)).collect();
         let mask: Vec<f32> = heard.iter().map(|&j| if j >= 0 { 1.0 } else { 0.0 }).collect();
         let mask = Tensor::<3>::from_data(TensorData::new(mask, [rows, per_row, 1]), &device);
-        // H's input projection depends on the neighbour only: project each row of the step
-        // once and gather (at 80 robots every row is heard by 79); a row's product is the same
-        // however many rows a matmul has.
-        let proj = self.cell.input.forward(m.clone()); // [all rows, 4·hidden]
-        let x_proj = proj.select(0, index(&nb, &device)).reshape([rows, per_row, 4 * hidden]); // [rows, F·s, 4·hidden]
+        // H's input projection depends on the neighbour only: project each distinct row heard
+        // once and gather (at 80 robots every row is heard by 79), as the star library does.
+        let (distinct, slot) = distinct_rows(&nb);
+        let proj = self.cell.input.forward(m.clone().select(0, index(&distinct, &device))); // [distinct, 4·hidden]
+        let x_proj = proj.select(0, index(&slot, &device)).reshape([rows, per_row, 4 * hidden]); // [rows, F·s, 4·hidden]
         let own = m.narrow(0, part.start, rows); // [rows, hidden]
         let w = w.narrow(0, part.start, rows);
         let h = self.cell.step_shared_state_projected(x_proj, own.clone(), w) * mask; // [rows, F·s, hidden]

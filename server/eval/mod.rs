@@ -13,7 +13,7 @@ use anyhow::{Context, bail};
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::brain::{Brain, FusionKind, LoadedModel, ModelKind, Net};
+use crate::brain::{Brain, LoadedModel, ModelKind, Net};
 use crate::brain::{central_predict, central_scale};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch_until, team_belief};
 use crate::world::{CompleteHearing, Dataset, MapImage, SensedMap, Split, load_maps_with};
@@ -260,10 +260,7 @@ struct Tally {
 /// The mission settings an evaluation uses for a model and team size.
 pub fn settings_for(model: &LoadedModel, req: &EvalRequest, robots: usize, horizon: usize, seed: u64) -> MissionSettings {
     let team = &model.card.team;
-    let comm = match model.card.brain.as_ref().map(|b| b.fusion) {
-        Some(FusionKind::Complete) => Comm::Complete,
-        _ => Comm::Star,
-    };
+    let comm = Comm::of_model(model);
     MissionSettings {
         robots,
         horizon,
@@ -479,7 +476,7 @@ pub fn run_eval(
     let mut models: Vec<&LoadedModel> = vec![model];
     models.extend(compare.iter());
     // Plan the runs: (model, robots, removed, comm) × seeds.
-    let own = |m: &LoadedModel| settings_for(m, req, 1, 1, 0).comm;
+    let own = Comm::of_model;
     let mut plan: Vec<(&LoadedModel, usize, usize, Comm)> = Vec::new();
     match req.experiment {
         Experiment::Accuracy | Experiment::Horizon => plan.extend(req.robots.iter().map(|&n| (model, n, 0, own(model)))),

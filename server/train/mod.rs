@@ -332,13 +332,6 @@ fn base_settings(opts: &TrainOptions, view: ViewSpec) -> MissionSettings {
     }
 }
 
-fn fused_comm(fusion: FusionKind) -> Comm {
-    match fusion {
-        FusionKind::Star => Comm::Star,
-        FusionKind::Complete => Comm::Complete,
-    }
-}
-
 /// Trains a team model into `opts.out`. Returns the final card.
 pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyhow::Result<ModelCard> {
     check_options(opts)?;
@@ -356,7 +349,7 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
     for epoch in run.card.training.epochs_done..last {
         let started = Instant::now();
         let phase = if epoch < opts.training.phase1_epochs { 1 } else { 2 };
-        let comm = if phase == 1 { Comm::Off } else { fused_comm(opts.fusion) };
+        let comm = if phase == 1 { Comm::Off } else { Comm::fused(opts.fusion) };
         let (loss, train_accuracy) = train_epoch(&mut run, opts, &maps, view, epoch, comm, &ad, progress)?;
         let by_robots = validate(&run.brain.valid(), opts, &maps, view, comm, &device);
         let stats = EpochStats {
