@@ -40,6 +40,38 @@ enum Command {
     Bench(BenchArgs),
     /// Table III: the training time Complete-⟨N⟩ runs needed to reach Star-⟨5⟩'s accuracy.
     TrainingTime(TrainingTimeArgs),
+    /// Run missions and evaluation shards from a shared PostgreSQL store, on any machine.
+    Worker(WorkerArgs),
+}
+
+/// What a deployment's nodes share.
+#[derive(Args)]
+struct ClusterArgs {
+    /// How long a worker's claim on a mission or shard lasts without a heartbeat before
+    /// another worker may take it over (seconds).
+    #[arg(long, default_value_t = 30.0)]
+    lease_s: f64,
+    /// Maps per evaluation shard (with a shared store).
+    #[arg(long, default_value_t = 1000)]
+    shard_maps: usize,
+}
+
+#[derive(Args)]
+struct WorkerArgs {
+    /// The shared store: postgres://USER@HOST/DB (or MAPSWARM_DATABASE).
+    #[arg(long, env = "MAPSWARM_DATABASE")]
+    database: mapswarm::api::DatabaseUrl,
+    /// Jobs run at once, one core each.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Folder of model directories (default: the shipped assets/models).
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Scratch space: recordings being written before they go to the store.
+    #[arg(long, default_value = "mapswarm-worker")]
+    data: PathBuf,
+    #[command(flatten)]
+    cluster: ClusterArgs,
 }
 
 #[derive(Args)]
@@ -61,16 +93,24 @@ struct TrainingTimeArgs {
 struct ServeArgs {
     #[arg(long, default_value = "127.0.0.1:8080")]
     bind: String,
-    /// Where the SQLite database and recordings live.
+    /// Where the SQLite database and recordings live (with PostgreSQL: trainings, their
+    /// models, uploaded datasets, scratch).
     #[arg(long, default_value = "mapswarm-data")]
     data: PathBuf,
+    /// The store: sqlite://PATH (default: DATA/mapswarm.db) or postgres://USER@HOST/DB,
+    /// shared with other API nodes and `mapswarm worker`s (or MAPSWARM_DATABASE).
+    #[arg(long, env = "MAPSWARM_DATABASE")]
+    database: Option<mapswarm::api::DatabaseUrl>,
+    #[command(flatten)]
+    cluster: ClusterArgs,
     /// Folder of model directories (default: the shipped assets/models).
     #[arg(long)]
     models: Option<PathBuf>,
     /// Bearer token every /api route but health and the OpenAPI document needs (or MAPSWARM_TOKEN).
     #[arg(long, env = "MAPSWARM_TOKEN")]
     token: Option<String>,
-    /// Worker threads for missions.
+    /// Worker threads for missions; with PostgreSQL, threads claiming missions and
+    /// evaluation shards from it (0: none, `mapswarm worker`s run them).
     #[arg(long, default_value_t = 2)]
     workers: usize,
     /// Worker threads for evaluations (their own queue: missions never wait for them).
@@ -112,8 +152,15 @@ struct ServeArgs {
 }
 
 impl ServeArgs {
-    fn options(self) -> mapswarm::api::ServeOptions {
+    fn options(self) -> anyhow::Result<mapswarm::api::ServeOptions> {
+        let shared = matches!(self.database, Some(mapswarm::api::DatabaseUrl::Postgres(_)));
+        if self.workers == 0 && !shared {
+            bail!("--workers 0 leaves nothing to run missions: it needs a shared --database postgres://…");
+        }
         let mut state = mapswarm::api::StateOptions::new(self.data, self.models.unwrap_or_else(mapswarm::assets::models_dir));
+        state.database = self.database;
+        state.lease_s = self.cluster.lease_s;
+        state.shard_maps = self.cluster.shard_maps;
         state.security = mapswarm::api::Security {
             token: self.token.filter(|t| !t.is_empty()),
             allowed_hosts: self.allowed_hosts,
@@ -124,7 +171,7 @@ impl ServeArgs {
             memory_limit: self.rerun_memory_mb.saturating_mul(1 << 20),
             cors_origins: state.security.cors_origins.clone(),
         });
-        state.workers = self.workers.max(1);
+        state.workers = if shared { self.workers } else { self.workers.max(1) };
         state.eval_workers = self.eval_workers.max(1);
         state.training_workers = self.training_workers.max(1);
         state.limits = mapswarm::api::Limits {
@@ -134,7 +181,7 @@ impl ServeArgs {
             queue: self.queue.max(1),
             dataset_upload: Default::default(),
         };
-        mapswarm::api::ServeOptions { bind: self.bind, state }
+        Ok(mapswarm::api::ServeOptions { bind: self.bind, state })
     }
 }
 
@@ -441,6 +488,22 @@ fn init_logging() {
         .init();
 }
 
+fn run_worker(a: WorkerArgs) -> anyhow::Result<()> {
+    let mapswarm::api::DatabaseUrl::Postgres(_) = &a.database else {
+        bail!("a worker claims jobs from a shared store: --database postgres://…");
+    };
+    let mut state = mapswarm::api::StateOptions::new(a.data, a.models.unwrap_or_else(mapswarm::assets::models_dir));
+    state.database = Some(a.database);
+    state.workers = a.threads.max(1);
+    state.runs_trainings = false;
+    state.lease_s = a.cluster.lease_s;
+    state.shard_maps = a.cluster.shard_maps;
+    let rt = tokio::runtime::Runtime::new()?;
+    let worked = rt.block_on(mapswarm::api::work(state));
+    rt.shutdown_timeout(std::time::Duration::from_secs(1));
+    worked
+}
+
 fn main() -> anyhow::Result<()> {
     mapswarm::keep_freed_memory();
     mapswarm::one_core_matmuls();
@@ -449,10 +512,11 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(a) => {
             let rt = tokio::runtime::Runtime::new()?;
-            let served = rt.block_on(mapswarm::api::serve(a.options()));
+            let served = rt.block_on(mapswarm::api::serve(a.options()?));
             rt.shutdown_timeout(std::time::Duration::from_secs(1));
             served
         }
+        Command::Worker(a) => run_worker(a),
         Command::Train(a) => {
             let dataset: DatasetSpec = a.dataset.parse()?;
             let (obs, enc, range, speed, grid) = dataset.world_defaults();

@@ -572,3 +572,49 @@ impl mapswarm::train::TrainProgress for BatchesPerEpoch {
         self.0 = total;
     }
 }
+
+#[test]
+fn a_report_summed_from_shards_equals_the_one_process_report() {
+    use mapswarm::eval::{EvalModels, EvalTallies, Experiment, add_shard, assemble_report, eval_shards, plan_eval, run_shard};
+    let device = Device::flex();
+    let models_dir = mapswarm::assets::models_dir();
+    let model = load_model(&models_dir.join("mnist-star4"), &device).unwrap();
+    let central = load_model(&models_dir.join("mnist-central"), &device).unwrap();
+    let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
+    let req = EvalRequest {
+        samples: Some(130),
+        offset: 17,
+        ..EvalRequest::accuracy("mnist", Split::Test, vec![1, 6], 5, vec![3, 4])
+    };
+    let ctl = EvalControl {
+        progress: &|_| {},
+        cancel: &|| false,
+    };
+    let whole = run_eval(&model, &[], Some(&central), &ds, &req, &ctl).unwrap();
+
+    let models = EvalModels {
+        model: &model,
+        compare: &[],
+        central: Some(&central),
+    };
+    let plan = plan_eval(models, ds.len(), &req).unwrap();
+    // 130 maps in shards of 40: 40 + 40 + 40 + 10, for 2 rows × 2 seeds, and the CNN's.
+    let shards = eval_shards(&plan, &req, true, 40);
+    assert_eq!(shards.len(), 2 * 2 * 4 + 4);
+    let mut tallies = EvalTallies::default();
+    // Shards in reverse order, each on one thread: the order and the split do not matter.
+    for shard in shards.iter().rev() {
+        let result = run_shard(models, &ds, &req, &plan, shard, &ctl, 1).unwrap();
+        add_shard(&mut tallies, shard, &result).unwrap();
+    }
+    let merged = assemble_report(models, ds.map_size(), &req, &plan, &tallies, 1.0).unwrap();
+    assert_eq!(merged.experiment, Experiment::Accuracy);
+    assert_eq!(merged.rows, whole.rows, "rows bit for bit");
+    assert_eq!(merged.centralized, whole.centralized);
+    assert_eq!(merged.robot_steps, whole.robot_steps);
+    assert_eq!(merged.samples, 130);
+    // A shard missing: the report says so instead of counting fewer maps.
+    let mut short = tallies.clone();
+    short.team.remove(&(1, 0));
+    assert!(assemble_report(models, ds.map_size(), &req, &plan, &short, 1.0).is_err());
+}

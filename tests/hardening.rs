@@ -399,7 +399,7 @@ fn health_stays_fast_while_40_large_list_calls_run() {
         let id = format!("m-{k:012x}");
         s.state
             .store
-            .insert_job(&id, mapswarm::api::JobKind::Mission, &json!({"k": k}))
+            .insert_job(&id, mapswarm::api::JobKind::Mission, &json!({"k": k}), &[])
             .unwrap();
         s.state
             .store

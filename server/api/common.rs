@@ -132,9 +132,27 @@ pub fn queue_job_as(
     if s.is_stopping() {
         return Err(ApiError::Stopping);
     }
-    s.store.insert_job(&id, kind, request)?;
+    let job = job(id.clone());
+    let accepted = Accepted {
+        url: format!("/api/{}/{id}", kind.collection()),
+        id: id.clone(),
+        status: JobStatus::Queued,
+    };
+    if s.store.shared().is_some() && kind != JobKind::Training {
+        // The shared queue is the jobs table: any worker that holds the models takes it.
+        let capacity = s.queue(kind).capacity;
+        if s.store.queued(kind)? >= capacity {
+            return Err(ApiError::QueueFull {
+                kind: kind.as_str(),
+                capacity,
+            });
+        }
+        s.store.insert_job(&id, kind, request, &job.needs())?;
+        return Ok(accepted);
+    }
+    s.store.insert_job(&id, kind, request, &[])?;
     s.insert_live(&id);
-    if s.enqueue(job(id.clone())).is_err() {
+    if s.enqueue(job).is_err() {
         s.remove_live(&id);
         s.store.delete_job(&id)?;
         return Err(ApiError::QueueFull {
@@ -142,11 +160,7 @@ pub fn queue_job_as(
             capacity: s.queue(kind).capacity,
         });
     }
-    Ok(Accepted {
-        url: format!("/api/{}/{id}", kind.collection()),
-        id,
-        status: JobStatus::Queued,
-    })
+    Ok(accepted)
 }
 
 /// The row of job `id` of `kind`, or 404.
@@ -191,6 +205,17 @@ pub struct Cancelled {
 /// Asks an unfinished job to stop (it ends `cancelled`); a finished one is left as it is.
 pub fn cancel_job(s: &AppState, id: &str, kind: JobKind) -> ApiResult<Cancelled> {
     let row = job_row(s, id, kind)?;
+    if let Some(pg) = s.store.shared().filter(|_| kind != JobKind::Training) {
+        let (status, message) = match pg.cancel(&row.id)? {
+            Some(status) => (status, "cancelling: it stops at its next step"),
+            None => (row.status, "already finished"),
+        };
+        return Ok(Cancelled {
+            id: row.id,
+            status,
+            message: message.into(),
+        });
+    }
     let message = match s.live_job(&row.id) {
         Some(live) if !row.status.is_finished() => {
             live.cancel(CancelReason::User);

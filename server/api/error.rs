@@ -47,7 +47,7 @@ pub enum ApiError {
     #[error("{0}")]
     InsufficientStorage(String),
     #[error("database: {0}")]
-    Database(#[from] rusqlite::Error),
+    Database(#[from] super::store::StoreError),
     #[error("I/O: {0}")]
     Io(#[from] std::io::Error),
     #[error("a background task failed: {0}")]

@@ -123,3 +123,113 @@ impl JobFeed {
         }
     }
 }
+
+/// A job's events as an SSE body streams them: from the shared store's step rows for a
+/// mission any node of a deployment may be running, else from this node's step file.
+pub fn job_events(
+    s: &AppState,
+    id: &str,
+    kind: JobKind,
+    line_event: &'static str,
+) -> ApiResult<futures::stream::BoxStream<'static, Result<Event, Infallible>>> {
+    use futures::StreamExt;
+    if let Some(pg) = s.store.shared().filter(|_| kind != JobKind::Training) {
+        let row = job_row(s, id, kind)?;
+        if row.status.is_finished() && row.steps > 0 && pg.steps_from(&row.id, 0, 1)?.is_empty() {
+            return Err(ApiError::Gone(format!(
+                "this {}'s step log was evicted by the disk quota",
+                kind.as_str()
+            )));
+        }
+        return Ok(DbFeed {
+            state: s.clone(),
+            id: row.id,
+            line_event,
+            sent: 0,
+            buffered: std::collections::VecDeque::new(),
+            finished: false,
+        }
+        .into_stream()
+        .boxed());
+    }
+    Ok(JobFeed::open(s, id, kind, line_event)?.into_stream().boxed())
+}
+
+/// How often a stream from the shared store looks for new steps.
+const DB_POLL: std::time::Duration = std::time::Duration::from_millis(100);
+
+/// A job's events from the shared store: its step rows in order, polled while it runs,
+/// then the end event from its row — the same text as a replay, on any node.
+struct DbFeed {
+    state: AppState,
+    id: String,
+    line_event: &'static str,
+    sent: usize,
+    buffered: std::collections::VecDeque<String>,
+    finished: bool,
+}
+
+impl DbFeed {
+    fn into_stream(self) -> impl Stream<Item = Result<Event, Infallible>> {
+        futures::stream::unfold(self, |mut feed| async move {
+            let event = feed.next_event().await?;
+            Some((Ok(event), feed))
+        })
+    }
+
+    /// Reads the next rows; with none new, the job's end event once it has finished.
+    async fn poll(&mut self) -> Result<Option<String>, ApiError> {
+        let (id, from) = (self.id.clone(), self.sent);
+        let (lines, row) = self
+            .state
+            .blocking(move |s| {
+                let pg = s.store.shared().expect("a shared store");
+                // The row first: steps written before it finished are all there when read after.
+                let row = s.store.job(&id)?;
+                Ok((pg.steps_from(&id, from, 256)?, row))
+            })
+            .await?;
+        if !lines.is_empty() {
+            self.sent += lines.len();
+            self.buffered.extend(lines);
+            return Ok(None);
+        }
+        Ok(match row {
+            Some(row) if row.status.is_finished() => Some(end_event(row.status, row.error.as_deref(), row.result.as_ref())),
+            Some(_) => None,
+            None => Some(end_event(JobStatus::Failed, Some("deleted"), None)),
+        })
+    }
+
+    async fn next_event(&mut self) -> Option<Event> {
+        if self.finished {
+            return None;
+        }
+        loop {
+            if let Some(line) = self.buffered.pop_front() {
+                return Some(Event::default().event(self.line_event).data(line));
+            }
+            let stopping = self.state.is_stopping();
+            match self.poll().await {
+                Ok(Some(end)) => {
+                    self.finished = true;
+                    return Some(Event::default().event("end").data(end));
+                }
+                Ok(None) if !self.buffered.is_empty() => continue,
+                Ok(None) if stopping => {
+                    self.finished = true;
+                    return Some(
+                        Event::default()
+                            .event("end")
+                            .data(end_event(JobStatus::Failed, Some("stopped"), None)),
+                    );
+                }
+                Ok(None) => tokio::time::sleep(DB_POLL).await,
+                Err(e) => {
+                    tracing::warn!(job = self.id, "event stream: {e}");
+                    tokio::time::sleep(DB_POLL * 5).await;
+                }
+            }
+        }
+    }
+}

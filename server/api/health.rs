@@ -22,6 +22,16 @@ pub enum ServerStatus {
     Stopping,
 }
 
+/// Where the server keeps its rows.
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum StoreKind {
+    /// One SQLite file: this machine only.
+    Sqlite,
+    /// A PostgreSQL server shared with other API nodes and workers.
+    Postgres,
+}
+
 #[derive(Serialize, ToSchema)]
 pub struct QueueHealth {
     pub workers: usize,
@@ -60,6 +70,9 @@ pub struct Health {
     pub rerun_proxy: Option<String>,
     /// The Rerun web viewer served here (`/viewer/?url=<recording URL>`).
     pub viewer: String,
+    /// SQLite, or PostgreSQL shared past this machine (then `workers` are this node's
+    /// claiming threads, and `unfinished_jobs` counts its trainings only).
+    pub database: StoreKind,
 }
 
 /// The proxy's URL as the caller reaches this server: the same host, the proxy's port.
@@ -96,5 +109,10 @@ pub async fn health(State(s): State<AppState>, headers: HeaderMap) -> Json<Healt
         max_job_robot_steps: s.limits.max_job_robot_steps,
         rerun_proxy: s.live_port.map(|port| proxy_url(&headers, port)),
         viewer: "/viewer/".into(),
+        database: if s.store.shared().is_some() {
+            StoreKind::Postgres
+        } else {
+            StoreKind::Sqlite
+        },
     })
 }

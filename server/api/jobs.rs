@@ -223,6 +223,20 @@ impl Job {
             Job::Mission { id, .. } | Job::Evaluation { id, .. } | Job::Training { id, .. } => id,
         }
     }
+    /// The models a worker must hold to run it.
+    pub fn needs(&self) -> Vec<String> {
+        match self {
+            Job::Mission { model, .. } => vec![model.name.clone()],
+            Job::Evaluation {
+                model, compare, central, ..
+            } => std::iter::once(model)
+                .chain(compare)
+                .chain(central)
+                .map(|m| m.name.clone())
+                .collect(),
+            Job::Training { .. } => vec![],
+        }
+    }
     pub fn kind(&self) -> JobKind {
         match self {
             Job::Mission { .. } => JobKind::Mission,

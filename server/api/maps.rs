@@ -89,9 +89,11 @@ pub async fn upload_map(State(s): State<AppState>, ImageBody(bytes): ImageBody) 
                 )));
             }
             let id = new_id("map");
-            std::fs::write(s.store.map_path(&id), &png_bytes)?;
+            if s.store.shared().is_none() {
+                std::fs::write(s.store.map_path(&id), &png_bytes)?;
+            }
             s.disk_used.fetch_add(len, Ordering::SeqCst);
-            s.store.insert_map(&id, decoded.width, decoded.height, png_bytes.len())?;
+            s.store.insert_map(&id, decoded.width, decoded.height, &png_bytes)?;
             Ok(MapUploaded {
                 url: format!("/api/maps/{id}.png"),
                 id,
@@ -107,9 +109,8 @@ pub async fn upload_map(State(s): State<AppState>, ImageBody(bytes): ImageBody) 
     responses((status = 200, content_type = "image/png", body = Vec<u8>), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)))]
 pub async fn get_map(State(s): State<AppState>, ApiPath(file): ApiPath<String>) -> ApiResult<Response> {
     let id = checked_id(file.strip_suffix(".png").unwrap_or(&file))?.to_string();
-    let path = s.store.map_path(&id);
-    let bytes = tokio::fs::read(path)
-        .await
-        .map_err(|_| ApiError::NotFound(format!("no map '{id}'")))?;
+    let bytes = s
+        .blocking(move |s| s.store.map_png(&id).map_err(|_| ApiError::NotFound(format!("no map '{id}'"))))
+        .await?;
     Ok(png(bytes))
 }

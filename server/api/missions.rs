@@ -22,7 +22,7 @@ use super::common::{
 };
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
-use super::feed::JobFeed;
+use super::feed::job_events;
 use super::jobs::{Job, JobKind, JobStatus, MissionSpec};
 use super::params::{PolicyName, SplitName};
 use super::state::AppState;
@@ -345,11 +345,15 @@ pub async fn mission_map_png(State(s): State<AppState>, ApiPath(id): ApiPath<Str
         (status = 409, description = "still running: the recording is not finished", body = ErrorBody),
         (status = 410, description = "evicted by the disk quota, or lost in a crash", body = ErrorBody)))]
 pub async fn mission_recording(State(s): State<AppState>, ApiPath(id): ApiPath<String>) -> ApiResult<Response> {
-    let (row, path) = s
+    let (row, path, stored) = s
         .blocking(move |s| {
             let row = job_row(s, &id, JobKind::Mission)?;
             let path = s.store.recording_path(&row.id);
-            Ok((row, path))
+            let stored = match s.store.shared() {
+                Some(pg) if row.status.is_finished() => Some(pg.recording(&row.id)?),
+                _ => None,
+            };
+            Ok((row, path, stored))
         })
         .await?;
     if !row.status.is_finished() {
@@ -357,9 +361,11 @@ pub async fn mission_recording(State(s): State<AppState>, ApiPath(id): ApiPath<S
             "the mission is still running; its recording is not finished".into(),
         ));
     }
-    let bytes = tokio::fs::read(&path)
-        .await
-        .map_err(|_| ApiError::Gone("this mission's recording is gone (evicted by the disk quota, or never finished)".into()))?;
+    let gone = || ApiError::Gone("this mission's recording is gone (evicted by the disk quota, or never finished)".into());
+    let bytes = match stored {
+        Some(rrd) => rrd.ok_or_else(gone)?,
+        None => tokio::fs::read(&path).await.map_err(|_| gone())?,
+    };
     Ok((
         [
             (header::CONTENT_TYPE, "application/octet-stream".to_string()),
@@ -380,8 +386,8 @@ pub async fn mission_events(
     State(s): State<AppState>,
     ApiPath(id): ApiPath<String>,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
-    let feed = s.blocking(move |s| JobFeed::open(s, &id, JobKind::Mission, "step")).await?;
-    Ok(Sse::new(feed.into_stream()).keep_alive(KeepAlive::default()))
+    let feed = s.blocking(move |s| job_events(s, &id, JobKind::Mission, "step")).await?;
+    Ok(Sse::new(feed).keep_alive(KeepAlive::default()))
 }
 
 /// One Server-Sent Event of a mission: `step` (data: the step as JSON — positions, links,

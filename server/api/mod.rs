@@ -7,6 +7,7 @@
 //!
 //! The API never runs models, SQLite or large serialisation on the async threads.
 
+mod cluster;
 mod common;
 mod dataset_upload;
 mod datasets;
@@ -37,7 +38,7 @@ pub use jobs::{CancelReason, EvalSpec, JobKind, JobStatus, MissionOutcome, Missi
 pub use live::LiveOptions;
 pub use maps::MAX_MAP_SIDE;
 pub use state::{AppState, Limits, Security, StateOptions};
-pub use store::{JobRow, Store};
+pub use store::{DatabaseUrl, JobRow, Store};
 pub use workers::start;
 
 use std::sync::Arc;
@@ -172,6 +173,21 @@ async fn shutdown_signal() {
     #[cfg(not(unix))]
     let term = std::future::pending::<()>();
     tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}
+
+/// Runs a worker (no HTTP) until SIGINT/SIGTERM, then gives its unfinished work back to
+/// the shared queue.
+pub async fn work(opts: StateOptions) -> anyhow::Result<()> {
+    let state = tokio::task::spawn_blocking(move || start(&opts)).await??;
+    tracing::info!(
+        "mapswarm worker: {} model(s), {} thread(s)",
+        state.models().len(),
+        state.missions.workers
+    );
+    shutdown_signal().await;
+    tracing::info!("worker stopping: giving unfinished work back");
+    let _ = tokio::task::spawn_blocking(move || state.shutdown()).await;
+    Ok(())
 }
 
 /// Runs the server until SIGINT/SIGTERM: then it stops accepting, stops running jobs at

@@ -16,7 +16,7 @@ use super::dataset_upload::UploadLimits;
 use super::error::{ApiError, ApiResult};
 use super::jobs::{Job, JobKind, LiveJob};
 use super::live::{LiveOptions, LiveProxy};
-use super::store::Store;
+use super::store::{DatabaseUrl, Store};
 use crate::brain::{LoadedModel, load_model};
 use crate::world::{Dataset, DatasetSpec, Split, WorldError, open_dataset};
 
@@ -92,6 +92,15 @@ pub struct StateOptions {
     pub limits: Limits,
     /// The Rerun gRPC proxy running missions stream into (off: `None`).
     pub live: Option<LiveOptions>,
+    /// Where the rows live: the data folder's SQLite file when `None`.
+    pub database: Option<DatabaseUrl>,
+    /// Whether this process runs trainings (an API node) or not (`mapswarm worker`).
+    pub runs_trainings: bool,
+    /// With a shared store: how long a worker's claim on a mission or shard lasts without a
+    /// heartbeat before another worker may take it over.
+    pub lease_s: f64,
+    /// With a shared store: maps per evaluation shard.
+    pub shard_maps: usize,
 }
 
 impl StateOptions {
@@ -107,6 +116,10 @@ impl StateOptions {
             training_workers: 1,
             limits: Limits::default(),
             live: None,
+            database: None,
+            runs_trainings: true,
+            lease_s: 30.0,
+            shard_maps: 1000,
         }
     }
 }
@@ -148,6 +161,9 @@ pub struct Inner {
     /// Where missions stream live (the proxy's URL on this machine), and its port.
     pub live_url: Option<String>,
     pub live_port: Option<u16>,
+    /// With a shared store: the lease and shard size its workers use.
+    pub lease_s: f64,
+    pub shard_maps: usize,
 }
 
 /// The state handlers share; cheap to clone.
@@ -196,13 +212,20 @@ impl AppState {
     /// The state and its queues' receiving ends; `workers::start` gives those to threads.
     pub fn new(opts: &StateOptions) -> anyhow::Result<(Self, QueueReceivers)> {
         let device = Device::flex();
-        let store = Store::open(&opts.data)?;
+        let store = Store::open(&opts.data, opts.database.as_ref())?;
         let mut models = load_models(&opts.models, &device);
         // Trained here: they never replace a shipped model of the same name.
         for (name, m) in load_models(&store.trained_models_dir(), &device) {
             models.entry(name).or_insert(m);
         }
         let capacity = opts.limits.queue.max(1);
+        // With a shared store, `workers` threads claim missions and evaluations alike.
+        let shared = store.shared().is_some();
+        let (mission_workers, eval_workers) = if shared {
+            (opts.workers, opts.workers)
+        } else {
+            (opts.workers.max(1), opts.eval_workers.max(1))
+        };
         let (mission_tx, mission_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
         let (eval_tx, eval_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
         let (training_tx, training_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
@@ -230,12 +253,12 @@ impl AppState {
             missions: JobQueue {
                 sender: mission_tx,
                 capacity,
-                workers: opts.workers.max(1),
+                workers: mission_workers,
             },
             evaluations: JobQueue {
                 sender: eval_tx,
                 capacity,
-                workers: opts.eval_workers.max(1),
+                workers: eval_workers,
             },
             trainings: JobQueue {
                 sender: training_tx,
@@ -250,6 +273,8 @@ impl AppState {
             live_url: live_proxy.as_ref().map(|p| p.sdk_url.clone()),
             live_port: live_proxy.as_ref().map(|p| p.port),
             live_proxy: Mutex::new(live_proxy),
+            lease_s: opts.lease_s.clamp(1.0, 3600.0),
+            shard_maps: opts.shard_maps.clamp(1, 1_000_000),
         };
         let receivers = QueueReceivers {
             missions: mission_rx,

@@ -30,12 +30,18 @@ pub fn start(opts: &StateOptions) -> anyhow::Result<AppState> {
     for id in state.store.take_interrupted_missions() {
         repair_interrupted_mission(&state, &id);
     }
+    // With a shared store, missions and evaluations are claimed from it (`cluster`); only
+    // trainings use this node's queue.
+    let shared = state.store.shared().is_some();
+    let local = |n: usize| if shared { 0 } else { n };
+    let claiming = if shared { opts.workers } else { 0 };
+    let trainings = if opts.runs_trainings { state.trainings.workers } else { 0 };
     let pools = [
-        ("mission", state.missions.workers, receivers.missions),
-        ("evaluation", state.evaluations.workers, receivers.evaluations),
-        ("training", state.trainings.workers, receivers.trainings),
+        ("mission", local(state.missions.workers), receivers.missions),
+        ("evaluation", local(state.evaluations.workers), receivers.evaluations),
+        ("training", trainings, receivers.trainings),
     ];
-    let mut handles = Vec::new();
+    let mut handles = super::cluster::spawn(&state, claiming)?;
     for (name, count, rx) in pools {
         let rx = Arc::new(Mutex::new(rx));
         for k in 0..count {
@@ -48,7 +54,9 @@ pub fn start(opts: &StateOptions) -> anyhow::Result<AppState> {
         }
     }
     *state.workers.lock().unwrap_or_else(|p| p.into_inner()) = handles;
-    super::training_runs::resume_interrupted(&state);
+    if opts.runs_trainings {
+        super::training_runs::resume_interrupted(&state);
+    }
     Ok(state)
 }
 
@@ -134,7 +142,7 @@ fn run_job(state: &AppState, job: Job) {
 pub fn mission_map(state: &AppState, spec: &MissionSpec) -> anyhow::Result<(MapImage, Option<usize>)> {
     let [w, h] = spec.map_size;
     if let Some(map_id) = &spec.map_id {
-        let bytes = std::fs::read(state.store.map_path(map_id)).context("reading the uploaded map")?;
+        let bytes = state.store.map_png(map_id).context("reading the uploaded map")?;
         let channels = state
             .models()
             .get(&spec.model)
@@ -149,13 +157,38 @@ pub fn mission_map(state: &AppState, spec: &MissionSpec) -> anyhow::Result<(MapI
     }
 }
 
+/// A mission of this node's queue: its steps to the step file, its files counted against
+/// the disk quota.
 fn run_mission(state: &AppState, id: &str, spec: &MissionSpec, model: &LoadedModel, live: &LiveJob) -> anyhow::Result<serde_json::Value> {
+    let mut steps_file = std::io::BufWriter::new(std::fs::File::create(state.store.steps_path(id))?);
+    let mut to_file = |_: &Step, json: &str| -> anyhow::Result<()> {
+        writeln!(steps_file, "{json}")?;
+        Ok(steps_file.flush()?)
+    };
+    let outcome = fly_mission(state, id, spec, model, live, state.live_url.as_deref(), &mut to_file);
+    account_files(state, id);
+    outcome
+}
+
+/// Where a mission's step lines go (the step file, or the shared store's rows).
+pub type StepSink<'a> = dyn FnMut(&Step, &str) -> anyhow::Result<()> + 'a;
+
+/// The one mission loop with its two consumers: each step's JSON line to `sink` (a step is
+/// counted once it is there: the event streams read it from there) and the recording
+/// (`recordings/<id>.rrd`, streamed live to `proxy` too).
+pub fn fly_mission(
+    state: &AppState,
+    id: &str,
+    spec: &MissionSpec,
+    model: &LoadedModel,
+    live: &LiveJob,
+    proxy: Option<&str>,
+    sink: &mut StepSink,
+) -> anyhow::Result<serde_json::Value> {
     let brain = model.brain().context("not a team model")?;
     let grid = model.card.brain.as_ref().context("team model card")?.goal_grid;
     let (map, truth) = mission_map(state, spec)?;
-    let proxy = state.live_url.as_deref();
     let mut recorder = Recorder::create(&state.store.recording_path(id), &mission_header(id, spec), &map, truth, proxy)?;
-    let mut steps_file = std::io::BufWriter::new(std::fs::File::create(state.store.steps_path(id))?);
     let horizon = spec.settings.horizon.max(1);
     let mut io_error: Option<anyhow::Error> = None;
     let result = run_one(
@@ -167,11 +200,9 @@ fn run_mission(state: &AppState, id: &str, spec: &MissionSpec, model: &LoadedMod
         &spec.settings,
         &state.device,
         &mut |step| {
-            // A step is counted once its line is on disk: the event streams read it from there.
             let written = serde_json::to_string(step)
                 .map_err(anyhow::Error::from)
-                .and_then(|json| Ok(writeln!(steps_file, "{json}")?))
-                .and_then(|_| Ok(steps_file.flush()?))
+                .and_then(|json| sink(step, &json))
                 .and_then(|_| recorder.step(step));
             match written {
                 Ok(()) => live.step_written(),
@@ -184,7 +215,6 @@ fn run_mission(state: &AppState, id: &str, spec: &MissionSpec, model: &LoadedMod
         },
     );
     recorder.finish()?;
-    account_files(state, id);
     if let Some(e) = io_error {
         return Err(e.context("writing the mission's recording"));
     }
@@ -198,7 +228,7 @@ fn run_mission(state: &AppState, id: &str, spec: &MissionSpec, model: &LoadedMod
 }
 
 /// What a mission's recording says about it.
-fn mission_header(id: &str, spec: &MissionSpec) -> MissionHeader {
+pub fn mission_header(id: &str, spec: &MissionSpec) -> MissionHeader {
     let map = match (&spec.map_id, spec.index) {
         (Some(map_id), _) => format!("uploaded map {map_id}"),
         (None, index) => format!("{} {} #{}", spec.dataset, spec.split, index.unwrap_or(0)),

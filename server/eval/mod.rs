@@ -18,6 +18,9 @@ use crate::brain::{central_predict, central_scale};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch_until, team_belief};
 use crate::world::{CompleteHearing, Dataset, MapImage, SensedMap, Split, load_maps_with};
 
+mod shards;
+pub use shards::{Shard, ShardPart, ShardResult, add_shard, eval_shards, run_shard};
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Experiment {
@@ -245,16 +248,42 @@ impl<'a> MapSource<'a> {
     }
 }
 
-/// Tallies of one (model, settings) run over all maps.
-#[derive(Default)]
-struct Tally {
-    correct: usize,
-    total: usize,
-    team_correct: usize,
-    maps: usize,
+/// Counts of one (model, settings) run over some maps; two runs over disjoint maps add up
+/// to the run over both.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Tally {
+    pub correct: usize,
+    pub total: usize,
+    pub team_correct: usize,
+    pub maps: usize,
     /// correct/total after each step
-    curve: Vec<(usize, usize)>,
-    robot_steps: u64,
+    pub curve: Vec<(usize, usize)>,
+    pub robot_steps: u64,
+}
+
+impl Tally {
+    fn empty(horizon: usize) -> Self {
+        Tally {
+            curve: vec![(0, 0); horizon],
+            ..Default::default()
+        }
+    }
+
+    /// Adds the counts of a run over other maps.
+    pub fn add(&mut self, other: &Tally) {
+        self.correct += other.correct;
+        self.total += other.total;
+        self.team_correct += other.team_correct;
+        self.maps += other.maps;
+        self.robot_steps += other.robot_steps;
+        if self.curve.len() < other.curve.len() {
+            self.curve.resize(other.curve.len(), (0, 0));
+        }
+        for (t, p) in self.curve.iter_mut().zip(&other.curve) {
+            t.0 += p.0;
+            t.1 += p.1;
+        }
+    }
 }
 
 /// The mission settings an evaluation uses for a model and team size.
@@ -312,10 +341,7 @@ fn run_team(
     let next = std::sync::atomic::AtomicUsize::new(0);
     let threads = par.threads.min(chunks).max(1);
     let run_chunks = || -> anyhow::Result<Tally> {
-        let mut tally = Tally {
-            curve: vec![(0, 0); s.horizon],
-            ..Default::default()
-        };
+        let mut tally = Tally::empty(s.horizon);
         loop {
             let c = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             if c >= chunks {
@@ -384,21 +410,9 @@ fn run_team(
             .map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked"))))
             .collect()
     });
-    let mut total = Tally {
-        curve: vec![(0, 0); s.horizon],
-        ..Default::default()
-    };
+    let mut total = Tally::empty(s.horizon);
     for part in parts {
-        let part = part?;
-        total.correct += part.correct;
-        total.total += part.total;
-        total.team_correct += part.team_correct;
-        total.maps += part.maps;
-        total.robot_steps += part.robot_steps;
-        for (t, p) in total.curve.iter_mut().zip(&part.curve) {
-            t.0 += p.0;
-            t.1 += p.1;
-        }
+        total.add(&part?);
     }
     Ok(total)
 }
@@ -437,17 +451,52 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
     (m, var.sqrt())
 }
 
-/// Runs an evaluation. `compare` models get the same rows (scale experiment); `central`
-/// adds the full-image row (accuracy experiment).
-pub fn run_eval(
-    model: &LoadedModel,
-    compare: &[LoadedModel],
-    central: Option<&LoadedModel>,
-    ds: &dyn Dataset,
-    req: &EvalRequest,
-    ctl: &EvalControl,
-) -> anyhow::Result<Report> {
-    let started = Instant::now();
+/// The models of an evaluation: the one evaluated, those compared with it (scale
+/// experiment), the central CNN (accuracy experiment). A run names its model by position:
+/// 0 the evaluated one, k the k-th compared one.
+#[derive(Clone, Copy)]
+pub struct EvalModels<'a> {
+    pub model: &'a LoadedModel,
+    pub compare: &'a [LoadedModel],
+    pub central: Option<&'a LoadedModel>,
+}
+
+impl<'a> EvalModels<'a> {
+    fn get(&self, k: usize) -> &'a LoadedModel {
+        if k == 0 { self.model } else { &self.compare[k - 1] }
+    }
+    fn team_scales(&self) -> Vec<usize> {
+        std::iter::once(self.model)
+            .chain(self.compare)
+            .map(|m| m.card.team.view.scale())
+            .collect()
+    }
+}
+
+/// One row of a report before it runs: a model, a team size, robots removed, whom a robot
+/// hears; `copy_of` a row already planned that gives the same bits (see
+/// [`same_row_as_all_others`]), which is relabelled instead of run again.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PlannedRun {
+    pub model: usize,
+    pub robots: usize,
+    pub removed: usize,
+    pub comm: Comm,
+    pub copy_of: Option<usize>,
+}
+
+/// What an evaluation runs: its rows, on `count` maps from the request's offset on. Each
+/// (row, seed) runs over every map; the tallies are counts, so any split of the maps gives
+/// the same sums.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalPlan {
+    pub runs: Vec<PlannedRun>,
+    pub count: usize,
+}
+
+/// Checks a request against its models and dataset and lists its rows.
+pub fn plan_eval(models: EvalModels, ds_len: usize, req: &EvalRequest) -> anyhow::Result<EvalPlan> {
+    let model = models.model;
     if model.card.kind != ModelKind::Team {
         bail!(
             "model '{}' is a {:?} model; evaluations run robot teams",
@@ -458,34 +507,30 @@ pub fn run_eval(
     if req.seeds.is_empty() || req.robots.is_empty() || req.horizon == 0 {
         bail!("an evaluation needs at least one seed, one team size and a horizon of at least 1");
     }
-    let device = Device::flex();
-    if req.offset >= ds.len() {
-        bail!("offset {} is past the {} maps of the split", req.offset, ds.len());
+    if req.offset >= ds_len {
+        bail!("offset {} is past the {} maps of the split", req.offset, ds_len);
     }
-    let count = req.samples.unwrap_or(ds.len()).min(ds.len() - req.offset);
+    let count = req.samples.unwrap_or(ds_len).min(ds_len - req.offset);
     if count == 0 {
         bail!("no maps to evaluate");
     }
-    let mut scales: Vec<usize> = std::iter::once(model).chain(compare).map(|m| m.card.team.view.scale()).collect();
-    if let Some(c) = central {
-        scales.push(central_scale(c.card.team.map_size[0]));
-    }
-    let src = MapSource::new(ds, req.offset, count, &scales)?;
-    let rows = Parallelism::default().rows_per_batch;
-    let chunks_of = |robots: usize| count.div_ceil((rows / robots.max(1)).max(1));
-    let mut models: Vec<&LoadedModel> = vec![model];
-    models.extend(compare.iter());
-    // Plan the runs: (model, robots, removed, comm) × seeds.
-    let own = Comm::of_model;
-    let mut plan: Vec<(&LoadedModel, usize, usize, Comm)> = Vec::new();
+    let own = |k: usize| Comm::of_model(models.get(k));
+    let run = |model: usize, robots: usize, removed: usize, comm: Comm| PlannedRun {
+        model,
+        robots,
+        removed,
+        comm,
+        copy_of: None,
+    };
+    let mut runs: Vec<PlannedRun> = Vec::new();
     match req.experiment {
-        Experiment::Accuracy | Experiment::Horizon => plan.extend(req.robots.iter().map(|&n| (model, n, 0, own(model)))),
+        Experiment::Accuracy | Experiment::Horizon => runs.extend(req.robots.iter().map(|&n| run(0, n, 0, own(0)))),
         Experiment::Scale => {
-            for m in &models {
-                plan.extend(req.robots.iter().map(|&n| (*m, n, 0, own(m))));
+            for k in 0..=models.compare.len() {
+                runs.extend(req.robots.iter().map(|&n| run(k, n, 0, own(k))));
                 // Table II's second reading of Complete-⟨N⟩: the first N−1 others only.
-                if own(m) == Comm::Complete {
-                    plan.extend(req.robots.iter().map(|&n| (*m, n, 0, Comm::CompleteFirst)));
+                if own(k) == Comm::Complete {
+                    runs.extend(req.robots.iter().map(|&n| run(k, n, 0, Comm::CompleteFirst)));
                 }
             }
         }
@@ -499,40 +544,117 @@ pub fn run_eval(
             if let Some(bad) = removed.iter().find(|&&k| k >= n) {
                 bail!("cannot remove {bad} of {n} robots: at least one must stay");
             }
-            plan.extend(removed.into_iter().map(|k| (model, n, k, own(model))));
+            runs.extend(removed.into_iter().map(|k| run(0, n, k, own(0))));
         }
     }
-    let total_units: usize = plan.iter().map(|p| chunks_of(p.1) * req.seeds.len()).sum::<usize>().max(1);
+    for i in 0..runs.len() {
+        runs[i].copy_of = same_row_as_all_others(&runs[..i], models.get(runs[i].model), &runs[i]);
+    }
+    Ok(EvalPlan { runs, count })
+}
+
+/// The mission settings of one planned row and seed.
+fn run_settings(models: EvalModels, req: &EvalRequest, run: &PlannedRun, seed: u64) -> MissionSettings {
+    let mut s = MissionSettings {
+        comm: run.comm,
+        ..settings_for(models.get(run.model), req, run.robots, req.horizon, seed)
+    };
+    if run.removed > 0 {
+        s.removals = vec![Removal {
+            step: req.removal_step.unwrap_or(req.horizon / 2).min(req.horizon - 1),
+            count: run.removed,
+        }];
+    }
+    s
+}
+
+/// The counts of an evaluation's runs: a [`Tally`] per (row, seed index), the central
+/// CNN's correct maps. Filled by one process over all maps, or summed from shards.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EvalTallies {
+    pub team: std::collections::BTreeMap<(usize, usize), Tally>,
+    pub central_correct: Option<usize>,
+}
+
+/// Runs an evaluation. `compare` models get the same rows (scale experiment); `central`
+/// adds the full-image row (accuracy experiment).
+pub fn run_eval(
+    model: &LoadedModel,
+    compare: &[LoadedModel],
+    central: Option<&LoadedModel>,
+    ds: &dyn Dataset,
+    req: &EvalRequest,
+    ctl: &EvalControl,
+) -> anyhow::Result<Report> {
+    let started = Instant::now();
+    let models = EvalModels { model, compare, central };
+    let plan = plan_eval(models, ds.len(), req)?;
+    let device = Device::flex();
+    let mut scales = models.team_scales();
+    if let Some(c) = central {
+        scales.push(central_scale(c.card.team.map_size[0]));
+    }
+    let src = MapSource::new(ds, req.offset, plan.count, &scales)?;
+    let rows = Parallelism::default().rows_per_batch;
+    let chunks_of = |robots: usize| plan.count.div_ceil((rows / robots.max(1)).max(1));
+    let to_run: Vec<(usize, &PlannedRun)> = plan.runs.iter().enumerate().filter(|(_, r)| r.copy_of.is_none()).collect();
+    let total_units: usize = to_run
+        .iter()
+        .map(|(_, r)| chunks_of(r.robots) * req.seeds.len())
+        .sum::<usize>()
+        .max(1);
     let done_units = std::sync::atomic::AtomicUsize::new(0);
-    let mut rows = Vec::new();
+    let tick = || {
+        let done = done_units.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        (ctl.progress)(done as f64 / total_units as f64);
+    };
+    let mut tallies = EvalTallies::default();
+    for (i, run) in to_run {
+        let m = models.get(run.model);
+        let brain = m.brain().context("not a team model")?;
+        let grid = m.card.brain.as_ref().expect("team model").goal_grid;
+        for (k, &seed) in req.seeds.iter().enumerate() {
+            let s = run_settings(models, req, run, seed);
+            let want_curve = req.experiment == Experiment::Horizon;
+            let tally = run_team(brain, grid, &src, &s, want_curve, ctl, &device, &tick, Parallelism::default())?;
+            tallies.team.insert((i, k), tally);
+        }
+    }
+    if let (Experiment::Accuracy, Some(c)) = (req.experiment, central) {
+        tallies.central_correct = Some(central_correct(c, &src, &device)?);
+    }
+    assemble_report(models, ds.map_size(), req, &plan, &tallies, started.elapsed().as_secs_f64())
+}
+
+/// A report from its plan and counts (whichever process or processes ran them).
+pub fn assemble_report(
+    models: EvalModels,
+    map_size: (usize, usize),
+    req: &EvalRequest,
+    plan: &EvalPlan,
+    tallies: &EvalTallies,
+    elapsed: f64,
+) -> anyhow::Result<Report> {
+    let model = models.model;
+    let mut rows: Vec<Row> = Vec::with_capacity(plan.runs.len());
     let mut robot_steps = 0u64;
-    for (m, n, removed, comm) in plan {
-        if let Some(same) = same_row_as_all_others(&rows, m, n, comm) {
-            rows.push(same);
+    for (i, run) in plan.runs.iter().enumerate() {
+        if let Some(j) = run.copy_of {
+            let row = Row {
+                hearing: run.comm.complete_hearing(),
+                ..rows[j].clone()
+            };
+            rows.push(row);
             continue;
         }
         let mut per_seed = Vec::new();
         let mut team = Vec::new();
         let mut curve_sum = vec![0.0; req.horizon];
-        for &seed in &req.seeds {
-            let mut s = MissionSettings {
-                comm,
-                ..settings_for(m, req, n, req.horizon, seed)
-            };
-            if removed > 0 {
-                s.removals = vec![Removal {
-                    step: req.removal_step.unwrap_or(req.horizon / 2).min(req.horizon - 1),
-                    count: removed,
-                }];
-            }
-            let want_curve = req.experiment == Experiment::Horizon;
-            let tick = || {
-                let done = done_units.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                (ctl.progress)(done as f64 / total_units as f64);
-            };
-            let brain = m.brain().context("not a team model")?;
-            let grid = m.card.brain.as_ref().expect("team model").goal_grid;
-            let tally = run_team(brain, grid, &src, &s, want_curve, ctl, &device, &tick, Parallelism::default())?;
+        for k in 0..req.seeds.len() {
+            let tally = tallies
+                .team
+                .get(&(i, k))
+                .with_context(|| format!("row {i}, seed {k} has no counts"))?;
             per_seed.push(pct(tally.correct, tally.total));
             team.push(pct(tally.team_correct, tally.maps));
             for (c, (k, t)) in curve_sum.iter_mut().zip(&tally.curve) {
@@ -548,37 +670,36 @@ pub fn run_eval(
         };
         let horizon_needed = curve.iter().position(|a| *a >= req.target).map(|t| t + 1);
         rows.push(Row {
-            model: m.name.clone(),
-            robots: n,
+            model: models.get(run.model).name.clone(),
+            robots: run.robots,
             horizon: req.horizon,
-            removed,
+            removed: run.removed,
             accuracy,
             std,
             team_accuracy: mean_std(&team).0,
             per_seed,
-            hearing: comm.complete_hearing(),
+            hearing: run.comm.complete_hearing(),
             horizon_needed,
-            robot_steps_needed: horizon_needed.map(|t| t * n),
+            robot_steps_needed: horizon_needed.map(|t| t * run.robots),
             curve,
         });
     }
-    let centralized = match (req.experiment, central) {
-        (Experiment::Accuracy, Some(c)) => Some(CentralRow {
+    let centralized = match (req.experiment, models.central, tallies.central_correct) {
+        (Experiment::Accuracy, Some(c), Some(correct)) => Some(CentralRow {
             model: c.name.clone(),
-            accuracy: central_accuracy(c, &src, &device)?,
+            accuracy: pct(correct, plan.count),
         }),
         _ => None,
     };
     let team = &model.card.team;
-    let elapsed = started.elapsed().as_secs_f64();
-    let (mw, mh) = ds.map_size();
+    let (mw, mh) = map_size;
     Ok(Report {
         experiment: req.experiment,
         model: model.name.clone(),
-        compared: compare.iter().map(|m| m.name.clone()).collect(),
+        compared: models.compare.iter().map(|m| m.name.clone()).collect(),
         dataset: req.dataset.clone(),
         split: req.split,
-        samples: count,
+        samples: plan.count,
         seeds: req.seeds.clone(),
         observation_percent: team.view.percent_of(mw, mh),
         delta: req.delta.unwrap_or(team.delta),
@@ -599,22 +720,19 @@ pub fn run_eval(
 }
 
 /// Hearing the first N−1 others is hearing all of them when a robot has at most N−1: the
-/// row already computed for [`Comm::Complete`] at `n`, relabelled (the same bits).
-fn same_row_as_all_others(rows: &[Row], m: &LoadedModel, n: usize, comm: Comm) -> Option<Row> {
+/// row already planned for [`Comm::Complete`] at the same size gives the same bits.
+fn same_row_as_all_others(planned: &[PlannedRun], m: &LoadedModel, run: &PlannedRun) -> Option<usize> {
     let slots = m.brain()?.complete.as_ref()?.slots;
-    if comm != Comm::CompleteFirst || n.saturating_sub(1) > slots {
+    if run.comm != Comm::CompleteFirst || run.robots.saturating_sub(1) > slots {
         return None;
     }
-    let all = rows
+    planned
         .iter()
-        .find(|r| r.model == m.name && r.robots == n && r.hearing == Some(CompleteHearing::AllOthers))?;
-    Some(Row {
-        hearing: Some(CompleteHearing::FirstSlots),
-        ..all.clone()
-    })
+        .position(|r| r.model == run.model && r.robots == run.robots && r.comm == Comm::Complete && r.copy_of.is_none())
 }
 
-fn central_accuracy(model: &LoadedModel, src: &MapSource, device: &Device) -> anyhow::Result<f64> {
+/// How many of the source's maps the central CNN classifies right.
+fn central_correct(model: &LoadedModel, src: &MapSource, device: &Device) -> anyhow::Result<usize> {
     let Net::Central(cnn) = &model.net else {
         bail!("'{}' is not a central model", model.name)
     };
@@ -631,5 +749,5 @@ fn central_accuracy(model: &LoadedModel, src: &MapSource, device: &Device) -> an
             .count();
         start += 256;
     }
-    Ok(pct(correct, src.count))
+    Ok(correct)
 }

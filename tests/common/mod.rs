@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 pub mod patterns;
+pub mod postgres;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -190,6 +191,15 @@ pub fn wait_health(base: &str) {
     }
 }
 
+/// Where a spawned server's log goes: nowhere, or this terminal with MAPSWARM_TEST_LOGS=1.
+pub fn process_log() -> std::process::Stdio {
+    if std::env::var_os("MAPSWARM_TEST_LOGS").is_some() {
+        std::process::Stdio::inherit()
+    } else {
+        std::process::Stdio::null()
+    }
+}
+
 /// A loopback port nobody listens on now.
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
@@ -225,7 +235,7 @@ impl ServeProcess {
             .args(args)
             .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
             .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
+            .stderr(process_log())
             .spawn()
             .unwrap()
     }

@@ -1,49 +1,19 @@
-//! Persistence: one SQLite file (`mapswarm.db`) in the data folder holds jobs (missions,
-//! evaluations and trainings: request, status, result or report), uploaded maps, uploaded
-//! datasets and settings; recordings (`recordings/<id>.rrd`), step logs
-//! (`steps/<id>.jsonl`, a training's progress lines too), uploads (`maps/<id>.png`),
-//! uploaded datasets (`datasets/<name>/`), trainings in progress (`trainings/<id>/`, with
-//! their checkpoint) and the models they made (`models/<name>/`) are files beside it.
-//! Opening the store marks jobs that were queued or running when the last process died as
+//! The SQLite backend: one file, one connection behind a mutex (SQLite has one writer).
+//! Opening it marks jobs that were queued or running when the last process died as
 //! `failed: interrupted` and remembers which missions those were, so that their recordings
 //! can be repaired. The schema is versioned: numbered migrations (`migrations/*.sql`,
-//! `PRAGMA user_version`) run in order at open. Every call blocks: handlers make them
-//! through `AppState::blocking`, off the async threads.
+//! `PRAGMA user_version`) run in order at open.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Mutex;
 
 use rusqlite::{Connection, OptionalExtension, params};
-use serde::Serialize;
 
-use super::jobs::{INTERRUPTED, JobKind, JobStatus};
+use super::{Backend, JobRow, StoreResult, now};
+use crate::api::jobs::{INTERRUPTED, JobKind, JobStatus};
 
-#[derive(Clone, Debug, Serialize, PartialEq)]
-pub struct JobRow {
-    pub id: String,
-    pub kind: JobKind,
-    pub status: JobStatus,
-    pub request: serde_json::Value,
-    pub result: Option<serde_json::Value>,
-    pub error: Option<String>,
-    pub progress: f64,
-    pub steps: i64,
-    pub created: f64,
-    pub updated: f64,
-}
-
-pub struct Store {
+pub struct SqliteBackend {
     conn: Mutex<Connection>,
-    pub dir: PathBuf,
-    /// Missions that were queued or running when the store was last closed uncleanly.
-    interrupted_missions: Mutex<Vec<String>>,
-}
-
-pub fn now() -> f64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs_f64())
-        .unwrap_or(0.0)
 }
 
 fn text_column<T: std::str::FromStr<Err = String>>(r: &rusqlite::Row, k: usize) -> rusqlite::Result<T> {
@@ -73,8 +43,8 @@ fn row_to_job(r: &rusqlite::Row) -> rusqlite::Result<JobRow> {
 /// k − 1 to k. A database's version is its `PRAGMA user_version`; each migration runs in
 /// one transaction with the version bump, so a crash leaves the old version or the new.
 const MIGRATIONS: &[(&str, &str)] = &[
-    ("jobs, maps, settings", include_str!("migrations/0001_jobs_maps_settings.sql")),
-    ("datasets", include_str!("migrations/0002_datasets.sql")),
+    ("jobs, maps, settings", include_str!("../migrations/0001_jobs_maps_settings.sql")),
+    ("datasets", include_str!("../migrations/0002_datasets.sql")),
 ];
 
 /// Applies the migrations a database has not had; refuses one newer than this binary.
@@ -99,12 +69,10 @@ pub fn migrate(conn: &mut Connection) -> anyhow::Result<usize> {
 const COLUMNS: &str = "id, kind, status, request, result, error, progress, steps, created, updated";
 const UNFINISHED: &str = "status IN ('queued', 'running')";
 
-impl Store {
-    pub fn open(dir: &Path) -> anyhow::Result<Self> {
-        for sub in ["recordings", "steps", "maps", "datasets", "trainings", "models"] {
-            std::fs::create_dir_all(dir.join(sub))?;
-        }
-        let mut conn = Connection::open(dir.join("mapswarm.db"))?;
+impl SqliteBackend {
+    /// The database at `path`, migrated, and the missions its last process left unfinished.
+    pub fn open(path: &Path) -> anyhow::Result<(Self, Vec<String>)> {
+        let mut conn = Connection::open(path)?;
         conn.execute_batch("PRAGMA journal_mode=WAL; PRAGMA busy_timeout=5000;")?;
         migrate(&mut conn)?;
         let interrupted: Vec<String> = {
@@ -115,23 +83,16 @@ impl Store {
             &format!("UPDATE jobs SET status='failed', error=?2, updated=?1 WHERE {UNFINISHED}"),
             params![now(), INTERRUPTED],
         )?;
-        Ok(Self {
-            conn: Mutex::new(conn),
-            dir: dir.to_path_buf(),
-            interrupted_missions: Mutex::new(interrupted),
-        })
+        Ok((Self { conn: Mutex::new(conn) }, interrupted))
     }
 
     fn conn(&self) -> std::sync::MutexGuard<'_, Connection> {
         self.conn.lock().unwrap_or_else(|p| p.into_inner())
     }
+}
 
-    /// The missions the last process left unfinished (each id once).
-    pub fn take_interrupted_missions(&self) -> Vec<String> {
-        std::mem::take(&mut *self.interrupted_missions.lock().unwrap_or_else(|p| p.into_inner()))
-    }
-
-    pub fn insert_job(&self, id: &str, kind: JobKind, request: &serde_json::Value) -> rusqlite::Result<()> {
+impl Backend for SqliteBackend {
+    fn insert_job(&self, id: &str, kind: JobKind, request: &serde_json::Value, _needs: &[String]) -> StoreResult<()> {
         let t = now();
         self.conn().execute(
             "INSERT INTO jobs(id, kind, status, request, created, updated) VALUES (?1, ?2, 'queued', ?3, ?4, ?4)",
@@ -140,12 +101,12 @@ impl Store {
         Ok(())
     }
 
-    pub fn delete_job(&self, id: &str) -> rusqlite::Result<()> {
+    fn delete_job(&self, id: &str) -> StoreResult<()> {
         self.conn().execute("DELETE FROM jobs WHERE id = ?1", params![id])?;
         Ok(())
     }
 
-    pub fn set_status(&self, id: &str, status: JobStatus) -> rusqlite::Result<()> {
+    fn set_status(&self, id: &str, status: JobStatus) -> StoreResult<()> {
         self.conn().execute(
             "UPDATE jobs SET status=?2, updated=?3 WHERE id=?1",
             params![id, status.as_str(), now()],
@@ -153,14 +114,14 @@ impl Store {
         Ok(())
     }
 
-    pub fn finish(
+    fn finish(
         &self,
         id: &str,
         status: JobStatus,
         result: Option<&serde_json::Value>,
         error: Option<&str>,
         steps: usize,
-    ) -> rusqlite::Result<()> {
+    ) -> StoreResult<()> {
         self.conn().execute(
             "UPDATE jobs SET status=?2, result=?3, error=?4, steps=?5, progress=CASE WHEN ?2='done' THEN 1 ELSE progress END, updated=?6 WHERE id=?1",
             params![id, status.as_str(), result.map(|r| r.to_string()), error, steps as i64, now()],
@@ -169,40 +130,50 @@ impl Store {
     }
 
     /// The step count of a mission whose step log was repaired after a crash.
-    pub fn set_steps(&self, id: &str, steps: usize) -> rusqlite::Result<()> {
+    fn set_steps(&self, id: &str, steps: usize) -> StoreResult<()> {
         self.conn()
             .execute("UPDATE jobs SET steps=?2 WHERE id=?1", params![id, steps as i64])?;
         Ok(())
     }
 
-    pub fn job(&self, id: &str) -> rusqlite::Result<Option<JobRow>> {
-        self.conn()
+    fn job(&self, id: &str) -> StoreResult<Option<JobRow>> {
+        Ok(self
+            .conn()
             .query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), params![id], row_to_job)
-            .optional()
+            .optional()?)
     }
 
-    pub fn jobs(&self, kind: JobKind, limit: usize) -> rusqlite::Result<Vec<JobRow>> {
+    fn jobs(&self, kind: JobKind, limit: usize) -> StoreResult<Vec<JobRow>> {
         let conn = self.conn();
         let mut stmt = conn.prepare(&format!(
             "SELECT {COLUMNS} FROM jobs WHERE kind = ?1 ORDER BY created DESC LIMIT ?2"
         ))?;
         let rows = stmt.query_map(params![kind.as_str(), limit as i64], row_to_job)?;
-        rows.collect()
+        Ok(rows.collect::<rusqlite::Result<_>>()?)
+    }
+
+    fn queued(&self, kind: JobKind) -> StoreResult<usize> {
+        let n: i64 = self.conn().query_row(
+            "SELECT count(*) FROM jobs WHERE kind = ?1 AND status = 'queued'",
+            params![kind.as_str()],
+            |r| r.get(0),
+        )?;
+        Ok(n as usize)
     }
 
     /// Finished missions, oldest first (the order recordings are evicted in).
-    pub fn finished_missions_oldest_first(&self) -> rusqlite::Result<Vec<String>> {
+    fn finished_missions_oldest_first(&self) -> StoreResult<Vec<String>> {
         let conn = self.conn();
         let mut stmt = conn.prepare(&format!(
             "SELECT id FROM jobs WHERE kind = 'mission' AND NOT {UNFINISHED} ORDER BY created ASC"
         ))?;
         let rows = stmt.query_map([], |r| r.get(0))?;
-        rows.collect()
+        Ok(rows.collect::<rusqlite::Result<_>>()?)
     }
 
     /// Trainings the last process stopped (shutdown or crash) before they finished: they
     /// are queued again, to resume from their last checkpoint.
-    pub fn requeue_interrupted_trainings(&self) -> rusqlite::Result<Vec<JobRow>> {
+    fn requeue_interrupted_trainings(&self) -> StoreResult<Vec<JobRow>> {
         let conn = self.conn();
         let rows: Vec<JobRow> = {
             let mut stmt = conn.prepare(&format!(
@@ -219,23 +190,13 @@ impl Store {
         Ok(rows)
     }
 
-    /// Whether an unfinished training will make a model called `name`.
-    pub fn training_makes(&self, name: &str) -> rusqlite::Result<bool> {
-        self.unfinished_training_with("name", name)
-    }
-
-    /// Whether an unfinished training reads dataset `name`.
-    pub fn training_reads(&self, name: &str) -> rusqlite::Result<bool> {
-        self.unfinished_training_with("dataset", name)
-    }
-
     /// Whether an unfinished training's request has `field` (a fixed key) equal to `value`.
-    fn unfinished_training_with(&self, field: &'static str, value: &str) -> rusqlite::Result<bool> {
+    fn unfinished_training_with(&self, field: &'static str, value: &str) -> StoreResult<bool> {
         let sql = format!("SELECT 1 FROM jobs WHERE kind = 'training' AND {UNFINISHED} AND json_extract(request, '$.{field}') = ?1");
         Ok(self.conn().query_row(&sql, params![value], |_| Ok(())).optional()?.is_some())
     }
 
-    pub fn insert_dataset(&self, name: &str, summary: &serde_json::Value) -> rusqlite::Result<()> {
+    fn insert_dataset(&self, name: &str, summary: &serde_json::Value) -> StoreResult<()> {
         self.conn().execute(
             "INSERT INTO datasets(name, summary, created) VALUES (?1, ?2, ?3)",
             params![name, summary.to_string(), now()],
@@ -244,17 +205,17 @@ impl Store {
     }
 
     /// Uploaded datasets, oldest first: (name, summary, created).
-    pub fn datasets(&self) -> rusqlite::Result<Vec<(String, serde_json::Value, f64)>> {
+    fn datasets(&self) -> StoreResult<Vec<(String, serde_json::Value, f64)>> {
         let conn = self.conn();
         let mut stmt = conn.prepare("SELECT name, summary, created FROM datasets ORDER BY created ASC")?;
         let rows = stmt.query_map([], |r| {
             let summary: String = r.get(1)?;
             Ok((r.get(0)?, serde_json::from_str(&summary).unwrap_or_default(), r.get(2)?))
         })?;
-        rows.collect()
+        Ok(rows.collect::<rusqlite::Result<_>>()?)
     }
 
-    pub fn has_dataset(&self, name: &str) -> bool {
+    fn has_dataset(&self, name: &str) -> bool {
         self.conn()
             .query_row("SELECT 1 FROM datasets WHERE name = ?1", params![name], |_| Ok(()))
             .optional()
@@ -263,64 +224,32 @@ impl Store {
             .is_some()
     }
 
-    pub fn delete_dataset(&self, name: &str) -> rusqlite::Result<bool> {
+    fn delete_dataset(&self, name: &str) -> StoreResult<bool> {
         Ok(self.conn().execute("DELETE FROM datasets WHERE name = ?1", params![name])? > 0)
     }
 
     /// Marks every unfinished job as failed: interrupted (shutdown).
-    pub fn interrupt_unfinished(&self) -> rusqlite::Result<usize> {
-        self.conn().execute(
+    fn interrupt_unfinished(&self) -> StoreResult<usize> {
+        Ok(self.conn().execute(
             &format!("UPDATE jobs SET status='failed', error=?2, updated=?1 WHERE {UNFINISHED}"),
             params![now(), INTERRUPTED],
-        )
+        )?)
     }
 
-    pub fn insert_map(&self, id: &str, width: usize, height: usize, bytes: usize) -> rusqlite::Result<()> {
+    fn insert_map(&self, id: &str, width: usize, height: usize, png: &[u8]) -> StoreResult<()> {
         self.conn().execute(
             "INSERT INTO maps(id, width, height, bytes, created) VALUES (?1, ?2, ?3, ?4, ?5)",
-            params![id, width as i64, height as i64, bytes as i64, now()],
+            params![id, width as i64, height as i64, png.len() as i64, now()],
         )?;
         Ok(())
     }
 
-    pub fn map_exists(&self, id: &str) -> rusqlite::Result<bool> {
+    fn map_exists(&self, id: &str) -> StoreResult<bool> {
         Ok(self
             .conn()
             .query_row("SELECT 1 FROM maps WHERE id = ?1", params![id], |_| Ok(()))
             .optional()?
             .is_some())
-    }
-
-    pub fn recording_path(&self, id: &str) -> PathBuf {
-        self.dir.join("recordings").join(format!("{id}.rrd"))
-    }
-    pub fn steps_path(&self, id: &str) -> PathBuf {
-        self.dir.join("steps").join(format!("{id}.jsonl"))
-    }
-    pub fn map_path(&self, id: &str) -> PathBuf {
-        self.dir.join("maps").join(format!("{id}.png"))
-    }
-    /// An uploaded dataset's ImageFolder tree (names are checked before they get here).
-    pub fn dataset_dir(&self, name: &str) -> PathBuf {
-        self.dir.join("datasets").join(name)
-    }
-    /// Where a training writes its model and checkpoint while it runs.
-    pub fn training_dir(&self, id: &str) -> PathBuf {
-        self.dir.join("trainings").join(id)
-    }
-    /// The models trainings made, one folder each, loaded at start.
-    pub fn trained_models_dir(&self) -> PathBuf {
-        self.dir.join("models")
-    }
-
-    /// Bytes of every file the store keeps beside the database (recordings, steps, maps).
-    pub fn files_bytes(&self) -> u64 {
-        ["recordings", "steps", "maps"]
-            .iter()
-            .filter_map(|sub| std::fs::read_dir(self.dir.join(sub)).ok())
-            .flat_map(|entries| entries.filter_map(|e| e.ok()?.metadata().ok()))
-            .map(|m| m.len())
-            .sum()
     }
 }
 

@@ -1,0 +1,294 @@
+//! Workers of a deployment past one machine: threads of `mapswarm worker` (or of a
+//! server, unless `--workers 0`) that claim missions and evaluation shards from the
+//! shared PostgreSQL store, each under a lease a heartbeat renews. A worker killed with -9
+//! stops renewing: its lease runs out and another worker takes the mission (run again
+//! from step 0: the same steps, since a mission is deterministic) or the shard over. One
+//! that is stopped (SIGTERM) gives its work back to the queue at once. Every thread runs
+//! one job at a time on one core, so `--threads K` is K jobs at once.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+
+use super::jobs::{CancelReason, EvalSpec, JobStatus, LiveJob, MissionSpec};
+use super::state::AppState;
+use super::store::{Backend, Claimed, PgBackend, ShardRow};
+use super::workers::fly_mission;
+use crate::brain::LoadedModel;
+use crate::eval::{
+    EvalControl, EvalModels, EvalTallies, Shard, ShardResult, add_shard, assemble_report, eval_shards, plan_eval, run_shard,
+};
+
+/// How long an idle worker waits before it looks at the queue again.
+const IDLE: Duration = Duration::from_millis(200);
+
+/// Starts `count` claiming threads.
+pub fn spawn(state: &AppState, count: usize) -> anyhow::Result<Vec<std::thread::JoinHandle<()>>> {
+    let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "host".into());
+    (0..count)
+        .map(|k| {
+            let state = state.clone();
+            let owner = format!("{host}-{}-{k}-{}", std::process::id(), super::common::new_id("w"));
+            Ok(std::thread::Builder::new()
+                .name(format!("mapswarm-cluster-{k}"))
+                .spawn(move || claim_loop(state, owner))?)
+        })
+        .collect()
+}
+
+fn claim_loop(state: AppState, owner: String) {
+    tracing::info!(worker = owner, "claiming jobs from the shared store");
+    while !state.is_stopping() {
+        let pg = state.store.shared().expect("cluster workers need a shared store");
+        match claim_and_run(&state, pg, &owner) {
+            Ok(true) => {}
+            Ok(false) => std::thread::sleep(IDLE),
+            Err(e) => {
+                tracing::warn!(worker = owner, "shared store: {e:#}");
+                std::thread::sleep(IDLE * 5);
+            }
+        }
+    }
+}
+
+/// One unit of work, missions first (someone may be watching): whether there was one.
+fn claim_and_run(state: &AppState, pg: &PgBackend, owner: &str) -> anyhow::Result<bool> {
+    let models: Vec<String> = state.models().keys().cloned().collect();
+    let lease = state.lease_s;
+    if let Some(claimed) = pg.claim_mission(owner, &models, lease)? {
+        run_claimed_mission(state, pg, owner, claimed);
+        return Ok(true);
+    }
+    if pg.plan_evaluation(&models, &mut |_, request| plan_shards(state, request).map_err(|e| format!("{e:#}")))? {
+        return Ok(true);
+    }
+    if let Some(shard) = pg.claim_shard(owner, &models, lease)? {
+        run_claimed_shard(state, pg, owner, shard);
+        return Ok(true);
+    }
+    Ok(false)
+}
+
+/// Renews a lease every third of it while `work` runs; `renew` answers false once the
+/// lease is lost (or the job cancelled), which sets `lost`.
+fn with_heartbeat<R>(lease_s: f64, lost: &AtomicBool, renew: impl Fn() -> bool + Sync, work: impl FnOnce() -> R) -> R {
+    let done = AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        scope.spawn(|| {
+            let every = Duration::from_secs_f64(lease_s / 3.0);
+            let mut last = Instant::now();
+            while !done.load(Ordering::SeqCst) {
+                std::thread::sleep(Duration::from_millis(50));
+                if last.elapsed() >= every {
+                    last = Instant::now();
+                    if !renew() {
+                        lost.store(true, Ordering::SeqCst);
+                        return;
+                    }
+                }
+            }
+        });
+        let out = work();
+        done.store(true, Ordering::SeqCst);
+        out
+    })
+}
+
+fn run_claimed_mission(state: &AppState, pg: &PgBackend, owner: &str, claimed: Claimed) {
+    let id = claimed.id.as_str();
+    let live = LiveJob::new();
+    let lost = AtomicBool::new(false);
+    let outcome = (|| -> anyhow::Result<serde_json::Value> {
+        anyhow::ensure!(!claimed.cancel, "cancelled");
+        let spec: MissionSpec = serde_json::from_value(claimed.request.clone()).context("the mission's request")?;
+        let model = state
+            .model(&spec.model)
+            .with_context(|| format!("no model '{}' on this worker", spec.model))?;
+        let renew = || match pg.heartbeat_job(id, owner, state.lease_s, live.progress(), live.steps()) {
+            Ok(Some(false)) => true,
+            Ok(Some(true)) => {
+                live.cancel(CancelReason::User);
+                true
+            }
+            Ok(None) => false,
+            // The store is unreachable: keep going; the lease tells the others.
+            Err(_) => true,
+        };
+        let mut to_rows = |step: &crate::mission::Step, json: &str| -> anyhow::Result<()> {
+            if state.is_stopping() {
+                live.cancel(CancelReason::Shutdown);
+            }
+            if lost.load(Ordering::SeqCst) {
+                live.cancel(CancelReason::Shutdown);
+                anyhow::bail!("lost the lease");
+            }
+            Ok(pg.add_step(id, step.t, json)?)
+        };
+        let value = with_heartbeat(state.lease_s, &lost, renew, || {
+            fly_mission(state, id, &spec, &model, &live, state.live_url.as_deref(), &mut to_rows)
+        });
+        store_recording(state, pg, id);
+        value
+    })();
+    if lost.load(Ordering::SeqCst) {
+        tracing::warn!(mission = id, "lost its lease: another worker has it");
+        return;
+    }
+    let reason = if claimed.cancel { CancelReason::User } else { live.cancel_reason() };
+    let (status, result, error) = match (outcome, reason) {
+        (_, CancelReason::Shutdown) => {
+            let _ = pg.release_job(id, owner);
+            return;
+        }
+        (Ok(value), reason) => {
+            let (status, error) = reason.end_status();
+            (status, Some(value), error.map(str::to_string))
+        }
+        (Err(_), CancelReason::User) => (JobStatus::Cancelled, None, Some("cancelled".to_string())),
+        (Err(e), CancelReason::None) => (JobStatus::Failed, None, Some(format!("{e:#}"))),
+    };
+    if let Err(e) = pg.finish_owned(id, owner, status, result.as_ref(), error.as_deref(), live.steps()) {
+        tracing::error!(mission = id, "could not store the mission's end: {e}");
+    }
+    crate::release_freed_memory();
+}
+
+/// Moves a finished recording from this machine's disk into the shared store.
+fn store_recording(state: &AppState, pg: &PgBackend, id: &str) {
+    let path = state.store.recording_path(id);
+    match std::fs::read(&path) {
+        Ok(bytes) => {
+            if let Err(e) = pg.put_recording(id, &bytes) {
+                tracing::error!(mission = id, "could not store the recording: {e}");
+            }
+        }
+        Err(e) => tracing::warn!(mission = id, "no recording to store: {e}"),
+    }
+    let _ = std::fs::remove_file(&path);
+    if let Err(e) = keep_quota(state, pg, id) {
+        tracing::warn!("disk quota: {e}");
+    }
+}
+
+/// The database's recordings and step logs under `--disk-quota-mb`: past it, the oldest
+/// finished missions' (never `id`'s) are dropped, as a single node drops their files.
+fn keep_quota(state: &AppState, pg: &PgBackend, id: &str) -> anyhow::Result<()> {
+    let used = |pg: &PgBackend| -> anyhow::Result<u64> {
+        let (rrd, steps) = pg.mission_bytes()?;
+        Ok((rrd + steps).max(0) as u64)
+    };
+    if used(pg)? <= state.limits.disk_quota_bytes {
+        return Ok(());
+    }
+    for old in pg.finished_missions_oldest_first()?.iter().filter(|o| *o != id) {
+        pg.evict_mission(old)?;
+        tracing::info!(mission = old, "evicted its recording and step log to keep the disk quota");
+        if used(pg)? <= state.limits.disk_quota_bytes {
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// The models an evaluation names, from this worker's table.
+struct Models {
+    model: std::sync::Arc<LoadedModel>,
+    compare: Vec<LoadedModel>,
+    central: Option<std::sync::Arc<LoadedModel>>,
+}
+
+impl Models {
+    fn of(state: &AppState, spec: &EvalSpec) -> anyhow::Result<Self> {
+        let get = |name: &str| state.model(name).with_context(|| format!("no model '{name}' on this worker"));
+        Ok(Self {
+            model: get(&spec.model)?,
+            compare: spec
+                .compare
+                .iter()
+                .map(|n| get(n).map(|m| (*m).clone()))
+                .collect::<anyhow::Result<_>>()?,
+            central: spec.central.as_deref().map(get).transpose()?,
+        })
+    }
+    fn eval(&self) -> EvalModels<'_> {
+        EvalModels {
+            model: &self.model,
+            compare: &self.compare,
+            central: self.central.as_deref(),
+        }
+    }
+}
+
+/// An evaluation's shards (as JSON), from its request: the same plan on every worker.
+fn plan_shards(state: &AppState, request: &serde_json::Value) -> anyhow::Result<Vec<String>> {
+    let spec: EvalSpec = serde_json::from_value(request.clone()).context("the evaluation's request")?;
+    let models = Models::of(state, &spec)?;
+    let ds = state.dataset(&spec.request.dataset, spec.request.split)?;
+    let plan = plan_eval(models.eval(), ds.len(), &spec.request)?;
+    let shards = eval_shards(&plan, &spec.request, models.central.is_some(), state.shard_maps);
+    shards.iter().map(|s| Ok(serde_json::to_string(s)?)).collect()
+}
+
+fn run_claimed_shard(state: &AppState, pg: &PgBackend, owner: &str, row: ShardRow) {
+    let lost = AtomicBool::new(false);
+    let renew = || pg.heartbeat_shard(&row.job, row.k, owner, state.lease_s).unwrap_or(true);
+    let computed = (|| -> anyhow::Result<(EvalSpec, Models, ShardResult)> {
+        let spec: EvalSpec = serde_json::from_value(row.request.clone()).context("the evaluation's request")?;
+        let shard: Shard = serde_json::from_str(&row.spec).context("the shard's spec")?;
+        let models = Models::of(state, &spec)?;
+        let ds = state.dataset(&spec.request.dataset, spec.request.split)?;
+        let plan = plan_eval(models.eval(), ds.len(), &spec.request)?;
+        let cancel = || lost.load(Ordering::SeqCst) || state.is_stopping();
+        let ctl = EvalControl {
+            progress: &|_| {},
+            cancel: &cancel,
+        };
+        let result = with_heartbeat(state.lease_s, &lost, renew, || {
+            run_shard(models.eval(), ds.as_ref(), &spec.request, &plan, &shard, &ctl, 1)
+        })?;
+        Ok((spec, models, result))
+    })();
+    if lost.load(Ordering::SeqCst) {
+        return;
+    }
+    if state.is_stopping() {
+        let _ = pg.release_shard(&row.job, row.k, owner);
+        return;
+    }
+    let (spec, models, result) = match computed {
+        Ok(c) => c,
+        Err(e) => {
+            let _ = pg.fail_job(&row.job, &format!("{e:#}"));
+            return;
+        }
+    };
+    let started = row.created;
+    let mut merge = |parts: &[(String, String)]| merge_report(state, &spec, &models, parts, started).map_err(|e| format!("{e:#}"));
+    let text = serde_json::to_string(&result).unwrap_or_default();
+    if let Err(e) = pg.complete_shard(&row.job, row.k, owner, &text, &mut merge) {
+        tracing::error!(evaluation = row.job, "could not store a shard: {e}");
+    }
+}
+
+/// The report of an evaluation whose shards are all done: their counts summed, then the
+/// same assembly as in one process.
+fn merge_report(
+    state: &AppState,
+    spec: &EvalSpec,
+    models: &Models,
+    parts: &[(String, String)],
+    started: f64,
+) -> anyhow::Result<serde_json::Value> {
+    let ds = state.dataset(&spec.request.dataset, spec.request.split)?;
+    let plan = plan_eval(models.eval(), ds.len(), &spec.request)?;
+    let mut tallies = EvalTallies::default();
+    for (shard, result) in parts {
+        let shard: Shard = serde_json::from_str(shard)?;
+        let result: ShardResult = serde_json::from_str(result)?;
+        add_shard(&mut tallies, &shard, &result)?;
+    }
+    let elapsed = (super::store::now() - started).max(0.0);
+    let report = assemble_report(models.eval(), ds.map_size(), &spec.request, &plan, &tallies, elapsed)?;
+    Ok(serde_json::to_value(&report)?)
+}

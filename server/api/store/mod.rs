@@ -1,0 +1,230 @@
+//! Persistence behind one interface, [`Backend`], with two implementations chosen by
+//! `--database`: `sqlite://PATH` (the default, one file in the data folder: one machine)
+//! and `postgres://…` (a server every node of a deployment shares). Both hold jobs
+//! (missions, evaluations, trainings: request, status, result or report), uploaded maps,
+//! uploaded datasets and settings, and both apply numbered migrations (`migrations/`,
+//! `migrations/postgres/`) at open. With SQLite, recordings, step logs and uploaded maps are
+//! files beside the database; with PostgreSQL they are rows too (`PgBackend`), so any node
+//! serves any of them, and its jobs are claimed by workers on any machine (`api::cluster`).
+//! Every call blocks: handlers make them through `AppState::blocking`, off the async threads.
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::jobs::{JobKind, JobStatus};
+
+mod postgres;
+mod sqlite;
+
+pub use postgres::{Claimed, PgBackend, ShardRow};
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct JobRow {
+    pub id: String,
+    pub kind: JobKind,
+    pub status: JobStatus,
+    pub request: serde_json::Value,
+    pub result: Option<serde_json::Value>,
+    pub error: Option<String>,
+    pub progress: f64,
+    pub steps: i64,
+    pub created: f64,
+    pub updated: f64,
+}
+
+/// A store call that failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("{0}")]
+    Sqlite(#[from] rusqlite::Error),
+    #[error("{0}")]
+    Postgres(#[from] ::postgres::Error),
+    #[error("{0}")]
+    Data(String),
+}
+
+pub type StoreResult<T> = Result<T, StoreError>;
+
+/// Where a store keeps its rows.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum DatabaseUrl {
+    /// A SQLite file (`sqlite://PATH`).
+    Sqlite(PathBuf),
+    /// A PostgreSQL server (`postgres://…` or `postgresql://…`, libpq's URL form).
+    Postgres(String),
+}
+
+impl std::str::FromStr for DatabaseUrl {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if let Some(path) = s.strip_prefix("sqlite://") {
+            if path.is_empty() {
+                return Err("sqlite:// needs a file path (sqlite://data/mapswarm.db)".into());
+            }
+            Ok(DatabaseUrl::Sqlite(PathBuf::from(path)))
+        } else if s.starts_with("postgres://") || s.starts_with("postgresql://") {
+            Ok(DatabaseUrl::Postgres(s.to_string()))
+        } else {
+            Err(format!(
+                "'{}' is not a database URL: sqlite://PATH or postgres://USER@HOST/DB",
+                s.chars().take(80).collect::<String>()
+            ))
+        }
+    }
+}
+
+impl DatabaseUrl {
+    /// The URL without its password, for logs.
+    pub fn redacted(&self) -> String {
+        match self {
+            DatabaseUrl::Sqlite(p) => format!("sqlite://{}", p.display()),
+            DatabaseUrl::Postgres(u) => match (u.find("://"), u.rfind('@')) {
+                (Some(a), Some(b)) if b > a => {
+                    let user = &u[a + 3..b];
+                    let user = user.split(':').next().unwrap_or("");
+                    format!("{}{user}:…{}", &u[..a + 3], &u[b..])
+                }
+                _ => u.clone(),
+            },
+        }
+    }
+}
+
+/// What both backends store, the same way.
+pub trait Backend: Send + Sync {
+    fn insert_job(&self, id: &str, kind: JobKind, request: &serde_json::Value, needs: &[String]) -> StoreResult<()>;
+    fn delete_job(&self, id: &str) -> StoreResult<()>;
+    fn set_status(&self, id: &str, status: JobStatus) -> StoreResult<()>;
+    fn finish(&self, id: &str, status: JobStatus, result: Option<&serde_json::Value>, error: Option<&str>, steps: usize)
+    -> StoreResult<()>;
+    /// The step count of a mission whose step log was repaired after a crash.
+    fn set_steps(&self, id: &str, steps: usize) -> StoreResult<()>;
+    fn job(&self, id: &str) -> StoreResult<Option<JobRow>>;
+    /// Jobs of a kind, newest first.
+    fn jobs(&self, kind: JobKind, limit: usize) -> StoreResult<Vec<JobRow>>;
+    /// Jobs of a kind waiting for a worker.
+    fn queued(&self, kind: JobKind) -> StoreResult<usize>;
+    /// Finished missions, oldest first (the order recordings are evicted in).
+    fn finished_missions_oldest_first(&self) -> StoreResult<Vec<String>>;
+    /// Trainings the last process stopped (shutdown or crash) before they finished: they
+    /// are queued again, to resume from their last checkpoint.
+    fn requeue_interrupted_trainings(&self) -> StoreResult<Vec<JobRow>>;
+    /// Whether an unfinished training's request has `field` (a fixed key) equal to `value`.
+    fn unfinished_training_with(&self, field: &'static str, value: &str) -> StoreResult<bool>;
+    fn insert_dataset(&self, name: &str, summary: &serde_json::Value) -> StoreResult<()>;
+    /// Uploaded datasets, oldest first: (name, summary, created).
+    fn datasets(&self) -> StoreResult<Vec<(String, serde_json::Value, f64)>>;
+    fn has_dataset(&self, name: &str) -> bool;
+    fn delete_dataset(&self, name: &str) -> StoreResult<bool>;
+    /// Marks the jobs this process ran or queued that are unfinished as failed:
+    /// interrupted (shutdown).
+    fn interrupt_unfinished(&self) -> StoreResult<usize>;
+    fn insert_map(&self, id: &str, width: usize, height: usize, png: &[u8]) -> StoreResult<()>;
+    fn map_exists(&self, id: &str) -> StoreResult<bool>;
+    /// The PostgreSQL backend's rows beyond the common ones (steps, recordings, shards,
+    /// claims); `None` for SQLite.
+    fn shared(&self) -> Option<&PgBackend> {
+        None
+    }
+}
+
+pub fn now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
+}
+
+pub struct Store {
+    backend: Box<dyn Backend>,
+    pub dir: PathBuf,
+    /// Missions that were queued or running when a SQLite store was last closed uncleanly.
+    interrupted_missions: std::sync::Mutex<Vec<String>>,
+}
+
+impl std::ops::Deref for Store {
+    type Target = dyn Backend;
+    fn deref(&self) -> &(dyn Backend + 'static) {
+        self.backend.as_ref()
+    }
+}
+
+impl Store {
+    /// The store of a data folder: its SQLite file (`mapswarm.db`) unless `database` names
+    /// another file or a PostgreSQL server. The folder holds the files either way
+    /// (SQLite's recordings and step logs, uploads being checked, trainings, their models).
+    pub fn open(dir: &Path, database: Option<&DatabaseUrl>) -> anyhow::Result<Self> {
+        for sub in ["recordings", "steps", "maps", "datasets", "trainings", "models"] {
+            std::fs::create_dir_all(dir.join(sub))?;
+        }
+        let default = DatabaseUrl::Sqlite(dir.join("mapswarm.db"));
+        let (backend, interrupted): (Box<dyn Backend>, Vec<String>) = match database.unwrap_or(&default) {
+            DatabaseUrl::Sqlite(path) => {
+                let (b, interrupted) = sqlite::SqliteBackend::open(path)?;
+                (Box::new(b), interrupted)
+            }
+            DatabaseUrl::Postgres(url) => (Box::new(PgBackend::open(url)?), vec![]),
+        };
+        Ok(Self {
+            backend,
+            dir: dir.to_path_buf(),
+            interrupted_missions: std::sync::Mutex::new(interrupted),
+        })
+    }
+
+    /// The missions the last process left unfinished (each id once).
+    pub fn take_interrupted_missions(&self) -> Vec<String> {
+        std::mem::take(&mut *self.interrupted_missions.lock().unwrap_or_else(|p| p.into_inner()))
+    }
+
+    /// Whether an unfinished training will make a model called `name`.
+    pub fn training_makes(&self, name: &str) -> StoreResult<bool> {
+        self.unfinished_training_with("name", name)
+    }
+
+    /// Whether an unfinished training reads dataset `name`.
+    pub fn training_reads(&self, name: &str) -> StoreResult<bool> {
+        self.unfinished_training_with("dataset", name)
+    }
+
+    pub fn recording_path(&self, id: &str) -> PathBuf {
+        self.dir.join("recordings").join(format!("{id}.rrd"))
+    }
+    pub fn steps_path(&self, id: &str) -> PathBuf {
+        self.dir.join("steps").join(format!("{id}.jsonl"))
+    }
+    pub fn map_path(&self, id: &str) -> PathBuf {
+        self.dir.join("maps").join(format!("{id}.png"))
+    }
+    /// An uploaded dataset's ImageFolder tree (names are checked before they get here).
+    pub fn dataset_dir(&self, name: &str) -> PathBuf {
+        self.dir.join("datasets").join(name)
+    }
+    /// Where a training writes its model and checkpoint while it runs.
+    pub fn training_dir(&self, id: &str) -> PathBuf {
+        self.dir.join("trainings").join(id)
+    }
+    /// The models trainings made, one folder each, loaded at start.
+    pub fn trained_models_dir(&self) -> PathBuf {
+        self.dir.join("models")
+    }
+
+    /// An uploaded map's PNG: a file beside SQLite, a row in PostgreSQL.
+    pub fn map_png(&self, id: &str) -> anyhow::Result<Vec<u8>> {
+        match self.shared() {
+            Some(pg) => pg.map_png(id)?.ok_or_else(|| anyhow::anyhow!("no uploaded map '{id}'")),
+            None => Ok(std::fs::read(self.map_path(id))?),
+        }
+    }
+
+    /// Bytes of every file the store keeps beside the database (recordings, steps, maps).
+    pub fn files_bytes(&self) -> u64 {
+        ["recordings", "steps", "maps"]
+            .iter()
+            .filter_map(|sub| std::fs::read_dir(self.dir.join(sub)).ok())
+            .flat_map(|entries| entries.filter_map(|e| e.ok()?.metadata().ok()))
+            .map(|m| m.len())
+            .sum()
+    }
+}

@@ -1,0 +1,589 @@
+//! The PostgreSQL backend, shared by every node of a deployment: API nodes insert jobs and
+//! read results, workers (`mapswarm worker`, or a server's own threads) claim them with
+//! `SELECT … FOR UPDATE SKIP LOCKED` under a lease they renew (the database's clock, so
+//! machines need not agree on the time). A mission's steps and recording and an uploaded
+//! map are rows, so any node serves them; an evaluation is split into shard rows that any
+//! worker claims, the last one done merging them in the same transaction that finishes the
+//! job. Migrations are numbered (`migrations/postgres/*.sql`, table `schema_migrations`),
+//! each in one transaction under an advisory lock, so nodes starting together apply each once.
+
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use postgres::{Client, NoTls, Row};
+
+use super::{Backend, JobRow, StoreError, StoreResult, now};
+use crate::api::jobs::{INTERRUPTED, JobKind, JobStatus};
+
+const MIGRATIONS: &[(&str, &str)] = &[("shared store", include_str!("../migrations/postgres/0001_shared_store.sql"))];
+
+/// Connections one process keeps open.
+const POOL: usize = 4;
+
+const COLUMNS: &str = "id, kind, status, request, result, error, progress, steps, created, updated";
+const UNFINISHED: &str = "status IN ('queued', 'running')";
+/// The database's clock, epoch seconds.
+const DB_NOW: &str = "extract(epoch from clock_timestamp())::float8";
+
+pub struct PgBackend {
+    url: String,
+    pool: Vec<Mutex<Option<Client>>>,
+    next: AtomicUsize,
+}
+
+/// Splits an evaluation (id, request) into its shards' specs, or says why it cannot run.
+pub type PlanShards<'a> = dyn FnMut(&str, &serde_json::Value) -> Result<Vec<String>, String> + 'a;
+
+/// Merges every shard's (spec, result) into the evaluation's report, or says why not.
+pub type MergeShards<'a> = dyn FnMut(&[(String, String)]) -> Result<serde_json::Value, String> + 'a;
+
+/// A job a worker claimed.
+#[derive(Clone, Debug)]
+pub struct Claimed {
+    pub id: String,
+    pub request: serde_json::Value,
+    pub cancel: bool,
+}
+
+/// An evaluation shard a worker claimed: its spec (`eval::Shard`), its job's request.
+#[derive(Clone, Debug)]
+pub struct ShardRow {
+    pub job: String,
+    pub k: i32,
+    pub spec: String,
+    pub request: serde_json::Value,
+    /// When the evaluation was submitted (its report's elapsed time counts from there).
+    pub created: f64,
+}
+
+fn parse<T: std::str::FromStr<Err = String>>(text: &str) -> StoreResult<T> {
+    text.parse().map_err(StoreError::Data)
+}
+
+fn row_to_job(r: &Row) -> StoreResult<JobRow> {
+    let request: String = r.get(3);
+    let result: Option<String> = r.get(4);
+    Ok(JobRow {
+        id: r.get(0),
+        kind: parse(r.get::<_, &str>(1))?,
+        status: parse(r.get::<_, &str>(2))?,
+        request: serde_json::from_str(&request).unwrap_or(serde_json::Value::Null),
+        result: result.and_then(|s| serde_json::from_str(&s).ok()),
+        error: r.get(5),
+        progress: r.get(6),
+        steps: r.get(7),
+        created: r.get(8),
+        updated: r.get(9),
+    })
+}
+
+fn json(text: String) -> serde_json::Value {
+    serde_json::from_str(&text).unwrap_or(serde_json::Value::Null)
+}
+
+/// Applies the migrations a database has not had; refuses one newer than this binary.
+pub fn migrate(client: &mut Client) -> anyhow::Result<usize> {
+    let mut tx = client.transaction()?;
+    // One node at a time, whoever starts first.
+    tx.execute("SELECT pg_advisory_xact_lock(7042601)", &[])?;
+    tx.batch_execute("SET LOCAL client_min_messages = warning")?;
+    tx.batch_execute(
+        "CREATE TABLE IF NOT EXISTS schema_migrations (version INTEGER PRIMARY KEY, name TEXT NOT NULL, applied DOUBLE PRECISION NOT NULL)",
+    )?;
+    let version: i32 = tx.query_one("SELECT coalesce(max(version), 0) FROM schema_migrations", &[])?.get(0);
+    let version = version.max(0) as usize;
+    anyhow::ensure!(
+        version <= MIGRATIONS.len(),
+        "the database is at schema version {version}, newer than this mapswarm ({}): upgrade mapswarm",
+        MIGRATIONS.len()
+    );
+    for (k, (name, sql)) in MIGRATIONS.iter().enumerate().skip(version) {
+        tx.batch_execute(sql)
+            .map_err(|e| anyhow::anyhow!("migration {} ({name}): {e}", k + 1))?;
+        tx.execute(
+            "INSERT INTO schema_migrations(version, name, applied) VALUES ($1, $2, $3)",
+            &[&((k + 1) as i32), name, &now()],
+        )?;
+        tracing::info!("database migrated to schema version {} ({name})", k + 1);
+    }
+    tx.commit()?;
+    Ok(MIGRATIONS.len())
+}
+
+impl PgBackend {
+    /// Connects, migrates, and queues again the trainings the last API process left (they
+    /// run on an API node, from its data folder).
+    pub fn open(url: &str) -> anyhow::Result<Self> {
+        let mut client = Client::connect(url, NoTls)?;
+        migrate(&mut client)?;
+        client.execute(
+            &format!("UPDATE jobs SET status='failed', error=$2, updated=$1 WHERE kind = 'training' AND {UNFINISHED}"),
+            &[&now(), &INTERRUPTED],
+        )?;
+        let pool = std::iter::once(Mutex::new(Some(client)))
+            .chain((1..POOL).map(|_| Mutex::new(None)))
+            .collect();
+        Ok(Self {
+            url: url.to_string(),
+            pool,
+            next: AtomicUsize::new(0),
+        })
+    }
+
+    /// Runs `f` on a free connection of the pool (opened again if it was lost).
+    fn with<R>(&self, f: impl FnOnce(&mut Client) -> Result<R, postgres::Error>) -> StoreResult<R> {
+        let start = self.next.fetch_add(1, Ordering::Relaxed);
+        let slot = (0..POOL)
+            .find_map(|k| self.pool[(start + k) % POOL].try_lock().ok())
+            .unwrap_or_else(|| self.pool[start % POOL].lock().unwrap_or_else(|p| p.into_inner()));
+        let mut slot = slot;
+        if slot.as_ref().is_none_or(|c| c.is_closed()) {
+            *slot = Some(Client::connect(&self.url, NoTls)?);
+        }
+        let client = slot.as_mut().expect("connected above");
+        let out = f(client);
+        if client.is_closed() {
+            *slot = None;
+        }
+        Ok(out?)
+    }
+
+    /// The oldest mission this worker can run (it holds every model it needs) that is
+    /// queued or whose worker's lease ran out, now leased to `owner` for `lease_s`.
+    pub fn claim_mission(&self, owner: &str, models: &[String], lease_s: f64) -> StoreResult<Option<Claimed>> {
+        let sql = format!(
+            "UPDATE jobs SET status='running', lease_owner=$1, lease_until={DB_NOW} + $2, updated=$4
+             WHERE id = (SELECT id FROM jobs WHERE kind='mission' AND needs <@ $3
+                           AND (status='queued' OR (status='running' AND lease_until < {DB_NOW}))
+                         ORDER BY created LIMIT 1 FOR UPDATE SKIP LOCKED)
+             RETURNING id, request, cancel"
+        );
+        let row = self.with(|c| c.query_opt(&sql, &[&owner, &lease_s, &models, &now()]))?;
+        Ok(row.map(|r| Claimed {
+            id: r.get(0),
+            request: json(r.get(1)),
+            cancel: r.get(2),
+        }))
+    }
+
+    /// Renews a mission's lease and stores its progress; `None` when `owner` lost it (the
+    /// job was taken over, deleted or cancelled while queued), else whether it is cancelled.
+    pub fn heartbeat_job(&self, id: &str, owner: &str, lease_s: f64, progress: f64, steps: usize) -> StoreResult<Option<bool>> {
+        let sql = format!(
+            "UPDATE jobs SET lease_until={DB_NOW} + $3, progress=$4, steps=$5, updated=$6
+             WHERE id=$1 AND lease_owner=$2 AND status='running' RETURNING cancel"
+        );
+        let row = self.with(|c| c.query_opt(&sql, &[&id, &owner, &lease_s, &progress, &(steps as i64), &now()]))?;
+        Ok(row.map(|r| r.get(0)))
+    }
+
+    /// Ends a job `owner` holds; false when it no longer held it (nothing is written).
+    pub fn finish_owned(
+        &self,
+        id: &str,
+        owner: &str,
+        status: JobStatus,
+        result: Option<&serde_json::Value>,
+        error: Option<&str>,
+        steps: usize,
+    ) -> StoreResult<bool> {
+        let result = result.map(|r| r.to_string());
+        let n = self.with(|c| {
+            c.execute(
+                "UPDATE jobs SET status=$3, result=$4, error=$5, steps=$6, lease_owner=NULL, lease_until=NULL,
+                     progress=CASE WHEN $3='done' THEN 1 ELSE progress END, updated=$7
+                 WHERE id=$1 AND lease_owner=$2 AND status='running'",
+                &[&id, &owner, &status.as_str(), &result, &error, &(steps as i64), &now()],
+            )
+        })?;
+        Ok(n == 1)
+    }
+
+    /// Gives a job back to the queue (its worker is stopping): another worker runs it again.
+    pub fn release_job(&self, id: &str, owner: &str) -> StoreResult<()> {
+        self.with(|c| {
+            c.execute(
+                "UPDATE jobs SET status='queued', lease_owner=NULL, lease_until=NULL, updated=$3 WHERE id=$1 AND lease_owner=$2 AND status='running'",
+                &[&id, &owner, &now()],
+            )
+        })?;
+        Ok(())
+    }
+
+    /// Asks a job to stop. A queued one ends `cancelled` at once; so does a running
+    /// evaluation (its shards are dropped: there is nothing partial to keep); a running
+    /// mission stops at its worker's next heartbeat. The status now, or `None` if finished.
+    pub fn cancel(&self, id: &str) -> StoreResult<Option<JobStatus>> {
+        let row = self.with(|c| {
+            let mut tx = c.transaction()?;
+            let row = tx.query_opt(
+                &format!(
+                    "UPDATE jobs SET cancel=true, updated=$2,
+                         status=CASE WHEN status='queued' OR kind='evaluation' THEN 'cancelled' ELSE status END,
+                         lease_owner=CASE WHEN kind='evaluation' THEN NULL ELSE lease_owner END
+                     WHERE id=$1 AND {UNFINISHED} RETURNING status"
+                ),
+                &[&id, &now()],
+            )?;
+            tx.execute("DELETE FROM shards WHERE job=$1 AND status <> 'done'", &[&id])?;
+            tx.commit()?;
+            Ok(row)
+        })?;
+        row.map(|r| parse(r.get::<_, &str>(0))).transpose()
+    }
+
+    /// Appends a mission's step line (a step written twice, by a worker that took over a
+    /// lost one, is the same line: the mission is deterministic).
+    pub fn add_step(&self, id: &str, t: usize, line: &str) -> StoreResult<()> {
+        self.with(|c| {
+            c.execute(
+                "WITH added AS (INSERT INTO steps(job, t, line) VALUES ($1, $2, $3) ON CONFLICT DO NOTHING)
+                 UPDATE jobs SET steps = greatest(steps, $2::bigint + 1) WHERE id = $1",
+                &[&id, &(t as i32), &line],
+            )
+        })?;
+        Ok(())
+    }
+
+    /// A mission's step lines from step `from` on, at most `limit`, in order.
+    pub fn steps_from(&self, id: &str, from: usize, limit: usize) -> StoreResult<Vec<String>> {
+        let rows = self.with(|c| {
+            c.query(
+                "SELECT line FROM steps WHERE job=$1 AND t >= $2 ORDER BY t LIMIT $3",
+                &[&id, &(from as i32), &(limit as i64)],
+            )
+        })?;
+        Ok(rows.into_iter().map(|r| r.get(0)).collect())
+    }
+
+    pub fn put_recording(&self, id: &str, rrd: &[u8]) -> StoreResult<()> {
+        self.with(|c| {
+            c.execute(
+                "INSERT INTO recordings(job, rrd) VALUES ($1, $2) ON CONFLICT (job) DO UPDATE SET rrd = EXCLUDED.rrd",
+                &[&id, &rrd],
+            )
+        })?;
+        Ok(())
+    }
+
+    pub fn recording(&self, id: &str) -> StoreResult<Option<Vec<u8>>> {
+        let row = self.with(|c| c.query_opt("SELECT rrd FROM recordings WHERE job=$1", &[&id]))?;
+        Ok(row.map(|r| r.get(0)))
+    }
+
+    pub fn map_png(&self, id: &str) -> StoreResult<Option<Vec<u8>>> {
+        let row = self.with(|c| c.query_opt("SELECT png FROM maps WHERE id=$1", &[&id]))?;
+        Ok(row.map(|r| r.get(0)))
+    }
+
+    /// Bytes of recordings and step logs the database holds.
+    pub fn mission_bytes(&self) -> StoreResult<(i64, i64)> {
+        let row = self.with(|c| {
+            c.query_one(
+                "SELECT (SELECT coalesce(sum(octet_length(rrd)), 0)::bigint FROM recordings),
+                        (SELECT coalesce(sum(octet_length(line)), 0)::bigint FROM steps)",
+                &[],
+            )
+        })?;
+        Ok((row.get(0), row.get(1)))
+    }
+
+    /// Drops a finished mission's recording and step log (disk quota).
+    pub fn evict_mission(&self, id: &str) -> StoreResult<()> {
+        self.with(|c| {
+            let mut tx = c.transaction()?;
+            tx.execute("DELETE FROM recordings WHERE job=$1", &[&id])?;
+            tx.execute("DELETE FROM steps WHERE job=$1", &[&id])?;
+            tx.commit()
+        })?;
+        Ok(())
+    }
+
+    /// Takes the oldest queued evaluation this worker can run and splits it: `plan` gets
+    /// its request and answers its shards' specs (or why it cannot run), stored in the
+    /// same transaction as the job's move to running. Whether there was one.
+    pub fn plan_evaluation(&self, models: &[String], plan: &mut PlanShards) -> StoreResult<bool> {
+        self.with(|c| {
+            let mut tx = c.transaction()?;
+            let Some(row) = tx.query_opt(
+                "SELECT id, request FROM jobs WHERE kind='evaluation' AND status='queued' AND NOT cancel AND needs <@ $1
+                 ORDER BY created LIMIT 1 FOR UPDATE SKIP LOCKED",
+                &[&models],
+            )?
+            else {
+                return Ok(false);
+            };
+            let id: String = row.get(0);
+            match plan(&id, &json(row.get(1))) {
+                Ok(specs) => {
+                    for (k, spec) in specs.iter().enumerate() {
+                        tx.execute("INSERT INTO shards(job, k, spec) VALUES ($1, $2, $3)", &[&id, &(k as i32), spec])?;
+                    }
+                    tx.execute(
+                        "UPDATE jobs SET status='running', shards=$2, shards_done=0, updated=$3 WHERE id=$1",
+                        &[&id, &(specs.len() as i32), &now()],
+                    )?;
+                }
+                Err(error) => {
+                    tx.execute(
+                        "UPDATE jobs SET status='failed', error=$2, updated=$3 WHERE id=$1",
+                        &[&id, &error, &now()],
+                    )?;
+                }
+            }
+            tx.commit()?;
+            Ok(true)
+        })
+    }
+
+    /// The first shard this worker can run that is queued or whose lease ran out, leased
+    /// to `owner`.
+    pub fn claim_shard(&self, owner: &str, models: &[String], lease_s: f64) -> StoreResult<Option<ShardRow>> {
+        let sql = format!(
+            "UPDATE shards s SET status='running', lease_owner=$1, lease_until={DB_NOW} + $2, attempts=s.attempts + 1
+             FROM jobs j
+             WHERE j.id = s.job AND (s.job, s.k) = (
+                 SELECT s2.job, s2.k FROM shards s2 JOIN jobs j2 ON j2.id = s2.job
+                 WHERE j2.status='running' AND NOT j2.cancel AND j2.needs <@ $3
+                   AND (s2.status='queued' OR (s2.status='running' AND s2.lease_until < {DB_NOW}))
+                 ORDER BY j2.created, s2.k LIMIT 1 FOR UPDATE OF s2 SKIP LOCKED)
+             RETURNING s.job, s.k, s.spec, j.request, j.created"
+        );
+        let row = self.with(|c| c.query_opt(&sql, &[&owner, &lease_s, &models]))?;
+        Ok(row.map(|r| ShardRow {
+            job: r.get(0),
+            k: r.get(1),
+            spec: r.get(2),
+            request: json(r.get(3)),
+            created: r.get(4),
+        }))
+    }
+
+    /// Renews a shard's lease; false when `owner` lost it (taken over, or the evaluation
+    /// was cancelled or deleted).
+    pub fn heartbeat_shard(&self, job: &str, k: i32, owner: &str, lease_s: f64) -> StoreResult<bool> {
+        let sql = format!("UPDATE shards SET lease_until={DB_NOW} + $4 WHERE job=$1 AND k=$2 AND lease_owner=$3 AND status='running'");
+        Ok(self.with(|c| c.execute(&sql, &[&job, &k, &owner, &lease_s]))? == 1)
+    }
+
+    pub fn release_shard(&self, job: &str, k: i32, owner: &str) -> StoreResult<()> {
+        self.with(|c| {
+            c.execute(
+                "UPDATE shards SET status='queued', lease_owner=NULL, lease_until=NULL WHERE job=$1 AND k=$2 AND lease_owner=$3 AND status='running'",
+                &[&job, &k, &owner],
+            )
+        })?;
+        Ok(())
+    }
+
+    /// Stores a shard's result. If it was the evaluation's last, `merge` gets every
+    /// shard's (spec, result) in order and the job ends with what it answers, in the same
+    /// transaction. False when `owner` had lost the shard (nothing is written).
+    pub fn complete_shard(&self, job: &str, k: i32, owner: &str, result: &str, merge: &mut MergeShards) -> StoreResult<bool> {
+        self.with(|c| {
+            let mut tx = c.transaction()?;
+            // The job's row first: shards finishing together merge one after the other.
+            let Some(row) = tx.query_opt("SELECT shards FROM jobs WHERE id=$1 AND status='running' FOR UPDATE", &[&job])? else {
+                return Ok(false);
+            };
+            let total: i32 = row.get(0);
+            let n = tx.execute(
+                "UPDATE shards SET status='done', result=$4, lease_owner=NULL, lease_until=NULL
+                 WHERE job=$1 AND k=$2 AND lease_owner=$3 AND status='running'",
+                &[&job, &k, &owner, &result],
+            )?;
+            if n == 0 {
+                return Ok(false);
+            }
+            let done: i32 = tx
+                .query_one(
+                    "UPDATE jobs SET shards_done = shards_done + 1, progress = (shards_done + 1)::float8 / greatest(shards, 1), updated=$2
+                     WHERE id=$1 RETURNING shards_done",
+                    &[&job, &now()],
+                )?
+                .get(0);
+            if done >= total {
+                let parts: Vec<(String, String)> = tx
+                    .query("SELECT spec, result FROM shards WHERE job=$1 ORDER BY k", &[&job])?
+                    .into_iter()
+                    .map(|r| (r.get(0), r.get::<_, Option<String>>(1).unwrap_or_default()))
+                    .collect();
+                let (status, result, error) = match merge(&parts) {
+                    Ok(report) => (JobStatus::Done, Some(report.to_string()), None),
+                    Err(e) => (JobStatus::Failed, None, Some(e)),
+                };
+                tx.execute(
+                    "UPDATE jobs SET status=$2, result=$3, error=$4, progress=CASE WHEN $2='done' THEN 1 ELSE progress END, updated=$5 WHERE id=$1",
+                    &[&job, &status.as_str(), &result, &error, &now()],
+                )?;
+                tx.execute("DELETE FROM shards WHERE job=$1", &[&job])?;
+            }
+            tx.commit()?;
+            Ok(true)
+        })
+    }
+
+    /// Ends an evaluation whose shard failed for good (not a lost lease: an error).
+    pub fn fail_job(&self, id: &str, error: &str) -> StoreResult<()> {
+        self.with(|c| {
+            let mut tx = c.transaction()?;
+            tx.execute(
+                &format!("UPDATE jobs SET status='failed', error=$2, updated=$3 WHERE id=$1 AND {UNFINISHED}"),
+                &[&id, &error, &now()],
+            )?;
+            tx.execute("DELETE FROM shards WHERE job=$1", &[&id])?;
+            tx.commit()
+        })?;
+        Ok(())
+    }
+}
+
+impl Backend for PgBackend {
+    fn insert_job(&self, id: &str, kind: JobKind, request: &serde_json::Value, needs: &[String]) -> StoreResult<()> {
+        let t = now();
+        self.with(|c| {
+            c.execute(
+                "INSERT INTO jobs(id, kind, status, request, created, updated, needs) VALUES ($1, $2, 'queued', $3, $4, $4, $5)",
+                &[&id, &kind.as_str(), &request.to_string(), &t, &needs],
+            )
+        })?;
+        Ok(())
+    }
+
+    fn delete_job(&self, id: &str) -> StoreResult<()> {
+        self.with(|c| c.execute("DELETE FROM jobs WHERE id = $1", &[&id]))?;
+        Ok(())
+    }
+
+    fn set_status(&self, id: &str, status: JobStatus) -> StoreResult<()> {
+        self.with(|c| {
+            c.execute(
+                "UPDATE jobs SET status=$2, updated=$3 WHERE id=$1",
+                &[&id, &status.as_str(), &now()],
+            )
+        })?;
+        Ok(())
+    }
+
+    fn finish(
+        &self,
+        id: &str,
+        status: JobStatus,
+        result: Option<&serde_json::Value>,
+        error: Option<&str>,
+        steps: usize,
+    ) -> StoreResult<()> {
+        let result = result.map(|r| r.to_string());
+        self.with(|c| {
+            c.execute(
+                "UPDATE jobs SET status=$2, result=$3, error=$4, steps=$5, progress=CASE WHEN $2='done' THEN 1 ELSE progress END, updated=$6 WHERE id=$1",
+                &[&id, &status.as_str(), &result, &error, &(steps as i64), &now()],
+            )
+        })?;
+        Ok(())
+    }
+
+    fn set_steps(&self, id: &str, steps: usize) -> StoreResult<()> {
+        self.with(|c| c.execute("UPDATE jobs SET steps=$2 WHERE id=$1", &[&id, &(steps as i64)]))?;
+        Ok(())
+    }
+
+    fn job(&self, id: &str) -> StoreResult<Option<JobRow>> {
+        let row = self.with(|c| c.query_opt(&format!("SELECT {COLUMNS} FROM jobs WHERE id = $1"), &[&id]))?;
+        row.as_ref().map(row_to_job).transpose()
+    }
+
+    fn jobs(&self, kind: JobKind, limit: usize) -> StoreResult<Vec<JobRow>> {
+        let rows = self.with(|c| {
+            c.query(
+                &format!("SELECT {COLUMNS} FROM jobs WHERE kind = $1 ORDER BY created DESC LIMIT $2"),
+                &[&kind.as_str(), &(limit as i64)],
+            )
+        })?;
+        rows.iter().map(row_to_job).collect()
+    }
+
+    fn queued(&self, kind: JobKind) -> StoreResult<usize> {
+        let row = self.with(|c| c.query_one("SELECT count(*) FROM jobs WHERE kind = $1 AND status = 'queued'", &[&kind.as_str()]))?;
+        Ok(row.get::<_, i64>(0) as usize)
+    }
+
+    fn finished_missions_oldest_first(&self) -> StoreResult<Vec<String>> {
+        let rows = self.with(|c| {
+            c.query(
+                &format!("SELECT id FROM jobs WHERE kind = 'mission' AND NOT {UNFINISHED} ORDER BY created ASC"),
+                &[],
+            )
+        })?;
+        Ok(rows.into_iter().map(|r| r.get(0)).collect())
+    }
+
+    fn requeue_interrupted_trainings(&self) -> StoreResult<Vec<JobRow>> {
+        let rows = self.with(|c| {
+            c.query(
+                &format!(
+                    "UPDATE jobs SET status='queued', error=NULL, updated=$2
+                     WHERE kind = 'training' AND status = 'failed' AND error = $1 RETURNING {COLUMNS}"
+                ),
+                &[&INTERRUPTED, &now()],
+            )
+        })?;
+        let mut jobs: Vec<JobRow> = rows.iter().map(row_to_job).collect::<StoreResult<_>>()?;
+        jobs.sort_by(|a, b| a.created.total_cmp(&b.created));
+        Ok(jobs)
+    }
+
+    fn unfinished_training_with(&self, field: &'static str, value: &str) -> StoreResult<bool> {
+        let sql = format!("SELECT 1 FROM jobs WHERE kind = 'training' AND {UNFINISHED} AND (request::jsonb)->>'{field}' = $1");
+        Ok(self.with(|c| c.query_opt(&sql, &[&value]))?.is_some())
+    }
+
+    fn insert_dataset(&self, name: &str, summary: &serde_json::Value) -> StoreResult<()> {
+        self.with(|c| {
+            c.execute(
+                "INSERT INTO datasets(name, summary, created) VALUES ($1, $2, $3)",
+                &[&name, &summary.to_string(), &now()],
+            )
+        })?;
+        Ok(())
+    }
+
+    fn datasets(&self) -> StoreResult<Vec<(String, serde_json::Value, f64)>> {
+        let rows = self.with(|c| c.query("SELECT name, summary, created FROM datasets ORDER BY created ASC", &[]))?;
+        Ok(rows.into_iter().map(|r| (r.get(0), json(r.get(1)), r.get(2))).collect())
+    }
+
+    fn has_dataset(&self, name: &str) -> bool {
+        self.with(|c| c.query_opt("SELECT 1 FROM datasets WHERE name = $1", &[&name]))
+            .ok()
+            .flatten()
+            .is_some()
+    }
+
+    fn delete_dataset(&self, name: &str) -> StoreResult<bool> {
+        Ok(self.with(|c| c.execute("DELETE FROM datasets WHERE name = $1", &[&name]))? > 0)
+    }
+
+    /// Nothing: other nodes' jobs are theirs, and this one's were ended one by one.
+    fn interrupt_unfinished(&self) -> StoreResult<usize> {
+        Ok(0)
+    }
+
+    fn insert_map(&self, id: &str, width: usize, height: usize, png: &[u8]) -> StoreResult<()> {
+        self.with(|c| {
+            c.execute(
+                "INSERT INTO maps(id, width, height, bytes, created, png) VALUES ($1, $2, $3, $4, $5, $6)",
+                &[&id, &(width as i32), &(height as i32), &(png.len() as i64), &now(), &png],
+            )
+        })?;
+        Ok(())
+    }
+
+    fn map_exists(&self, id: &str) -> StoreResult<bool> {
+        Ok(self.with(|c| c.query_opt("SELECT 1 FROM maps WHERE id = $1", &[&id]))?.is_some())
+    }
+
+    fn shared(&self) -> Option<&PgBackend> {
+        Some(self)
+    }
+}

@@ -1,0 +1,322 @@
+//! Past one machine: API nodes and `mapswarm worker`s as real processes sharing a real
+//! PostgreSQL server (a throw-away cluster, `common::postgres`). An evaluation sharded over
+//! two workers — one killed with -9 in the middle of a shard — gives the report one process
+//! computes; a mission run by a worker streams over SSE from an API node that did not
+//! start it; after a restart of everything, every finished result is still served.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::postgres::Postgres;
+use common::{ServeProcess, agent, call, get_url, post_url, sse_events, wait_until};
+use serde_json::json;
+
+/// One scale-out test at a time: each runs its own processes on the two cores.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Short leases, so a killed worker's shard is taken over within seconds.
+const LEASE: &str = "2";
+
+fn cluster_args<'a>(url: &'a str, shard_maps: &'a str) -> Vec<&'a str> {
+    vec!["--database", url, "--lease-s", LEASE, "--shard-maps", shard_maps]
+}
+
+/// An API node that runs nothing itself.
+fn api_node(data: &Path, url: &str, shard_maps: &str) -> ServeProcess {
+    let mut args = cluster_args(url, shard_maps);
+    args.extend(["--workers", "0", "--no-rerun-live"]);
+    ServeProcess::start(data, &args)
+}
+
+struct Worker {
+    child: Child,
+    args: Vec<String>,
+}
+
+impl Worker {
+    fn start(data: &Path, url: &str, shard_maps: &str) -> Self {
+        let mut args: Vec<String> = ["worker", "--threads", "1", "--data"].iter().map(|s| s.to_string()).collect();
+        args.push(data.display().to_string());
+        args.extend(cluster_args(url, shard_maps).into_iter().map(String::from));
+        let child = Self::spawn(&args);
+        Self { child, args }
+    }
+
+    fn spawn(args: &[String]) -> Child {
+        Command::new(env!("CARGO_BIN_EXE_mapswarm"))
+            .args(args)
+            .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
+            .stdout(Stdio::null())
+            .stderr(common::process_log())
+            .spawn()
+            .unwrap()
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    fn kill9(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// SIGTERM: it gives its work back and exits 0 within seconds.
+    fn sigterm(&mut self) {
+        unsafe {
+            libc::kill(self.child.id() as i32, libc::SIGTERM);
+        }
+        let start = Instant::now();
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                assert!(status.success(), "worker exit status {status}");
+                return;
+            }
+            assert!(start.elapsed() < Duration::from_secs(10), "worker still running 10 s after SIGTERM");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    fn restart(&mut self) {
+        self.child = Self::spawn(&self.args);
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        self.kill9();
+    }
+}
+
+/// The same evaluation in this process, with the library (`eval::run_eval`).
+fn in_process_report(req: &serde_json::Value) -> serde_json::Value {
+    use burn::prelude::Device;
+    use mapswarm::eval::{EvalControl, EvalRequest, Experiment, run_eval};
+    use mapswarm::world::{MnistDataset, Split};
+    let device = Device::flex();
+    let models = mapswarm::assets::models_dir();
+    let model = mapswarm::brain::load_model(&models.join("mnist-star4"), &device).unwrap();
+    let central = mapswarm::brain::load_model(&models.join("mnist-central"), &device).unwrap();
+    let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
+    let r = EvalRequest {
+        experiment: Experiment::Accuracy,
+        samples: req["samples"].as_u64().map(|n| n as usize),
+        ..EvalRequest::accuracy(
+            "mnist",
+            Split::Test,
+            serde_json::from_value(req["robots"].clone()).unwrap(),
+            req["horizon"].as_u64().unwrap() as usize,
+            serde_json::from_value(req["seeds"].clone()).unwrap(),
+        )
+    };
+    let ctl = EvalControl {
+        progress: &|_| {},
+        cancel: &|| false,
+    };
+    serde_json::to_value(run_eval(&model, &[], Some(&central), &ds, &r, &ctl).unwrap()).unwrap()
+}
+
+/// What must be equal bit for bit between two reports: everything but the clock.
+fn results(report: &serde_json::Value) -> serde_json::Value {
+    let mut r = report.clone();
+    for timing in ["elapsed_s", "robot_steps_per_s", "created_unix"] {
+        r.as_object_mut().unwrap().remove(timing);
+    }
+    r
+}
+
+/// The shards running now, with their owners (`host-PID-…`).
+fn running_shards(db: &mut postgres::Client) -> Vec<String> {
+    db.query("SELECT lease_owner FROM shards WHERE status = 'running'", &[])
+        .unwrap()
+        .into_iter()
+        .map(|r| r.get(0))
+        .collect()
+}
+
+#[test]
+fn an_evaluation_over_two_workers_one_killed_mid_shard_gives_the_in_process_report() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let pg = Postgres::start();
+    let url = pg.database("evaluation");
+    let (api_data, w1_data, w2_data) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    let api = api_node(api_data.path(), &url, "50");
+    let mut w1 = Worker::start(w1_data.path(), &url, "50");
+    let mut w2 = Worker::start(w2_data.path(), &url, "50");
+
+    let req = json!({"model": "mnist-star4", "experiment": "accuracy", "robots": [5, 20], "horizon": 12,
+                     "seeds": [0, 1], "samples": 400, "central": "mnist-central"});
+    let (code, accepted) = post_url(&api.url("/api/evaluations"), &req);
+    assert_eq!(code, 202, "{accepted}");
+    let job = api.url(&format!("/api/evaluations/{}", accepted["id"].as_str().unwrap()));
+
+    // Kill worker 1 with -9 while it holds a shard.
+    let mut db = postgres::Client::connect(&url, postgres::NoTls).unwrap();
+    let mine = format!("-{}-", w1.pid());
+    let start = Instant::now();
+    while !running_shards(&mut db).iter().any(|owner| owner.contains(&mine)) {
+        assert!(start.elapsed() < Duration::from_secs(60), "worker 1 never ran a shard");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    w1.kill9();
+    assert!(
+        running_shards(&mut db).iter().any(|owner| owner.contains(&mine)),
+        "the killed worker's shard is left running, its lease to run out"
+    );
+
+    let done = wait_until(&job, Duration::from_secs(240), |v| {
+        v["status"] != "queued" && v["status"] != "running"
+    });
+    assert_eq!(done["status"], "done", "{done}");
+    let report = &done["report"];
+    let taken_over: i64 = db.query_one("SELECT count(*) FROM shards", &[]).map(|r| r.get(0)).unwrap();
+    assert_eq!(taken_over, 0, "a finished evaluation's shards are merged and dropped");
+    assert_eq!(
+        results(report),
+        results(&in_process_report(&req)),
+        "the merged report is the in-process one"
+    );
+    assert_eq!(report["rows"].as_array().unwrap().len(), 2);
+    assert!(report["centralized"]["accuracy"].as_f64().unwrap() > 90.0, "{report}");
+    w2.sigterm();
+}
+
+#[test]
+fn a_mission_streams_from_another_api_node_and_everything_survives_a_restart() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let mut pg = Postgres::start();
+    let url = pg.database("missions");
+    let (a_data, b_data, w_data) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    let mut a = api_node(a_data.path(), &url, "100");
+    let mut b = api_node(b_data.path(), &url, "100");
+
+    // Queued on A before any worker runs: then B's stream is open while it runs.
+    let (code, accepted) = post_url(
+        &a.url("/api/missions"),
+        &json!({"model": "mnist-star4", "robots": 80, "horizon": 120, "seed": 3, "index": 7}),
+    );
+    assert_eq!(code, 202, "{accepted}");
+    let id = accepted["id"].as_str().unwrap().to_string();
+    let mut w = Worker::start(w_data.path(), &url, "100");
+    let events_url = b.url(&format!("/api/missions/{id}/events"));
+    let live = std::thread::spawn(move || {
+        let r = agent().get(&events_url).call().unwrap();
+        let mut reader = std::io::BufReader::new(r.into_reader());
+        let mut text = String::new();
+        std::io::Read::read_to_string(&mut reader, &mut text).unwrap();
+        text
+    });
+    let text = live.join().unwrap();
+    let events = sse_events(&text);
+    let steps: Vec<_> = events.iter().filter(|(e, _)| e == "step").collect();
+    assert_eq!(steps.len(), 120, "every step, from the node that did not start the mission");
+    let (last, end) = events.last().unwrap();
+    assert_eq!(last, "end");
+    let end: serde_json::Value = serde_json::from_str(end).unwrap();
+    assert_eq!(end["status"], "done", "{end}");
+    let on_a = get_url(&a.url(&format!("/api/missions/{id}")));
+    assert_eq!(on_a["status"], "done");
+    assert_eq!(on_a["steps"], 120);
+
+    // An evaluation finished too, then everything stops and starts again.
+    let req = json!({"model": "mnist-star4", "experiment": "accuracy", "robots": [4], "horizon": 6, "seeds": [0], "samples": 150});
+    let (code, e) = post_url(&b.url("/api/evaluations"), &req);
+    assert_eq!(code, 202, "{e}");
+    let eval_url = format!("/api/evaluations/{}", e["id"].as_str().unwrap());
+    let evaluated = wait_until(&b.url(&eval_url), Duration::from_secs(120), |v| v["status"] == "done");
+    let recording = |s: &ServeProcess| {
+        let r = agent().get(&s.url(&format!("/api/missions/{id}/recording.rrd"))).call().unwrap();
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut r.into_reader(), &mut bytes).unwrap();
+        bytes
+    };
+    let rrd = recording(&b);
+    let file = tempfile::NamedTempFile::new().unwrap();
+    std::fs::write(file.path(), &rrd).unwrap();
+    let summary = mapswarm::record::read_rrd(file.path()).unwrap();
+    assert_eq!(summary.steps.len(), 120, "a recording Rerun's reader decodes, every step in it");
+
+    w.sigterm();
+    a.sigterm(Duration::from_secs(15));
+    b.sigterm(Duration::from_secs(15));
+    pg.stop();
+    pg.run();
+    a.restart();
+    w.restart();
+    let replay = call(agent().get(&a.url(&format!("/api/missions/{id}/events"))), None).1;
+    assert_eq!(sse_events(&replay), events, "the replay after a restart is the live stream");
+    assert_eq!(recording(&a), rrd, "the recording, from the other node, after a restart");
+    let again = get_url(&a.url(&eval_url));
+    assert_eq!(again["report"], evaluated["report"]);
+    let listed = get_url(&a.url("/api/missions"));
+    assert!(listed.to_string().contains(&id));
+}
+
+/// A service's `command:` in compose.yaml (written as a JSON array, which is YAML too).
+fn compose_command(service: &str) -> Vec<String> {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/compose.yaml")).unwrap();
+    let mut lines = text.lines().skip_while(|l| *l != format!("  {service}:")).skip(1);
+    let line = lines
+        .find(|l| l.trim_start().starts_with("command:") || !l.starts_with("    "))
+        .filter(|l| l.trim_start().starts_with("command:"))
+        .unwrap_or_else(|| panic!("no command for service {service}"));
+    serde_json::from_str(line.trim_start().trim_start_matches("command:").trim()).expect("command as a JSON array")
+}
+
+#[test]
+fn the_compose_files_api_node_and_worker_commands_run_a_mission_together() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let pg = Postgres::start();
+    let url = pg.database("compose");
+    let (api_data, worker_data) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let port = common::free_port();
+    let api_cmd = compose_command("api");
+    let worker_cmd = compose_command("worker");
+    assert_eq!(api_cmd[..2], ["mapswarm", "serve"]);
+    assert!(api_cmd.windows(2).any(|w| w == ["--workers", "0"]), "the API node runs no jobs");
+    assert_eq!(worker_cmd[..2], ["mapswarm", "worker"]);
+    // The commands as written; the volumes are temp dirs here, the port a free loopback one.
+    let swap = |args: &[String], data: &Path| -> Vec<String> {
+        args[1..]
+            .iter()
+            .map(|a| match a.as_str() {
+                "/data" | "/home/mapswarm/scratch" => data.display().to_string(),
+                "0.0.0.0:8080" => format!("127.0.0.1:{port}"),
+                _ => a.clone(),
+            })
+            .collect()
+    };
+    let spawn = |args: Vec<String>| {
+        Command::new(env!("CARGO_BIN_EXE_mapswarm"))
+            .args(args)
+            .env("MAPSWARM_DATABASE", &url)
+            .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
+            .stdout(Stdio::null())
+            .stderr(common::process_log())
+            .spawn()
+            .unwrap()
+    };
+    let mut api = spawn(swap(&api_cmd, api_data.path()));
+    let mut worker = spawn(swap(&worker_cmd, worker_data.path()));
+    let base = format!("http://127.0.0.1:{port}");
+    common::wait_health(&base);
+    let (code, accepted) = post_url(&format!("{base}/api/missions"), &json!({"robots": 10, "horizon": 8}));
+    assert_eq!(code, 202, "{accepted}");
+    let job = format!("{base}/api/missions/{}", accepted["id"].as_str().unwrap());
+    let done = wait_until(&job, Duration::from_secs(60), |v| v["status"] == "done");
+    assert_eq!(done["steps"], 8);
+    let _ = api.kill();
+    let _ = worker.kill();
+    let _ = (api.wait(), worker.wait());
+}
