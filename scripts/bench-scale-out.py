@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Scale-out benchmark: the same evaluation (MNIST test, all 10,000 maps, 10 robots,
-T = 12, seed 0, mnist-star4) run
+T = 12, seed 0, mnist-star4, with the centralized CNN's row as the API adds it) run
 
   * in one process (`mapswarm eval`) on 1 core and on 2 cores,
   * sharded through a throw-away PostgreSQL (Debian's server, initdb in a temp folder) by an
@@ -49,12 +49,12 @@ class Postgres:
         os.chmod(self.dir, 0o777)
         self.data = os.path.join(self.dir, "cluster")
         subprocess.run(as_user([f"{self.bin}/initdb", "-D", self.data, "-U", "mapswarm", "--auth=trust", "--no-sync"]),
-                       check=True, stdout=subprocess.DEVNULL)
+                       check=True, stdout=subprocess.DEVNULL, cwd=self.dir)
         self.port = free_port()
         self.proc = subprocess.Popen(as_user([f"{self.bin}/postgres", "-D", self.data, "-p", str(self.port),
                                               "-c", "listen_addresses=127.0.0.1",
                                               "-c", f"unix_socket_directories={self.data}"]),
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=self.dir)
         for _ in range(300):
             if subprocess.run(["pg_isready", "-h", "127.0.0.1", "-p", str(self.port)], stdout=subprocess.DEVNULL).returncode == 0:
                 return
@@ -68,7 +68,7 @@ class Postgres:
 
     def stop(self):
         subprocess.run(as_user([f"{self.bin}/pg_ctl", "stop", "-m", "fast", "-D", self.data]),
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=self.dir)
         self.proc.kill()
         shutil.rmtree(self.dir, ignore_errors=True)
 
@@ -80,7 +80,8 @@ def env():
 def in_process(bin, cores, maps):
     out = tempfile.mktemp(suffix=".json")
     cmd = ["taskset", "-c", cores, bin, "eval", "--model", os.path.join(ROOT, "assets/models/mnist-star4"), "--robots", "10", "--horizon", "12",
-           "--seeds", "1", "--samples", str(maps), "--out", out]
+           "--seeds", "1", "--samples", str(maps), "--central", os.path.join(ROOT, "assets/models/mnist-central"),
+           "--out", out]
     start = time.perf_counter()
     subprocess.run(cmd, check=True, env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall = time.perf_counter() - start
@@ -153,7 +154,7 @@ def main():
             w1, rep1 = sharded(a.bin, pg, f"bench{r}a", 1, a.maps, a.shard_maps)
             w2, rep2 = sharded(a.bin, pg, f"bench{r}b", 2, a.maps, a.shard_maps)
             for rep in (rep1, rep2):
-                if rep["rows"] != ref["rows"]:
+                if rep["rows"] != ref["rows"] or rep["centralized"] != ref["centralized"]:
                     raise SystemExit("a sharded report differs from the in-process one")
             run = {"in_process_1_core_s": one_core, "in_process_2_cores_s": two_cores,
                    "workers_1_s": w1, "workers_2_s": w2}
@@ -161,7 +162,8 @@ def main():
             runs.append(run)
     finally:
         pg.stop()
-    shards = -(-a.maps // a.shard_maps)
+    # One team row × one seed, and the central CNN's row: each in ceil(maps / shard_maps).
+    shards = 2 * -(-a.maps // a.shard_maps)
     med = lambda key: sorted(r[key] for r in runs)[len(runs) // 2]
     summary = {
         "setting": {"model": "mnist-star4", "maps": a.maps, "robots": 10, "horizon": 12, "seeds": [0],
@@ -169,6 +171,7 @@ def main():
         "runs": runs,
         "median": {k: med(k) for k in runs[0]},
         "accuracy": ref["rows"][0]["accuracy"],
+        "central_accuracy": ref["centralized"]["accuracy"],
     }
     m = summary["median"]
     summary["speedup_2_workers"] = m["workers_1_s"] / m["workers_2_s"]

@@ -231,6 +231,7 @@ fn plan_shards(state: &AppState, request: &serde_json::Value) -> anyhow::Result<
 }
 
 fn run_claimed_shard(state: &AppState, pg: &PgBackend, owner: &str, row: ShardRow) {
+    let started = Instant::now();
     let lost = AtomicBool::new(false);
     let renew = || pg.heartbeat_shard(&row.job, row.k, owner, state.lease_s).unwrap_or(true);
     let computed = (|| -> anyhow::Result<(EvalSpec, Models, ShardResult)> {
@@ -263,12 +264,19 @@ fn run_claimed_shard(state: &AppState, pg: &PgBackend, owner: &str, row: ShardRo
             return;
         }
     };
-    let started = row.created;
-    let mut merge = |parts: &[(String, String)]| merge_report(state, &spec, &models, parts, started).map_err(|e| format!("{e:#}"));
+    let ran_s = started.elapsed().as_secs_f64();
+    let mut merge = |parts: &[(String, String)]| merge_report(state, &spec, &models, parts, row.created).map_err(|e| format!("{e:#}"));
     let text = serde_json::to_string(&result).unwrap_or_default();
     if let Err(e) = pg.complete_shard(&row.job, row.k, owner, &text, &mut merge) {
         tracing::error!(evaluation = row.job, "could not store a shard: {e}");
     }
+    tracing::debug!(
+        evaluation = row.job,
+        shard = row.k,
+        ran_s,
+        stored_s = started.elapsed().as_secs_f64() - ran_s,
+        "shard done"
+    );
 }
 
 /// The report of an evaluation whose shards are all done: their counts summed, then the

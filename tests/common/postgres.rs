@@ -35,15 +35,18 @@ fn is_root() -> bool {
     unsafe { libc::geteuid() == 0 }
 }
 
-/// A command run as the unprivileged user (PostgreSQL refuses to run as root).
+/// A command run as the unprivileged user (PostgreSQL refuses to run as root), from a
+/// folder it may enter (the checkout may be under root's home).
 fn as_user(program: &Path) -> Command {
-    if is_root() {
+    let mut c = if is_root() {
         let mut c = Command::new("runuser");
         c.args(["-u", "postgres", "--"]).arg(program);
         c
     } else {
         Command::new(program)
-    }
+    };
+    c.current_dir(std::env::temp_dir());
+    c
 }
 
 impl Postgres {
