@@ -2,7 +2,8 @@
 //! default MNIST model — evaluation throughput (robot-steps/s) at N = 1, 10, 80; the full
 //! MNIST test evaluation at N = 10, T = 12; one server-style mission N = 80, T = 15; training
 //! steps/s (N = 5, B = 64, T = 12); peak RSS of each; and a matmul microbenchmark giving
-//! the backend's attainable FLOP/s, beside the model's FLOPs per robot-step.
+//! the backend's attainable FLOP/s, beside the FLOPs the evaluation executes per
+//! robot-step (counted as its products run, per N).
 
 use std::path::Path;
 use std::time::Instant;
@@ -11,7 +12,7 @@ use anyhow::Context;
 use burn::prelude::*;
 use serde::Serialize;
 
-use crate::brain::{BrainConfig, LoadedModel, load_model};
+use crate::brain::{LoadedModel, load_model};
 use crate::eval::{Parallelism, team_accuracy, team_accuracy_with};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch, run_one};
 use crate::train::{TrainOptions, TrainingConfig, train_step};
@@ -38,34 +39,18 @@ pub fn peak_rss_mb() -> f64 {
         .unwrap_or(0.0)
 }
 
-/// Multiply-accumulates ×2 of one robot-step: (without neighbours, per neighbour).
-pub fn model_flops(cfg: &BrainConfig) -> (f64, f64) {
-    let p = (cfg.view * cfg.view * cfg.channels) as f64;
-    let (a, b, h, hu) = (
-        cfg.visual_features as f64,
-        cfg.goal_features as f64,
-        cfg.hidden as f64,
-        cfg.goal_hidden as f64,
-    );
-    let cells = (cfg.goal_grid[0] * cfg.goal_grid[1]) as f64;
-    let classes = cfg.classes as f64;
-    let conv = if cfg.view > 6 {
-        // two stride-2 3×3 convs: C→16 at view/2, 16→32 at view/4, in V and in G1
-        let s1 = (cfg.view as f64 / 2.0).powi(2);
-        let s2 = (cfg.view as f64 / 4.0).powi(2);
-        2.0 * (s1 * 16.0 * cfg.channels as f64 * 9.0 + s2 * 32.0 * 16.0 * 9.0)
-    } else {
-        0.0
-    };
-    let flat = if cfg.view > 6 { 32.0 * (cfg.view as f64 / 4.0).powi(2) } else { p };
-    let v = flat * 128.0 + 128.0 * a;
-    let g1 = (flat + 2.0) * 128.0 + 128.0 * b;
-    let f = (a + b) * 4.0 * h + h * 4.0 * h;
-    let c = (h - hu) * 128.0 + 128.0 * classes;
-    let g2 = hu * 64.0 + 64.0 * cells;
-    let base = 2.0 * (conv + v + g1 + f + c + g2);
-    let per_neighbour = 2.0 * (h * 4.0 * h * 2.0) + 2.0 * h * h / 1.0; // H_k's two projections, H̄_k amortised
-    (base, per_neighbour)
+/// FLOPs the evaluation path executes per robot-step with `robots` robots: the products
+/// and convolutions counted as they run ([`crate::brain::flops`]) over `maps`, divided by
+/// the robot-steps.
+pub fn executed_flops_per_robot_step(
+    brain: &crate::brain::Brain,
+    grid: [usize; 2],
+    maps: &[(SensedMap, usize)],
+    s: &MissionSettings,
+    device: &Device,
+) -> f64 {
+    let (_, flops) = crate::brain::flops::counted(|| team_accuracy(brain, grid, maps, s, device));
+    flops as f64 / (maps.len() * s.robots * s.horizon) as f64
 }
 
 #[derive(Serialize, Default)]
@@ -84,17 +69,16 @@ pub struct BenchReport {
     /// The 1024³ product on one core (how the binary runs every product, see
     /// [`crate::one_core_matmuls`]).
     pub matmul_gflops_one_core: f64,
-    pub model_flops_per_robot_step: f64,
-    pub model_flops_per_neighbour: f64,
+    /// FLOPs the evaluation executes per robot-step, by N: its products and convolutions
+    /// counted as they run (`brain::flops`), not a formula.
+    pub executed_flops_per_robot_step: std::collections::BTreeMap<String, f64>,
+    /// Executed FLOPs per second of the evaluation, GFLOP/s, by N.
+    pub eval_executed_gflops: std::collections::BTreeMap<String, f64>,
     /// Mean star degree seen at N = 80 (to read the N = 80 figure against FLOPs).
     pub mean_degree_n80: f64,
-    pub eval_n80_gflops: f64,
-    pub eval_n80_fraction_of_matmul: f64,
-    /// FLOPs the inference path executes per robot-step at N = 80 (each neighbour's input
-    /// projection is shared by the robots that hear it): at most this.
-    pub model_flops_executed_per_robot_step_n80: f64,
-    pub eval_n80_executed_gflops: f64,
-    pub eval_n80_executed_fraction_of_matmul: f64,
+    /// N = 80: executed GFLOP/s over a product of the model's own shape (1024 × hidden ×
+    /// 4·hidden) on all cores.
+    pub eval_n80_fraction_of_model_shape_matmul: f64,
     pub peak_rss_mb: std::collections::BTreeMap<String, f64>,
     pub threads: usize,
     /// Evaluation N = 10 robot-steps/s by robot rows per batch (all cores).
@@ -181,10 +165,6 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
         only: only.to_vec(),
         ..Default::default()
     };
-    let (base, per_nb) = model_flops(&cfg);
-    r.model_flops_per_robot_step = base;
-    r.model_flops_per_neighbour = per_nb;
-
     if want("matmul") {
         reset_peak();
         // gemm's own multi-core peak (its default threading), then one core as the binary runs it
@@ -219,22 +199,24 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
             let rows = Parallelism::default().rows_per_batch;
             r.eval_rows_per_batch.insert(n.to_string(), (rows / n).max(1) * n);
             r.peak_rss_mb.insert(format!("eval_n{n}"), peak_rss_mb());
+            // The work of the same path, counted on a slice of the same maps (not timed).
+            let flops = executed_flops_per_robot_step(brain, grid, &sensed[..count.min(200)], &s, &device);
+            let gflops = rate * flops / 1e9;
+            r.executed_flops_per_robot_step.insert(n.to_string(), flops);
+            r.eval_executed_gflops.insert(n.to_string(), gflops);
             if n == 80 {
                 let batch = MissionMap::keyed_by_index(&sensed[..12]);
                 let hist = run_batch(brain, grid, &batch, &s, &device, Exec::INFER, None).degree_histogram;
                 let total: u64 = hist.iter().sum();
                 r.mean_degree_n80 = hist.iter().enumerate().map(|(d, c)| d as f64 * *c as f64).sum::<f64>() / total.max(1) as f64;
-                r.eval_n80_gflops = rate * (base + per_nb * r.mean_degree_n80) / 1e9;
-                r.eval_n80_fraction_of_matmul = r.eval_n80_gflops / r.matmul_gflops;
-                // What inference really multiplies there: the own-state projection and H̄_k once a
-                // robot, H_k's input projection once a distinct neighbour (at most once a robot
-                // when, as here, every robot hears δ) — an upper bound.
-                let h = cfg.hidden as f64;
-                r.model_flops_executed_per_robot_step_n80 = base + 2.0 * (h * 4.0 * h * 2.0) + 2.0 * h * h;
-                r.eval_n80_executed_gflops = rate * r.model_flops_executed_per_robot_step_n80 / 1e9;
-                r.eval_n80_executed_fraction_of_matmul = r.eval_n80_executed_gflops / r.matmul_gflops;
+                if r.matmul_gflops_model_shape > 0.0 {
+                    r.eval_n80_fraction_of_model_shape_matmul = gflops / r.matmul_gflops_model_shape;
+                }
             }
-            eprintln!("eval N={n}: {rate:.0} robot-steps/s ({count} maps)");
+            eprintln!(
+                "eval N={n}: {rate:.0} robot-steps/s ({count} maps), {:.3} MFLOP executed a robot-step, {gflops:.1} GFLOP/s",
+                flops / 1e6
+            );
         }
     }
 

@@ -13,6 +13,8 @@
 
 use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::prelude::*;
+
+use super::flops::linear;
 use burn::tensor::IndexingUpdateOp;
 use std::ops::Range;
 
@@ -122,12 +124,12 @@ impl StarLibrary {
                 // neighbour row once (at N = 80 most robots hear 4 and are heard by 4: 4× fewer
                 // rows) and gather; a row's product is the same however many rows a matmul has.
                 let (distinct, slot) = distinct_rows(&g.neighbours);
-                let proj = proc.cell.input.forward(m.clone().select(0, index(&distinct, &device))); // [distinct, 4·hidden]
+                let proj = linear(&proc.cell.input, m.clone().select(0, index(&distinct, &device))); // [distinct, 4·hidden]
                 let x_proj = proj.select(0, index(&slot, &device)).reshape([n, k, 4 * hidden]); // [rows_k, k, 4·hidden]
                 proc.cell.step_shared_state_projected(x_proj, m_own, w_own) // [rows_k, k, hidden]
             };
             let mean: Tensor<2> = h.mean_dim(1).reshape([n, hidden]); // [rows_k, hidden]
-            updates.push(proc.fuse.forward(mean)); // [rows_k, hidden]
+            updates.push(linear(&proc.fuse, mean)); // [rows_k, hidden]
             updated_rows.extend(g.rows.iter().map(|r| r - part.start as i64));
         }
         // Scatter the deltas back: zeros for rows without neighbours.
@@ -199,7 +201,7 @@ impl CompleteFusion {
         // H's input projection depends on the neighbour only: project each distinct row heard
         // once and gather (at 80 robots every row is heard by 79), as the star library does.
         let (distinct, slot) = distinct_rows(&nb);
-        let proj = self.cell.input.forward(m.clone().select(0, index(&distinct, &device))); // [distinct, 4·hidden]
+        let proj = linear(&self.cell.input, m.clone().select(0, index(&distinct, &device))); // [distinct, 4·hidden]
         let x_proj = proj.select(0, index(&slot, &device)).reshape([rows, per_row, 4 * hidden]); // [rows, F·s, 4·hidden]
         let own = m.narrow(0, part.start, rows); // [rows, hidden]
         let w = w.narrow(0, part.start, rows);
@@ -209,6 +211,6 @@ impl CompleteFusion {
         } else {
             h.reshape([rows, folds, s * hidden]).sum_dim(1).reshape([rows, s * hidden]) // [rows, s·hidden]
         };
-        own + self.fuse.forward(h)
+        own + linear(&self.fuse, h)
     }
 }

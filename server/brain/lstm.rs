@@ -7,6 +7,7 @@ use burn::prelude::*;
 
 use super::exact_ops::{exact_tanh, lstm_gate_activations};
 use super::fastmath::{activate_lstm_gates, tanh_in_place};
+use super::flops::linear;
 
 #[derive(Config, Debug)]
 pub struct LstmCellConfig {
@@ -42,7 +43,7 @@ impl LstmCell {
     /// - x: `[rows, d_input]`, h and c: `[rows, d_hidden]`
     /// - returns `(h', c')`, each `[rows, d_hidden]`
     pub fn step(&self, x: Tensor<2>, h: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
-        let gates = self.input.forward(x) + self.recurrent.forward(h); // [rows, 4·hidden]
+        let gates = linear(&self.input, x) + linear(&self.recurrent, h); // [rows, 4·hidden]
         if gates.is_autodiff() {
             gate_ops(gates, c)
         } else {
@@ -57,7 +58,7 @@ impl LstmCell {
     /// - x: `[rows, k, d_input]`, h and c: `[rows, d_hidden]`
     /// - returns h': `[rows, k, d_hidden]`
     pub fn step_shared_state(&self, x: Tensor<3>, h: Tensor<2>, c: Tensor<2>) -> Tensor<3> {
-        self.step_shared_state_projected(self.input.forward(x), h, c)
+        self.step_shared_state_projected(linear(&self.input, x), h, c)
     }
 
     /// [`Self::step_shared_state`] from the inputs' projections `input(x)` (with its bias).
@@ -66,7 +67,7 @@ impl LstmCell {
     /// - x_proj: `[rows, k, 4·d_hidden]`, h and c: `[rows, d_hidden]`
     /// - returns h': `[rows, k, d_hidden]`
     pub fn step_shared_state_projected(&self, x_proj: Tensor<3>, h: Tensor<2>, c: Tensor<2>) -> Tensor<3> {
-        let gates = x_proj + self.recurrent.forward(h).unsqueeze_dim::<3>(1); // [rows, k, 4·hidden]
+        let gates = x_proj + linear(&self.recurrent, h).unsqueeze_dim::<3>(1); // [rows, k, 4·hidden]
         if gates.is_autodiff() {
             shared_gate_ops(gates, c)
         } else {

@@ -10,6 +10,7 @@ mod central;
 mod encoders;
 pub mod exact_ops;
 pub mod fastmath;
+pub mod flops;
 mod fusion;
 mod lstm;
 mod model_dir;
@@ -83,7 +84,7 @@ impl Mlp {
     /// # Shapes
     /// `[rows, d_in]` → `[rows, d_out]`
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        self.fc2.forward(relu(self.fc1.forward(x)))
+        flops::linear(&self.fc2, relu(flops::linear(&self.fc1, x)))
     }
 }
 

@@ -1,0 +1,43 @@
+//! The FLOP counter of `mapswarm bench` (`brain::flops`), alone in its binary: the counter
+//! is process-wide, so no other test's products may run while it counts.
+
+use burn::prelude::*;
+use mapswarm::brain::*;
+
+fn tiny_brain(device: &Device, fusion: FusionKind) -> Brain {
+    device.seed(7);
+    BrainConfig::new(4, 1, 10, 4, [7, 7], fusion)
+        .with_hidden(32)
+        .with_goal_hidden(8)
+        .init(device)
+}
+
+#[test]
+fn counted_flops_are_every_product_that_runs_once_and_change_no_result() {
+    use burn::nn::Linear;
+    let device = Device::flex();
+    let brain = tiny_brain(&device, FusionKind::Star);
+    let rows = 3;
+    let views = Tensor::<4>::random([rows, 1, 4, 4], burn::tensor::Distribution::Uniform(0.0, 1.0), &device);
+    let positions = Tensor::<2>::zeros([rows, 2], &device);
+    let state = || Tensor::<2>::zeros([rows, 32], &device);
+    let ((m, _), flops) = flops::counted(|| brain.observe(views.clone(), positions.clone(), state(), state()));
+    let product = |l: &Linear| {
+        let [d_in, d_out] = l.weight.dims();
+        2 * rows * d_in * d_out
+    };
+    // V and G1 (4×4 views: no convolutions), then F's input and recurrent projections.
+    let layers = [
+        &brain.v.fc1,
+        &brain.v.fc2,
+        &brain.g1.fc1,
+        &brain.g1.fc2,
+        &brain.memory.input,
+        &brain.memory.recurrent,
+    ];
+    assert_eq!(flops as usize, layers.iter().map(|l| product(l)).sum::<usize>());
+    let (m_again, _) = brain.observe(views, positions, state(), state());
+    assert_eq!(m.into_data(), m_again.into_data(), "counting changes no bit");
+    let (_, idle) = flops::counted(|| ());
+    assert_eq!(idle, 0, "nothing counted outside");
+}
