@@ -618,3 +618,23 @@ fn a_report_summed_from_shards_equals_the_one_process_report() {
     short.team.remove(&(1, 0));
     assert!(assemble_report(models, ds.map_size(), &req, &plan, &short, 1.0).is_err());
 }
+
+/// campus-central was saved before the central CNN's hidden width and dropout were
+/// settings; its card lacked them, so the server skipped it at start and did not serve it.
+#[test]
+fn every_shipped_model_loads_including_a_central_one_saved_before_hidden_and_dropout() {
+    let device = Device::flex();
+    let dir = mapswarm::assets::models_dir();
+    let mut loaded = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.join("config.json").is_file() {
+            load_model(&path, &device).unwrap_or_else(|e| panic!("{e}"));
+            loaded += 1;
+        }
+    }
+    assert_eq!(loaded, 8, "every model folder in assets/models");
+    let campus = load_model(&dir.join("campus-central"), &device).unwrap();
+    let central = campus.card.central.as_ref().unwrap();
+    assert_eq!((central.hidden, central.dropout), (128, 0.0));
+}

@@ -132,13 +132,25 @@ impl LoadedModel {
 pub fn read_card(dir: &Path) -> Result<ModelCard, ModelError> {
     let path = dir.join(CONFIG_FILE);
     let text = std::fs::read_to_string(&path).map_err(|e| invalid(&path, e))?;
-    let card: ModelCard = serde_json::from_str(&text).map_err(|e| invalid(&path, format!("not a model config: {e}")))?;
+    let mut value: serde_json::Value = serde_json::from_str(&text).map_err(|e| invalid(&path, format!("not JSON: {e}")))?;
+    fill_central_defaults(&mut value);
+    let card: ModelCard = serde_json::from_value(value).map_err(|e| invalid(&path, format!("not a model config: {e}")))?;
     match card.kind {
         ModelKind::Team if card.brain.is_none() => return Err(invalid(&path, "a team model needs a \"brain\" section")),
         ModelKind::Central if card.central.is_none() => return Err(invalid(&path, "a central model needs a \"central\" section")),
         _ => {}
     }
     Ok(card)
+}
+
+/// A central model saved before its hidden width and dropout were settings was trained
+/// with the values that are their defaults now (128, none): its card says so on reading.
+/// (A burn `Config` read as a nested serde field takes no defaults of its own.)
+fn fill_central_defaults(card: &mut serde_json::Value) {
+    if let Some(central) = card.get_mut("central").and_then(|c| c.as_object_mut()) {
+        central.entry("hidden").or_insert(serde_json::json!(128));
+        central.entry("dropout").or_insert(serde_json::json!(0.0));
+    }
 }
 
 /// Loads a model directory onto `device`.
