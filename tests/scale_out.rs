@@ -208,6 +208,11 @@ fn a_mission_streams_from_another_api_node_and_everything_survives_a_restart() {
     );
     assert_eq!(code, 202, "{accepted}");
     let id = accepted["id"].as_str().unwrap().to_string();
+    // A second one, cancelled from B while queued: it ends at once and no worker runs it.
+    let (_, queued) = post_url(&a.url("/api/missions"), &json!({"robots": 5, "horizon": 5}));
+    let queued_url = format!("/api/missions/{}", queued["id"].as_str().unwrap());
+    let (code, cancelled) = post_url(&b.url(&format!("{queued_url}/cancel")), &json!({}));
+    assert_eq!((code, cancelled["status"].as_str()), (200, Some("cancelled")), "{cancelled}");
     let mut w = Worker::start(w_data.path(), &url, "100");
     let events_url = b.url(&format!("/api/missions/{id}/events"));
     let live = std::thread::spawn(move || {
@@ -228,6 +233,22 @@ fn a_mission_streams_from_another_api_node_and_everything_survives_a_restart() {
     let on_a = get_url(&a.url(&format!("/api/missions/{id}")));
     assert_eq!(on_a["status"], "done");
     assert_eq!(on_a["steps"], 120);
+    let never_ran = get_url(&a.url(&queued_url));
+    assert_eq!(
+        (never_ran["status"].as_str(), never_ran["steps"].as_u64()),
+        (Some("cancelled"), Some(0))
+    );
+
+    // A running mission cancelled from the node that did not start it stops at its
+    // worker's next heartbeat, its recording kept.
+    let (_, long) = post_url(&a.url("/api/missions"), &json!({"robots": 80, "horizon": 1000}));
+    let long_url = format!("/api/missions/{}", long["id"].as_str().unwrap());
+    wait_until(&b.url(&long_url), Duration::from_secs(60), |v| v["steps"].as_u64().unwrap_or(0) > 0);
+    let (code, _) = post_url(&b.url(&format!("{long_url}/cancel")), &json!({}));
+    assert_eq!(code, 200);
+    let stopped = wait_until(&a.url(&long_url), Duration::from_secs(30), |v| v["status"] != "running");
+    assert_eq!(stopped["status"], "cancelled", "{stopped}");
+    assert!(stopped["steps"].as_u64().unwrap() < 1000, "{stopped}");
 
     // An evaluation finished too, then everything stops and starts again.
     let req = json!({"model": "mnist-star4", "experiment": "accuracy", "robots": [4], "horizon": 6, "seeds": [0], "samples": 150});
