@@ -38,6 +38,7 @@ services:
     depends_on:
       db:
         condition: service_healthy
+    restart: unless-stopped
     stop_grace_period: 20s
 
   worker:
@@ -55,6 +56,7 @@ services:
         condition: service_healthy
       api:
         condition: service_started
+    restart: unless-stopped
     # SIGTERM: a worker gives its running work back to the queue, then exits.
     stop_grace_period: 20s
 

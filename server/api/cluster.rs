@@ -57,14 +57,23 @@ fn claim_and_run(state: &AppState, pg: &PgBackend, owner: &str) -> anyhow::Resul
     let models: Vec<String> = state.models().keys().cloned().collect();
     let lease = state.lease_s;
     if let Some(claimed) = pg.claim_mission(owner, &models, lease)? {
-        run_claimed_mission(state, pg, owner, claimed);
+        let id = claimed.id.clone();
+        // A panic fails that mission (as on a single node), not this thread: left running,
+        // it would be claimed again and again.
+        if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_claimed_mission(state, pg, owner, claimed))).is_err() {
+            let error = Some("internal error (panic) while running the job");
+            pg.finish_owned(&id, owner, JobStatus::Failed, None, error, 0)?;
+        }
         return Ok(true);
     }
     if pg.plan_evaluation(&models, &mut |_, request| plan_shards(state, request).map_err(|e| format!("{e:#}")))? {
         return Ok(true);
     }
     if let Some(shard) = pg.claim_shard(owner, &models, lease)? {
-        run_claimed_shard(state, pg, owner, shard);
+        let job = shard.job.clone();
+        if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_claimed_shard(state, pg, owner, shard))).is_err() {
+            pg.fail_job(&job, "internal error (panic) while running a shard")?;
+        }
         return Ok(true);
     }
     Ok(false)
@@ -89,10 +98,18 @@ fn with_heartbeat<R>(lease_s: f64, lost: &AtomicBool, renew: impl Fn() -> bool +
                 }
             }
         });
-        let out = work();
-        done.store(true, Ordering::SeqCst);
-        out
+        // Set on the way out, a panic's too: the scope joins the heartbeat before it unwinds.
+        let _stop_heartbeat = SetOnDrop(&done);
+        work()
     })
+}
+
+struct SetOnDrop<'a>(&'a AtomicBool);
+
+impl Drop for SetOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
 }
 
 fn run_claimed_mission(state: &AppState, pg: &PgBackend, owner: &str, claimed: Claimed) {
