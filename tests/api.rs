@@ -14,6 +14,14 @@ fn a_mission_streams_records_and_survives_a_restart() {
     let s = Server::start(data.path(), 2, 8, None);
     let health = get_json(&s, "/api/health");
     assert_eq!(health["status"], "ok");
+    assert_eq!(health["database"], "sqlite");
+    // One machine: its own pools are the only worker (2 mission threads, 1 evaluation).
+    let workers = get_json(&s, "/api/workers");
+    assert_eq!(workers.as_array().unwrap().len(), 1, "{workers}");
+    assert_eq!(
+        (workers[0]["id"].as_str(), workers[0]["threads"].as_u64()),
+        (Some("local"), Some(3))
+    );
     let models = get_json(&s, "/api/models");
     let names: Vec<&str> = models.as_array().unwrap().iter().map(|m| m["name"].as_str().unwrap()).collect();
     assert!(names.contains(&"mnist-star4"), "{names:?}");

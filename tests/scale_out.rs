@@ -151,6 +151,25 @@ fn an_evaluation_over_two_workers_one_killed_mid_shard_gives_the_in_process_repo
     let mut w1 = Worker::start(w1_data.path(), &url, "50");
     let mut w2 = Worker::start(w2_data.path(), &url, "50");
 
+    // Both workers entered themselves in the registry, one thread each; the API node runs none.
+    let registry = api.url("/api/workers");
+    let pids = |v: &serde_json::Value, alive: bool| -> Vec<u64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .filter(|w| w["alive"] == alive)
+            .map(|w| w["pid"].as_u64().unwrap())
+            .collect()
+    };
+    let listed = wait_until(&registry, Duration::from_secs(30), |v| v.as_array().unwrap().len() == 2);
+    let mut alive = pids(&listed, true);
+    alive.sort_unstable();
+    let mut started = vec![w1.pid() as u64, w2.pid() as u64];
+    started.sort_unstable();
+    assert_eq!(alive, started, "{listed}");
+    assert!(listed.as_array().unwrap().iter().all(|w| w["threads"] == 1), "{listed}");
+    assert_eq!(get_url(&api.url("/api/health"))["database"], "postgres");
+
     let req = json!({"model": "mnist-star4", "experiment": "accuracy", "robots": [5, 20], "horizon": 12,
                      "seeds": [0, 1], "samples": 400, "central": "mnist-central"});
     let (code, accepted) = post_url(&api.url("/api/evaluations"), &req);
@@ -185,7 +204,16 @@ fn an_evaluation_over_two_workers_one_killed_mid_shard_gives_the_in_process_repo
     );
     assert_eq!(report["rows"].as_array().unwrap().len(), 2);
     assert!(report["centralized"]["accuracy"].as_f64().unwrap() > 90.0, "{report}");
+    // The killed worker shows as lost (no heartbeat for three leases); a stopped one leaves.
+    let killed = w1.pid() as u64;
+    wait_until(&registry, Duration::from_secs(30), |v| pids(v, false) == [killed]);
+    let stopped = w2.pid() as u64;
     w2.sigterm();
+    let after = get_url(&registry);
+    assert!(
+        !pids(&after, true).contains(&stopped) && !pids(&after, false).contains(&stopped),
+        "{after}"
+    );
 }
 
 #[test]

@@ -13,7 +13,7 @@ use anyhow::Context;
 
 use super::jobs::{CancelReason, EvalSpec, JobStatus, LiveJob, MissionSpec};
 use super::state::AppState;
-use super::store::{Backend, Claimed, PgBackend, ShardRow};
+use super::store::{Backend, Claimed, PgBackend, ShardRow, WorkerRow};
 use super::workers::fly_mission;
 use crate::brain::LoadedModel;
 use crate::eval::{
@@ -24,17 +24,73 @@ use crate::eval::{
 const IDLE: Duration = Duration::from_millis(200);
 
 /// Starts `count` claiming threads.
+/// Starts `count` claiming threads, and (with any) this process's entry in the registry
+/// of workers, renewed while it runs and removed when it stops.
 pub fn spawn(state: &AppState, count: usize) -> anyhow::Result<Vec<std::thread::JoinHandle<()>>> {
-    let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "host".into());
-    (0..count)
+    if count == 0 {
+        return Ok(vec![]);
+    }
+    let host = host_name();
+    let process = format!("{host}-{}-{}", std::process::id(), super::common::new_id("w"));
+    let mut handles: Vec<std::thread::JoinHandle<()>> = (0..count)
         .map(|k| {
             let state = state.clone();
             let owner = format!("{host}-{}-{k}-{}", std::process::id(), super::common::new_id("w"));
-            Ok(std::thread::Builder::new()
+            std::thread::Builder::new()
                 .name(format!("mapswarm-cluster-{k}"))
-                .spawn(move || claim_loop(state, owner))?)
+                .spawn(move || claim_loop(state, owner))
         })
-        .collect()
+        .collect::<std::io::Result<_>>()?;
+    let entry = WorkerRow {
+        id: process,
+        host,
+        pid: std::process::id(),
+        threads: count,
+        models: state.models().keys().cloned().collect(),
+        started: super::store::now(),
+        seen_s_ago: 0.0,
+        alive: true,
+    };
+    let state = state.clone();
+    handles.push(
+        std::thread::Builder::new()
+            .name("mapswarm-registry".into())
+            .spawn(move || stay_registered(state, entry))?,
+    );
+    Ok(handles)
+}
+
+/// Keeps this process in the registry of workers until it stops.
+fn stay_registered(state: AppState, entry: WorkerRow) {
+    let pg = state.store.shared().expect("cluster workers need a shared store");
+    let every = Duration::from_secs_f64(state.lease_s / 3.0);
+    let mut registered = false;
+    let mut last: Option<Instant> = None;
+    while !state.is_stopping() {
+        if last.is_none_or(|t| t.elapsed() >= every) {
+            last = Some(Instant::now());
+            let renewed = if registered {
+                pg.worker_seen(&entry.id)
+            } else {
+                pg.register_worker(&entry).map(|()| true)
+            };
+            registered = matches!(renewed, Ok(true));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = pg.remove_worker(&entry.id);
+}
+
+/// This machine's name (`gethostname`), for the registry and the lease owners.
+fn host_name() -> String {
+    let mut buf = [0u8; 256];
+    // SAFETY: the buffer is writable for its length; gethostname NUL-terminates within it.
+    let ok = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) } == 0;
+    let end = buf.iter().position(|&b| b == 0).unwrap_or(0);
+    match std::str::from_utf8(&buf[..end]) {
+        Ok(name) if ok && !name.is_empty() => name.to_string(),
+        _ => "host".into(),
+    }
 }
 
 fn claim_loop(state: AppState, owner: String) {

@@ -22,6 +22,7 @@ mod maps;
 mod missions;
 mod models;
 mod params;
+mod registry;
 mod reports;
 mod security;
 mod state;
@@ -74,6 +75,7 @@ fn resources() -> (Router<AppState>, utoipa::openapi::OpenApi) {
         .merge(evaluations::router())
         .merge(trainings::router())
         .merge(reports::router())
+        .merge(registry::router())
         .split_for_parts()
 }
 

@@ -163,6 +163,8 @@ pub struct Inner {
     pub live_port: Option<u16>,
     /// With a shared store: the lease and shard size its workers use.
     pub lease_s: f64,
+    /// When this process started (epoch seconds).
+    pub started: f64,
     pub shard_maps: usize,
 }
 
@@ -274,6 +276,7 @@ impl AppState {
             live_port: live_proxy.as_ref().map(|p| p.port),
             live_proxy: Mutex::new(live_proxy),
             lease_s: opts.lease_s.clamp(1.0, 3600.0),
+            started: super::store::now(),
             shard_maps: opts.shard_maps.clamp(1, 1_000_000),
         };
         let receivers = QueueReceivers {

@@ -17,7 +17,7 @@ use super::jobs::{JobKind, JobStatus};
 mod postgres;
 mod sqlite;
 
-pub use postgres::{Claimed, PgBackend, ShardRow};
+pub use postgres::{Claimed, PgBackend, ShardRow, WorkerRow};
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct JobRow {
