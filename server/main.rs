@@ -62,14 +62,18 @@ struct WorkerArgs {
     #[arg(long, env = "MAPSWARM_DATABASE")]
     database: mapswarm::api::DatabaseUrl,
     /// Jobs run at once, one core each.
-    #[arg(long, default_value_t = 1)]
-    threads: usize,
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=1024))]
+    threads: u16,
     /// Folder of model directories (default: the shipped assets/models).
     #[arg(long)]
     models: Option<PathBuf>,
     /// Scratch space: recordings being written before they go to the store.
     #[arg(long, default_value = "mapswarm-worker")]
     data: PathBuf,
+    /// MiB of recordings and step logs the shared database keeps; past it, a worker that
+    /// stores a recording drops the oldest finished missions' (as `serve` does with files).
+    #[arg(long, default_value_t = 4096)]
+    disk_quota_mb: u64,
     #[command(flatten)]
     cluster: ClusterArgs,
 }
@@ -494,8 +498,9 @@ fn run_worker(a: WorkerArgs) -> anyhow::Result<()> {
     };
     let mut state = mapswarm::api::StateOptions::new(a.data, a.models.unwrap_or_else(mapswarm::assets::models_dir));
     state.database = Some(a.database);
-    state.workers = a.threads.max(1);
+    state.workers = a.threads.max(1) as usize;
     state.runs_trainings = false;
+    state.limits.disk_quota_bytes = a.disk_quota_mb.saturating_mul(1 << 20);
     state.lease_s = a.cluster.lease_s;
     state.shard_maps = a.cluster.shard_maps;
     let rt = tokio::runtime::Runtime::new()?;

@@ -369,3 +369,42 @@ fn the_compose_files_api_node_and_worker_commands_run_a_mission_together() {
     let _ = worker.kill();
     let _ = (api.wait(), worker.wait());
 }
+
+#[test]
+fn the_shared_stores_disk_quota_drops_the_oldest_missions_recordings() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let pg = Postgres::start();
+    let url = pg.database("quota");
+    let (api_data, worker_data) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let api = api_node(api_data.path(), &url, "100");
+    let mut w = Worker::start(worker_data.path(), &url, "100");
+    // Under 1 MiB: one 80-robot, 20-step mission holds ~0.8 MB (recording and step rows).
+    w.kill9();
+    let mut args = w.args.clone();
+    args.extend(["--disk-quota-mb".to_string(), "1".to_string()]);
+    w.args = args;
+    w.restart();
+    let mut ids = Vec::new();
+    for seed in 0..3 {
+        let (code, m) = post_url(&api.url("/api/missions"), &json!({"robots": 80, "horizon": 20, "seed": seed}));
+        assert_eq!(code, 202, "{m}");
+        let id = m["id"].as_str().unwrap().to_string();
+        wait_until(&api.url(&format!("/api/missions/{id}")), Duration::from_secs(60), |v| {
+            v["status"] == "done"
+        });
+        ids.push(id);
+    }
+    let status = |id: &str, what: &str| call(agent().get(&api.url(&format!("/api/missions/{id}/{what}"))), None).0;
+    assert_eq!(status(&ids[2], "recording.rrd"), 200, "the newest is kept");
+    assert_eq!(status(&ids[0], "recording.rrd"), 410, "the oldest is dropped");
+    assert_eq!(status(&ids[0], "events"), 410, "with its step log");
+    let mut db = postgres::Client::connect(&url, postgres::NoTls).unwrap();
+    let bytes: i64 = db
+        .query_one(
+            "SELECT (SELECT coalesce(sum(octet_length(rrd)), 0) FROM recordings) + (SELECT coalesce(sum(octet_length(line)), 0) FROM steps)",
+            &[],
+        )
+        .unwrap()
+        .get(0);
+    assert!(bytes <= 1 << 20, "{bytes} bytes kept");
+}
