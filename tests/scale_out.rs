@@ -38,9 +38,14 @@ struct Worker {
 
 impl Worker {
     fn start(data: &Path, url: &str, shard_maps: &str) -> Self {
+        Self::start_with(data, url, shard_maps, &[])
+    }
+
+    fn start_with(data: &Path, url: &str, shard_maps: &str, extra: &[&str]) -> Self {
         let mut args: Vec<String> = ["worker", "--threads", "1", "--data"].iter().map(|s| s.to_string()).collect();
         args.push(data.display().to_string());
         args.extend(cluster_args(url, shard_maps).into_iter().map(String::from));
+        args.extend(extra.iter().map(|s| s.to_string()));
         let child = Self::spawn(&args);
         Self { child, args }
     }
@@ -377,13 +382,8 @@ fn the_shared_stores_disk_quota_drops_the_oldest_missions_recordings() {
     let url = pg.database("quota");
     let (api_data, worker_data) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let api = api_node(api_data.path(), &url, "100");
-    let mut w = Worker::start(worker_data.path(), &url, "100");
     // Under 1 MiB: one 80-robot, 20-step mission holds ~0.8 MB (recording and step rows).
-    w.kill9();
-    let mut args = w.args.clone();
-    args.extend(["--disk-quota-mb".to_string(), "1".to_string()]);
-    w.args = args;
-    w.restart();
+    let _w = Worker::start_with(worker_data.path(), &url, "100", &["--disk-quota-mb", "1"]);
     let mut ids = Vec::new();
     for seed in 0..3 {
         let (code, m) = post_url(&api.url("/api/missions"), &json!({"robots": 80, "horizon": 20, "seed": seed}));

@@ -184,9 +184,14 @@ impl DbFeed {
             .state
             .blocking(move |s| {
                 let pg = s.store.shared().expect("a shared store");
-                // The row first: steps written before it finished are all there when read after.
+                let lines = pg.steps_from(&id, from, 256)?;
+                if !lines.is_empty() {
+                    return Ok((lines, None));
+                }
+                // Caught up: the row, then the steps once more — those written before it
+                // finished are all there when read after it.
                 let row = s.store.job(&id)?;
-                Ok((pg.steps_from(&id, from, 256)?, row))
+                Ok((pg.steps_from(&id, from, 256)?, Some(row)))
             })
             .await?;
         if !lines.is_empty() {
@@ -194,7 +199,7 @@ impl DbFeed {
             self.buffered.extend(lines);
             return Ok(None);
         }
-        Ok(match row {
+        Ok(match row.flatten() {
             Some(row) if row.status.is_finished() => Some(end_event(row.status, row.error.as_deref(), row.result.as_ref())),
             Some(_) => None,
             None => Some(end_event(JobStatus::Failed, Some("deleted"), None)),

@@ -74,23 +74,6 @@ impl std::str::FromStr for DatabaseUrl {
     }
 }
 
-impl DatabaseUrl {
-    /// The URL without its password, for logs.
-    pub fn redacted(&self) -> String {
-        match self {
-            DatabaseUrl::Sqlite(p) => format!("sqlite://{}", p.display()),
-            DatabaseUrl::Postgres(u) => match (u.find("://"), u.rfind('@')) {
-                (Some(a), Some(b)) if b > a => {
-                    let user = &u[a + 3..b];
-                    let user = user.split(':').next().unwrap_or("");
-                    format!("{}{user}:…{}", &u[..a + 3], &u[b..])
-                }
-                _ => u.clone(),
-            },
-        }
-    }
-}
-
 /// What both backends store, the same way.
 pub trait Backend: Send + Sync {
     fn insert_job(&self, id: &str, kind: JobKind, request: &serde_json::Value, needs: &[String]) -> StoreResult<()>;
