@@ -43,7 +43,7 @@ pub fn peak_rss_mb() -> f64 {
 /// and convolutions counted as they run ([`crate::brain::flops`]) over `maps`, divided by
 /// the robot-steps.
 pub fn executed_flops_per_robot_step(
-    brain: &crate::brain::Brain,
+    brain: &crate::brain::HostBrain,
     grid: [usize; 2],
     maps: &[(SensedMap, usize)],
     s: &MissionSettings,
@@ -145,7 +145,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
         .map(Path::to_path_buf)
         .unwrap_or_else(|| crate::assets::models_dir().join("mnist-star4"));
     let model = load_model(&dir, &device).with_context(|| format!("loading {}", dir.display()))?;
-    let brain = model.brain().context("bench needs a team model")?;
+    let brain = model.host().context("bench needs a team model")?;
     let cfg = model.card.brain.clone().expect("team");
     let grid = cfg.goal_grid;
     let ds = MnistDataset::open(&crate::assets::assets_dir().join("mnist"), Split::Test)?;
@@ -206,7 +206,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
             r.eval_executed_gflops.insert(n.to_string(), gflops);
             if n == 80 {
                 let batch = MissionMap::keyed_by_index(&sensed[..12]);
-                let hist = run_batch(brain, grid, &batch, &s, &device, Exec::INFER, None).degree_histogram;
+                let hist = run_batch(Exec::infer(brain), grid, &batch, &s, &device, None).degree_histogram;
                 let total: u64 = hist.iter().sum();
                 r.mean_degree_n80 = hist.iter().enumerate().map(|(d, c)| d as f64 * *c as f64).sum::<f64>() / total.max(1) as f64;
                 if r.matmul_gflops_model_shape > 0.0 {

@@ -637,7 +637,7 @@ fn main() -> anyhow::Result<()> {
         Command::Mission(a) => {
             let device = Device::flex();
             let model = load_model(&a.model, &device)?;
-            let brain = model.brain().context("a mission needs a team model, not a central one")?;
+            let brain = model.host().context("a mission needs a team model, not a central one")?;
             let card = &model.card;
             let spec: DatasetSpec = a.dataset.parse()?;
             let ds = open_dataset(&spec, a.split.parse()?, &mapswarm::assets::assets_dir())?;

@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
 
-use crate::brain::{Brain, DegreeGroup, FusionKind, LoadedModel};
+use crate::brain::{Brain, DegreeGroup, FusionKind, HostBrain, LoadedModel};
 use crate::world::{
     CommGraph, CompleteHearing, MapImage, SensedMap, ViewSpec, complete_slots, complete_width, crop_into, decompose, move_toward,
     start_positions, valid_box,
@@ -194,26 +194,30 @@ pub struct TrainTensors {
 /// Observer of the step stream: `(map index in the batch, step)`; return `false` to stop.
 pub type Observer<'o> = &'o mut dyn FnMut(usize, &Step) -> bool;
 
-/// How [`run_batch`] runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Exec {
+/// How [`run_batch`] runs, and with which networks.
+#[derive(Clone, Copy)]
+pub enum Exec<'a> {
     /// Keep the tensors the losses need (the brain must be on an autodiff device).
-    Train,
-    /// Inference, each step's rows split over up to `threads` threads (never fewer than
-    /// [`Exec::MIN_ROWS_PER_THREAD`] rows each). Every row's arithmetic is the same
-    /// whatever the split, so the results are too.
-    Infer { threads: usize },
+    Train(&'a Brain),
+    /// Inference on host buffers ([`HostBrain`]), each step's rows split over up to
+    /// `threads` threads (never fewer than [`Exec::MIN_ROWS_PER_THREAD`] rows each). Every
+    /// row's arithmetic is the same whatever the split, so the results are too.
+    Infer { brain: &'a HostBrain, threads: usize },
 }
 
-impl Exec {
-    /// Inference on the calling thread: the evaluation runs one batch per core itself.
-    pub const INFER: Exec = Exec::Infer { threads: 1 };
+impl<'a> Exec<'a> {
     /// Below this a thread costs more than its rows.
     pub const MIN_ROWS_PER_THREAD: usize = 32;
 
+    /// Inference on the calling thread: the evaluation runs one batch per core itself.
+    pub fn infer(brain: &'a HostBrain) -> Exec<'a> {
+        Exec::Infer { brain, threads: 1 }
+    }
+
     /// One mission on all cores (the server, the CLI).
-    pub fn all_cores() -> Exec {
+    pub fn all_cores(brain: &'a HostBrain) -> Exec<'a> {
         Exec::Infer {
+            brain,
             threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         }
     }
@@ -221,8 +225,8 @@ impl Exec {
     /// Consecutive row ranges, one a thread.
     fn parts(self, rows: usize) -> Vec<Range<usize>> {
         let threads = match self {
-            Exec::Train => 1,
-            Exec::Infer { threads } => threads.min(rows / Self::MIN_ROWS_PER_THREAD).max(1),
+            Exec::Train(_) => 1,
+            Exec::Infer { threads, .. } => threads.min(rows / Self::MIN_ROWS_PER_THREAD).max(1),
         };
         let per = rows.div_ceil(threads).max(1);
         (0..threads).map(|k| (k * per).min(rows)..((k + 1) * per).min(rows)).collect()
@@ -247,20 +251,11 @@ enum Hearing {
     Complete(Vec<i64>),
 }
 
-/// A part's fused states and what the heads made of them.
-struct Thought {
-    m_hat: Tensor<2>,
-    class_logits: Option<Tensor<2>>,
-    q: Option<Vec<f32>>,
-    logp: Option<Tensor<2>>,
-    probs: Option<Vec<f32>>,
-}
-
 /// Who hears whom this step (Algorithm 1's capped graph and stars, or the Complete-⟨N⟩
 /// slots), for each part of the rows; also each robot's star and the degree tally.
 #[allow(clippy::type_complexity)]
 fn listen(
-    brain: &Brain,
+    complete_fold: Option<usize>,
     s: &MissionSettings,
     pos: &[Vec<[f32; 2]>],
     active: &[Vec<bool>],
@@ -315,12 +310,12 @@ fn listen(
                 .collect()
         }
         Comm::Complete | Comm::CompleteFirst => {
-            let fusion = brain.complete.as_ref().expect("Comm::Complete needs a Complete-⟨N⟩ model");
+            let slots_a_fold = complete_fold.expect("Comm::Complete needs a Complete-⟨N⟩ model");
             let hearing = s.comm.complete_hearing().expect("a complete kind");
-            let per_row = complete_width(n, fusion.slots, hearing);
+            let per_row = complete_width(n, slots_a_fold, hearing);
             let mut slots = Vec::with_capacity(rows * per_row);
             for bi in 0..b {
-                for (i, list) in complete_slots(&active[bi], fusion.slots, per_row, hearing).into_iter().enumerate() {
+                for (i, list) in complete_slots(&active[bi], slots_a_fold, per_row, hearing).into_iter().enumerate() {
                     star_lists[bi][i] = list.iter().flatten().copied().collect();
                     hist[star_lists[bi][i].len().min(s.delta)] += 1;
                     slots.extend(list.iter().map(|j| j.map(|j| (bi * n + j) as i64).unwrap_or(-1)));
@@ -350,225 +345,401 @@ fn to_vec(t: Tensor<2>) -> Vec<f32> {
 /// Runs the missions of a batch: [`Exec::Train`] keeps the tensors for the losses,
 /// [`Exec::Infer`] may split each step's rows over threads.
 pub fn run_batch(
-    brain: &Brain,
+    exec: Exec,
     goal_grid: [usize; 2],
     maps: &[MissionMap],
     s: &MissionSettings,
     device: &Device,
-    exec: Exec,
     observer: Option<Observer>,
 ) -> BatchOutcome {
-    run_batch_until(brain, goal_grid, maps, s, device, exec, observer, &|| false)
+    run_batch_until(exec, goal_grid, maps, s, device, observer, &|| false)
+}
+
+/// Where the robots of a batch are and what their world has drawn so far.
+struct Team {
+    /// One random stream a map, seeded by (`seed`, the map's key).
+    rngs: Vec<ChaCha8Rng>,
+    /// Each map's box of valid view centres.
+    bounds: Vec<(f32, f32, f32, f32)>,
+    pos: Vec<Vec<[f32; 2]>>,
+    active: Vec<Vec<bool>>,
+    /// Star degrees heard, counted 0..=δ.
+    hist: Vec<u64>,
+}
+
+impl Team {
+    fn start(maps: &[MissionMap], s: &MissionSettings) -> Team {
+        let mut rngs: Vec<ChaCha8Rng> = maps
+            .iter()
+            .map(|m| ChaCha8Rng::seed_from_u64(crate::mix_seed(s.seed, m.key)))
+            .collect();
+        let bounds = maps
+            .iter()
+            .map(|m| valid_box(m.sensed.width, m.sensed.height, s.view.size))
+            .collect();
+        let pos = maps
+            .iter()
+            .zip(rngs.iter_mut())
+            .map(|(m, rng)| start_positions(s.robots, m.sensed.width, m.sensed.height, s.view.size, rng))
+            .collect();
+        Team {
+            rngs,
+            bounds,
+            pos,
+            active: vec![vec![true; s.robots]; maps.len()],
+            hist: vec![0u64; s.delta + 1],
+        }
+    }
+
+    /// The removals due at step `t`: each takes robots at random (one always stays).
+    fn remove_robots(&mut self, s: &MissionSettings, t: usize) {
+        for r in s.removals.iter().filter(|r| r.step == t) {
+            for (bi, rng) in self.rngs.iter_mut().enumerate() {
+                let mut alive: Vec<usize> = (0..s.robots).filter(|&i| self.active[bi][i]).collect();
+                for _ in 0..r.count.min(alive.len().saturating_sub(1)) {
+                    let k = rng.gen_range(0..alive.len());
+                    self.active[bi][alive.swap_remove(k)] = false;
+                }
+            }
+        }
+    }
+
+    /// O(i,t) and l(i,t) of every row, as `[view pixels; position in [-1, 1]²]` rows.
+    fn observe_into(&self, maps: &[MissionMap], s: &MissionSettings, patch: usize, obs: &mut [f32]) {
+        let stride = patch + 2;
+        for (bi, map) in maps.iter().enumerate() {
+            let (bx0, by0, bx1, by1) = self.bounds[bi];
+            for (i, p) in self.pos[bi].iter().enumerate() {
+                let row = &mut obs[(bi * s.robots + i) * stride..(bi * s.robots + i + 1) * stride];
+                crop_into(map.sensed, *p, s.view, &mut row[..patch]);
+                row[patch] = 2.0 * (p[0] - bx0) / (bx1 - bx0).max(1.0) - 1.0;
+                row[patch + 1] = 2.0 * (p[1] - by0) / (by1 - by0).max(1.0) - 1.0;
+            }
+        }
+    }
+}
+
+/// What the networks made of one step, host rows end to end: q(i,t) `[rows, classes]`
+/// and G2's goal distribution `[rows, cells]`, each when asked for.
+struct Thoughts {
+    beliefs: Option<Vec<f32>>,
+    probs: Option<Vec<f32>>,
+    /// Each robot's star, `[maps][robots]`.
+    stars: Vec<Vec<Vec<usize>>>,
+}
+
+/// The networks and the state they carry between steps (one a batch, so the variants'
+/// sizes do not matter).
+#[allow(clippy::large_enum_variant)]
+enum Mind<'a> {
+    Learning {
+        brain: &'a Brain,
+        device: &'a Device,
+        /// (m, w) after the last step.
+        memory: Option<(Tensor<2>, Tensor<2>)>,
+        /// log π of the last step's goals, until they are chosen.
+        logp: Option<Tensor<2>>,
+        tensors: TrainTensors,
+    },
+    Inferring {
+        brain: &'a HostBrain,
+        exec: Exec<'a>,
+        m: Vec<f32>,
+        w: Vec<f32>,
+    },
+}
+
+impl<'a> Mind<'a> {
+    fn new(exec: Exec<'a>, rows: usize, device: &'a Device) -> Mind<'a> {
+        match exec {
+            Exec::Train(brain) => Mind::Learning {
+                brain,
+                device,
+                memory: Some((
+                    Tensor::zeros([rows, brain.hidden], device),
+                    Tensor::zeros([rows, brain.hidden], device),
+                )),
+                logp: None,
+                tensors: TrainTensors {
+                    class_logits: Vec::new(),
+                    log_probs: Vec::new(),
+                    entropies: Vec::new(),
+                },
+            },
+            Exec::Infer { brain, .. } => Mind::Inferring {
+                brain,
+                exec,
+                m: vec![0.0; rows * brain.hidden],
+                w: vec![0.0; rows * brain.hidden],
+            },
+        }
+    }
+
+    fn learning(&self) -> bool {
+        matches!(self, Mind::Learning { .. })
+    }
+
+    fn classes(&self) -> usize {
+        match self {
+            Mind::Learning { brain, .. } => brain.classifier.fc2.weight.dims()[1],
+            Mind::Inferring { brain, .. } => brain.classes,
+        }
+    }
+
+    fn complete_slots(&self) -> Option<usize> {
+        match self {
+            Mind::Learning { brain, .. } => brain.complete.as_ref().map(|c| c.slots),
+            Mind::Inferring { brain, .. } => brain.complete.as_ref().map(|c| c.slots),
+        }
+    }
+
+    /// One step of the networks: observe (eqs. 2–4) while `listen` builds who hears whom
+    /// (it needs the positions only), fuse (Algorithm 1), then C and G2 as asked.
+    fn think(
+        &mut self,
+        obs: &[f32],
+        view_shape: [usize; 3],
+        listen: impl FnOnce(&[Range<usize>]) -> (Vec<Hearing>, Vec<Vec<Vec<usize>>>) + Send,
+        want_beliefs: bool,
+        want_goals: bool,
+    ) -> Thoughts {
+        match self {
+            Mind::Learning {
+                brain,
+                device,
+                memory,
+                logp,
+                tensors,
+            } => {
+                let (m, w) = memory.take().expect("memory");
+                let rows = m.dims()[0];
+                let (view_t, loc_t) = observation_tensors(obs, view_shape, rows, device);
+                let (m_obs, w_obs) = brain.observe(view_t, loc_t, m, w);
+                let (mut hearings, stars) = listen(std::slice::from_ref(&(0..rows)));
+                let m_hat = match hearings.pop().expect("one part") {
+                    Hearing::Off => m_obs,
+                    Hearing::Star(groups) => brain.stars.fuse(m_obs, w_obs.clone(), &groups),
+                    Hearing::Complete(slots) => {
+                        let fusion = brain.complete.as_ref().expect("Comm::Complete needs a Complete-⟨N⟩ model");
+                        fusion.fuse(m_obs, w_obs.clone(), &slots)
+                    }
+                };
+                let class_logits = brain.class_logits(m_hat.clone()); // [rows, classes]
+                let beliefs = want_beliefs.then(|| to_vec(softmax(class_logits.clone().detach(), 1)));
+                tensors.class_logits.push(class_logits);
+                *logp = want_goals.then(|| log_softmax(brain.goal_logits(m_hat.clone()), 1)); // [rows, cells]
+                let probs = logp.as_ref().map(|l| to_vec(l.clone().detach().exp()));
+                *memory = Some((m_hat, w_obs));
+                Thoughts { beliefs, probs, stars }
+            }
+            Mind::Inferring { brain, exec, m, w } => {
+                let brain: &HostBrain = brain;
+                let rows = m.len() / brain.hidden;
+                let parts = exec.parts(rows);
+                let observe = || brain.observe(obs, view_shape, rows, m, w); // [rows, hidden] each
+                // Observe runs on one thread: its networks are small per row, and split over
+                // two threads an 80-robot mission's observe step was slower (measured 5.7 →
+                // 7.9 ms a mission); the fusion, every robot hearing up to δ, is the work.
+                let ((m_obs, w_obs), (hearings, stars)) = if parts.len() > 1 {
+                    alongside(observe, || listen(&parts))
+                } else {
+                    (observe(), listen(&parts))
+                };
+                let think = |(part, hearing): (Range<usize>, Hearing)| {
+                    let m_hat = match hearing {
+                        Hearing::Off => m_obs[part.start * brain.hidden..part.end * brain.hidden].to_vec(),
+                        Hearing::Star(groups) => brain.fuse_star_rows(&m_obs, &w_obs, &groups, part.clone()),
+                        Hearing::Complete(slots) => brain.fuse_complete_rows(&m_obs, &w_obs, &slots, part.clone()),
+                    };
+                    let q = want_beliefs.then(|| brain.beliefs(&m_hat, part.len()));
+                    let p = want_goals.then(|| brain.goal_probs(&m_hat, part.len()));
+                    (m_hat, q, p)
+                };
+                let thought: Vec<_> = crate::on_threads(parts.into_iter().zip(hearings).collect(), think);
+                let mut m_hat = Vec::with_capacity(rows * brain.hidden);
+                let (mut beliefs, mut probs) = (Some(Vec::new()), Some(Vec::new()));
+                for (m_part, q, p) in thought {
+                    m_hat.extend_from_slice(&m_part);
+                    beliefs = beliefs.zip(q).map(|(mut all, q)| {
+                        all.extend_from_slice(&q);
+                        all
+                    });
+                    probs = probs.zip(p).map(|(mut all, p)| {
+                        all.extend_from_slice(&p);
+                        all
+                    });
+                }
+                *m = m_hat;
+                *w = w_obs;
+                Thoughts { beliefs, probs, stars }
+            }
+        }
+    }
+
+    /// Training keeps log π of the chosen goals and G2's entropy at each step that moves
+    /// the robots.
+    fn chose(&mut self, chosen: &[usize]) {
+        if let Mind::Learning { device, logp, tensors, .. } = self
+            && let Some(logp) = logp.take()
+        {
+            let rows = chosen.len();
+            let idx: Vec<i64> = chosen.iter().map(|&c| c as i64).collect();
+            let idx = Tensor::<2, Int>::from_data(TensorData::new(idx, [rows, 1]), *device);
+            tensors.log_probs.push(logp.clone().gather(1, idx).reshape([rows]));
+            let ent: Tensor<1> = (logp.clone().exp() * logp).sum_dim(1).neg().reshape([rows]);
+            tensors.entropies.push(ent);
+        }
+    }
+
+    fn into_train(self) -> Option<TrainTensors> {
+        match self {
+            Mind::Learning { tensors, .. } => Some(tensors),
+            Mind::Inferring { .. } => None,
+        }
+    }
+}
+
+/// The views `[rows, channels, side, side]` and positions `[rows, 2]` of observation rows.
+fn observation_tensors(obs: &[f32], [ch, h, w]: [usize; 3], rows: usize, device: &Device) -> (Tensor<4>, Tensor<2>) {
+    let patch = ch * h * w;
+    let mut views = Vec::with_capacity(rows * patch);
+    let mut locs = Vec::with_capacity(rows * 2);
+    for row in obs.chunks_exact(patch + 2).take(rows) {
+        views.extend_from_slice(&row[..patch]);
+        locs.extend_from_slice(&row[patch..]);
+    }
+    (
+        Tensor::from_data(TensorData::new(views, [rows, ch, h, w]), device),
+        Tensor::from_data(TensorData::new(locs, [rows, 2]), device),
+    )
+}
+
+/// Each row's goal cell: G2's most likely or sampled from its distribution (`probs`), or
+/// uniform when the policy is random (`probs` is `None`).
+fn choose_goals(probs: Option<&[f32]>, policy: Policy, rows: usize, n: usize, cells: usize, rngs: &mut [ChaCha8Rng]) -> Vec<usize> {
+    let Some(probs) = probs else {
+        return (0..rows).map(|r| rngs[r / n].gen_range(0..cells)).collect();
+    };
+    (0..rows)
+        .map(|r| {
+            let p = &probs[r * cells..(r + 1) * cells];
+            if policy == Policy::Greedy {
+                p.iter().enumerate().fold(0, |best, (k, v)| if *v > p[best] { k } else { best })
+            } else {
+                let mut u: f32 = rngs[r / n].r#gen();
+                p.iter()
+                    .position(|v| {
+                        u -= v;
+                        u <= 0.0
+                    })
+                    .unwrap_or(cells - 1)
+            }
+        })
+        .collect()
+}
+
+/// The step of map `bi` as its observers see it.
+fn step_of(t: usize, bi: usize, team: &Team, s: &MissionSettings, thoughts: &Thoughts, goals: &[[f32; 2]], classes: usize) -> Step {
+    let n = s.robots;
+    let stars = &thoughts.stars[bi];
+    Step {
+        t,
+        positions: team.pos[bi].clone(),
+        active: team.active[bi].clone(),
+        view: s.view.size,
+        links: stars
+            .iter()
+            .enumerate()
+            .flat_map(|(to, leaves)| leaves.iter().map(move |&from| [from, to]))
+            .collect(),
+        stars: stars.clone(),
+        goals: goals.to_vec(),
+        beliefs: (0..n)
+            .map(|i| {
+                thoughts
+                    .beliefs
+                    .as_ref()
+                    .map(|q| q[(bi * n + i) * classes..(bi * n + i + 1) * classes].to_vec())
+                    .unwrap_or_default()
+            })
+            .collect(),
+    }
 }
 
 /// [`run_batch`] that also ends before any step at which `stop()` is true (an evaluation
 /// being cancelled: its outcome is then incomplete and thrown away).
 #[allow(clippy::too_many_arguments)]
 pub fn run_batch_until(
-    brain: &Brain,
+    exec: Exec,
     goal_grid: [usize; 2],
     maps: &[MissionMap],
     s: &MissionSettings,
     device: &Device,
-    exec: Exec,
     mut observer: Option<Observer>,
     stop: &dyn Fn() -> bool,
 ) -> BatchOutcome {
-    let train = exec == Exec::Train;
-    let (b, n, t_max) = (maps.len(), s.robots, s.horizon);
+    let (b, n) = (maps.len(), s.robots);
     let rows = b * n;
-    let hidden = brain.hidden;
     let e = s.view.encoder_size;
     let ch = maps.first().map(|m| m.sensed.image.channels).unwrap_or(1);
+    let view_shape = [ch, e, e];
+    let patch = ch * e * e;
     let cells = goal_grid[0] * goal_grid[1];
-    let mut rngs: Vec<ChaCha8Rng> = maps
-        .iter()
-        .map(|m| ChaCha8Rng::seed_from_u64(crate::mix_seed(s.seed, m.key)))
-        .collect();
-    let bounds: Vec<_> = maps
-        .iter()
-        .map(|m| valid_box(m.sensed.width, m.sensed.height, s.view.size))
-        .collect();
-    let mut pos: Vec<Vec<[f32; 2]>> = maps
-        .iter()
-        .zip(rngs.iter_mut())
-        .map(|(m, rng)| start_positions(n, m.sensed.width, m.sensed.height, s.view.size, rng))
-        .collect();
-    let mut active = vec![vec![true; n]; b];
-    let mut m = Tensor::<2>::zeros([rows, hidden], device);
-    let mut w = Tensor::<2>::zeros([rows, hidden], device);
-    let mut views = vec![0.0f32; rows * ch * e * e];
-    let mut locs = vec![0.0f32; rows * 2];
-    let mut hist = vec![0u64; s.delta + 1];
-    let mut tensors = train.then(|| TrainTensors {
-        class_logits: Vec::new(),
-        log_probs: Vec::new(),
-        entropies: Vec::new(),
-    });
+    let policy = s.policy.resolved();
+    let mut team = Team::start(maps, s);
+    let mut mind = Mind::new(exec, rows, device);
+    let (classes, slots) = (mind.classes(), mind.complete_slots());
+    let mut obs = vec![0.0f32; rows * (patch + 2)];
     let mut final_beliefs = vec![vec![Vec::new(); n]; b];
     let mut steps_run = 0;
-    let classes = brain.classifier.fc2.weight.dims()[1];
 
-    'steps: for t in 0..t_max {
+    'steps: for t in 0..s.horizon {
         if stop() {
             break 'steps;
         }
-        for r in s.removals.iter().filter(|r| r.step == t) {
-            for (bi, rng) in rngs.iter_mut().enumerate() {
-                let mut alive: Vec<usize> = (0..n).filter(|&i| active[bi][i]).collect();
-                for _ in 0..r.count.min(alive.len().saturating_sub(1)) {
-                    let k = rng.gen_range(0..alive.len());
-                    active[bi][alive.swap_remove(k)] = false;
-                }
-            }
-        }
-        // Observe: O(i,t) and l(i,t) for every row.
-        let patch = ch * e * e;
-        for (bi, map) in maps.iter().enumerate() {
-            let (bx0, by0, bx1, by1) = bounds[bi];
-            for (i, p) in pos[bi].iter().enumerate() {
-                let r = bi * n + i;
-                crop_into(map.sensed, *p, s.view, &mut views[r * patch..(r + 1) * patch]);
-                locs[r * 2] = 2.0 * (p[0] - bx0) / (bx1 - bx0).max(1.0) - 1.0;
-                locs[r * 2 + 1] = 2.0 * (p[1] - by0) / (by1 - by0).max(1.0) - 1.0;
-            }
-        }
-        let parts = exec.parts(rows);
-        // every element of `views` and `locs` is rewritten each step: hand the buffers over, no copy
-        let view_t = Tensor::<4>::from_data(
-            TensorData::new(std::mem::replace(&mut views, vec![0.0; rows * patch]), [rows, ch, e, e]),
-            device,
-        );
-        let loc_t = Tensor::<2>::from_data(
-            TensorData::new(std::mem::replace(&mut locs, vec![0.0; rows * 2]), [rows, 2]),
-            device,
-        );
-        // Observe (eqs. 2–4) while the graph is built (it needs the positions only).
-        // Observe runs on one thread: its networks are small per row, and split over two
-        // threads an 80-robot mission's observe step was slower (measured 5.7 → 7.9 ms a
-        // mission); the fusion below, every robot hearing up to δ, is where the work is.
-        let observe = || brain.observe(view_t, loc_t, m, w); // [rows, hidden] each
-        let ((m_obs, w_obs), (hearings, star_lists)) = if parts.len() > 1 {
-            alongside(observe, || listen(brain, s, &pos, &active, &mut rngs, &mut hist, &parts))
+        team.remove_robots(s, t);
+        team.observe_into(maps, s, patch, &mut obs);
+        // Beliefs every step when someone watches or learns from them, else only at T; goals
+        // unless this is the last step and nobody sees where the robots would head.
+        let last = t + 1 == s.horizon;
+        let want_beliefs = last || observer.is_some() || mind.learning();
+        let move_on = !last || observer.is_some();
+        let Team {
+            pos, active, rngs, hist, ..
+        } = &mut team;
+        let listen = |parts: &[Range<usize>]| listen(slots, s, pos, active, rngs, hist, parts);
+        let thoughts = mind.think(&obs, view_shape, listen, want_beliefs, move_on && policy != Policy::Random);
+        let chosen = if move_on {
+            choose_goals(thoughts.probs.as_deref(), policy, rows, n, cells, &mut team.rngs)
         } else {
-            (observe(), listen(brain, s, &pos, &active, &mut rngs, &mut hist, &parts))
+            vec![0; rows]
         };
-
-        // Fuse (Algorithm 1), then the belief q(i,t) — every step when someone watches or
-        // learns from it, else only at T — and G2's goal distribution, part by part.
-        let last = t + 1 == t_max;
-        let want_beliefs = last || observer.is_some() || train;
-        let policy = s.policy.resolved();
-        let want_goals = policy != Policy::Random;
-        let think = |(part, hearing): (Range<usize>, Hearing)| {
-            let m_hat = match hearing {
-                Hearing::Off => m_obs.clone().narrow(0, part.start, part.len()),
-                Hearing::Star(groups) => brain.stars.fuse_rows(m_obs.clone(), w_obs.clone(), &groups, part),
-                Hearing::Complete(slots) => {
-                    let fusion = brain.complete.as_ref().expect("Comm::Complete needs a Complete-⟨N⟩ model");
-                    fusion.fuse_rows(m_obs.clone(), w_obs.clone(), &slots, part)
-                }
-            };
-            let class_logits = want_beliefs.then(|| brain.class_logits(m_hat.clone())); // [part, classes]
-            let q = class_logits.as_ref().map(|l| to_vec(softmax(l.clone().detach(), 1)));
-            let logp = want_goals.then(|| log_softmax(brain.goal_logits(m_hat.clone()), 1)); // [part, cells]
-            let probs = logp.as_ref().map(|l| to_vec(l.clone().detach().exp()));
-            Thought {
-                m_hat,
-                class_logits,
-                q,
-                logp,
-                probs,
-            }
-        };
-        let single = parts.len() == 1;
-        let mut thoughts: Vec<Thought> = crate::on_threads(parts.iter().cloned().zip(hearings).collect(), think);
-        // the parts' host rows, end to end (None when the heads did not run)
-        let concat = |v: Vec<Option<Vec<f32>>>| v.into_iter().collect::<Option<Vec<_>>>().map(|v| v.concat());
-        let beliefs = concat(thoughts.iter_mut().map(|th| th.q.take()).collect());
-        let probs = concat(thoughts.iter_mut().map(|th| th.probs.take()).collect());
-        let mut thoughts = thoughts.into_iter();
-        let (m_hat, class_logits, logp) = if single {
-            let th = thoughts.next().expect("one part");
-            (th.m_hat, th.class_logits, th.logp)
-        } else {
-            (Tensor::cat(thoughts.map(|th| th.m_hat).collect(), 0), None, None)
-        };
-        m = m_hat;
-        w = w_obs;
-        if let (Some(tt), Some(logits)) = (tensors.as_mut(), class_logits) {
-            tt.class_logits.push(logits);
+        if !last {
+            mind.chose(&chosen);
         }
-
-        let chosen: Vec<usize> = match probs {
-            None => (0..rows).map(|r| rngs[r / n].gen_range(0..cells)).collect(),
-            Some(probs) => {
-                let chosen: Vec<usize> = (0..rows)
-                    .map(|r| {
-                        let p = &probs[r * cells..(r + 1) * cells];
-                        if policy == Policy::Greedy {
-                            p.iter().enumerate().fold(0, |best, (k, v)| if *v > p[best] { k } else { best })
-                        } else {
-                            let mut u: f32 = rngs[r / n].r#gen();
-                            p.iter()
-                                .position(|v| {
-                                    u -= v;
-                                    u <= 0.0
-                                })
-                                .unwrap_or(cells - 1)
-                        }
-                    })
-                    .collect();
-                if let (Some(tt), false, Some(logp)) = (tensors.as_mut(), last, logp) {
-                    let idx: Vec<i64> = chosen.iter().map(|&c| c as i64).collect();
-                    let idx = Tensor::<2, Int>::from_data(TensorData::new(idx, [rows, 1]), device);
-                    tt.log_probs.push(logp.clone().gather(1, idx).reshape([rows]));
-                    let ent: Tensor<1> = (logp.clone().exp() * logp).sum_dim(1).neg().reshape([rows]);
-                    tt.entropies.push(ent);
-                }
-                chosen
-            }
-        };
 
         for bi in 0..b {
-            let goals: Vec<[f32; 2]> = (0..n).map(|i| goal_of_cell(chosen[bi * n + i], goal_grid, bounds[bi])).collect();
-            let q = beliefs.as_ref();
-            if let Some(obs) = observer.as_mut() {
-                let step = Step {
-                    t,
-                    positions: pos[bi].clone(),
-                    active: active[bi].clone(),
-                    view: s.view.size,
-                    links: star_lists[bi]
-                        .iter()
-                        .enumerate()
-                        .flat_map(|(to, leaves)| leaves.iter().map(move |&from| [from, to]))
-                        .collect(),
-                    stars: star_lists[bi].clone(),
-                    goals: goals.clone(),
-                    beliefs: (0..n)
-                        .map(|i| {
-                            q.map(|q| q[(bi * n + i) * classes..(bi * n + i + 1) * classes].to_vec())
-                                .unwrap_or_default()
-                        })
-                        .collect(),
-                };
-                if !obs(bi, &step) {
-                    steps_run = t + 1;
-                    if let Some(q) = q {
-                        fill_final(&mut final_beliefs, q, n, classes);
-                    }
-                    break 'steps;
+            let goals: Vec<[f32; 2]> = (0..n)
+                .map(|i| goal_of_cell(chosen[bi * n + i], goal_grid, team.bounds[bi]))
+                .collect();
+            if let Some(obs) = observer.as_mut()
+                && !obs(bi, &step_of(t, bi, &team, s, &thoughts, &goals, classes))
+            {
+                steps_run = t + 1;
+                if let Some(q) = &thoughts.beliefs {
+                    fill_final(&mut final_beliefs, q, n, classes);
                 }
+                break 'steps;
             }
-            if let (true, Some(q)) = (last, q) {
+            if let (true, Some(q)) = (last, &thoughts.beliefs) {
                 for (i, belief) in final_beliefs[bi].iter_mut().enumerate() {
                     *belief = q[(bi * n + i) * classes..(bi * n + i + 1) * classes].to_vec();
                 }
             }
-            for i in 0..n {
-                if active[bi][i] {
-                    pos[bi][i] = move_toward(pos[bi][i], goals[i], s.speed, bounds[bi]);
+            if move_on {
+                let bounds = team.bounds[bi];
+                for ((p, goal), _) in team.pos[bi].iter_mut().zip(&goals).zip(&team.active[bi]).filter(|(_, a)| **a) {
+                    *p = move_toward(*p, *goal, s.speed, bounds);
                 }
             }
         }
@@ -576,10 +747,10 @@ pub fn run_batch_until(
     }
     BatchOutcome {
         final_beliefs,
-        active,
+        active: team.active,
         steps: steps_run,
-        degree_histogram: hist,
-        train: tensors,
+        degree_histogram: team.hist,
+        train: mind.into_train(),
     }
 }
 
@@ -632,7 +803,7 @@ pub struct MissionResult {
 /// and may stop the mission by returning `false` (cancellation).
 #[allow(clippy::too_many_arguments)]
 pub fn run_one(
-    brain: &Brain,
+    brain: &HostBrain,
     goal_grid: [usize; 2],
     map: &MapImage,
     truth: Option<usize>,
@@ -648,7 +819,7 @@ pub fn run_one(
         key,
     }];
     let mut obs = |_: usize, step: &Step| observer(step);
-    let out = run_batch(brain, goal_grid, &maps, s, device, Exec::all_cores(), Some(&mut obs));
+    let out = run_batch(Exec::all_cores(brain), goal_grid, &maps, s, device, Some(&mut obs));
     let beliefs = out.final_beliefs.into_iter().next().unwrap_or_default();
     let active = out.active.into_iter().next().unwrap_or_default();
     let predictions: Vec<Option<usize>> = beliefs

@@ -208,8 +208,8 @@ fn save_then_load_gives_identical_outputs() {
         removals: vec![],
         seed: 1,
     };
-    let a = run_batch(&brain, [7, 7], &mm, &s, &device, Exec::INFER, None);
-    let b = run_batch(loaded.brain().unwrap(), [7, 7], &mm, &s, &device, Exec::INFER, None);
+    let a = run_batch(Exec::infer(&HostBrain::new(&brain)), [7, 7], &mm, &s, &device, None);
+    let b = run_batch(Exec::infer(loaded.host().unwrap()), [7, 7], &mm, &s, &device, None);
     assert_eq!(a.final_beliefs, b.final_beliefs);
 }
 
@@ -465,10 +465,11 @@ fn mismatches(step: usize, fast: fn(&mut [f32]), reference: fn(f32) -> f32) -> V
 }
 
 fn check_activations(step: usize) {
-    use mapswarm::brain::fastmath::{sigmoid_in_place, sigmoid_scalar, tanh_in_place};
+    use mapswarm::brain::fastmath::{exp_in_place, sigmoid_in_place, sigmoid_scalar, tanh_in_place};
     for (name, bad) in [
         ("tanh", mismatches(step, tanh_in_place, f32::tanh)),
         ("sigmoid", mismatches(step, sigmoid_in_place, sigmoid_scalar)),
+        ("exp", mismatches(step, exp_in_place, f32::exp)),
     ] {
         assert!(bad.is_empty(), "{name}: {} mismatches, first at bits {:#x}", bad.len(), bad[0]);
     }
@@ -637,4 +638,108 @@ fn every_shipped_model_loads_including_a_central_one_saved_before_hidden_and_dro
     let campus = load_model(&dir.join("campus-central"), &device).unwrap();
     let central = campus.card.central.as_ref().unwrap();
     assert_eq!((central.hidden, central.dropout), (128, 0.0));
+}
+
+/// Host buffers of `len` values uniform in [lo, hi), seeded.
+fn uniform(len: usize, lo: f32, hi: f32, seed: u64) -> Vec<f32> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..len).map(|_| rng.gen_range(lo..hi)).collect()
+}
+
+fn host_bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+fn host_of<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
+}
+
+/// The inference path (`HostBrain`, plain buffers and gemm) must compute what the burn
+/// modules compute, to the bit, for every shipped team model — MLP and conv encoders, star
+/// and Complete-⟨N⟩ fusion, folded slots, empty slots, a part of the rows — so that speeding
+/// it up never moves a result.
+#[test]
+fn the_host_brain_computes_the_burn_modules_bits_for_every_shipped_team_model() {
+    let device = Device::flex();
+    let dir = mapswarm::assets::models_dir();
+    let rows = 37;
+    for name in ["mnist-star4", "mnist-complete5", "campus-star4", "campus-complete5"] {
+        let model = load_model(&dir.join(name), &device).unwrap();
+        let (brain, host) = (model.brain().unwrap(), model.host().unwrap());
+        let cfg = model.card.brain.as_ref().unwrap();
+        let e = model.card.team.view.encoder_size;
+        let patch = cfg.channels * e * e;
+        let hidden = brain.hidden;
+        // observation rows [view; position], as the mission loop writes them
+        let views = uniform(rows * patch, 0.0, 1.0, 1);
+        let locs = uniform(rows * 2, -1.0, 1.0, 2);
+        let obs: Vec<f32> = (0..rows)
+            .flat_map(|r| {
+                views[r * patch..(r + 1) * patch]
+                    .iter()
+                    .chain(&locs[r * 2..r * 2 + 2])
+                    .copied()
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let (m0, w0) = (uniform(rows * hidden, -1.0, 1.0, 3), uniform(rows * hidden, -1.0, 1.0, 4));
+        let tensor2 = |v: &[f32], width: usize| Tensor::<2>::from_data(TensorData::new(v.to_vec(), [rows, width]), &device);
+        let (m_t, w_t) = brain.observe(
+            Tensor::<4>::from_data(TensorData::new(views.clone(), [rows, cfg.channels, e, e]), &device),
+            tensor2(&locs, 2),
+            tensor2(&m0, hidden),
+            tensor2(&w0, hidden),
+        );
+        let (m, w) = host.observe(&obs, [cfg.channels, e, e], rows, &m0, &w0);
+        assert_eq!(host_bits(&m), host_bits(&host_of(m_t.clone())), "{name}: observe, m");
+        assert_eq!(host_bits(&w), host_bits(&host_of(w_t.clone())), "{name}: observe, w");
+
+        let part = 5..rows - 3;
+        let (burn_hat, host_hat) = if let Some(fusion) = &brain.complete {
+            // two folds of the slots a row, some empty; a row may hear itself's neighbours twice
+            let per_row = 2 * fusion.slots;
+            let heard: Vec<i64> = (0..part.len() * per_row)
+                .map(|k| if k % 7 == 3 { -1 } else { ((k * 13) % rows) as i64 })
+                .collect();
+            (
+                fusion.fuse_rows(m_t, w_t, &heard, part.clone()),
+                host.fuse_complete_rows(&m, &w, &heard, part.clone()),
+            )
+        } else {
+            // every degree 1..=δ, centres inside the part, neighbours anywhere
+            let groups: Vec<DegreeGroup> = (1..=brain.stars.delta())
+                .map(|degree| {
+                    let centres: Vec<i64> = part
+                        .clone()
+                        .filter(|r| r % brain.stars.delta() == degree - 1)
+                        .map(|r| r as i64)
+                        .collect();
+                    let neighbours = centres
+                        .iter()
+                        .flat_map(|&c| (1..=degree).map(move |j| (c + 3 * j as i64) % rows as i64))
+                        .collect();
+                    DegreeGroup {
+                        degree,
+                        rows: centres,
+                        neighbours,
+                    }
+                })
+                .collect();
+            (
+                brain.stars.fuse_rows(m_t, w_t, &groups, part.clone()),
+                host.fuse_star_rows(&m, &w, &groups, part.clone()),
+            )
+        };
+        assert_eq!(host_bits(&host_hat), host_bits(&host_of(burn_hat.clone())), "{name}: fusion");
+        let n = part.len();
+        let q = host_of(burn::tensor::activation::softmax(brain.class_logits(burn_hat.clone()), 1));
+        assert_eq!(host_bits(&host.beliefs(&host_hat, n)), host_bits(&q), "{name}: beliefs");
+        let p = host_of(burn::tensor::activation::log_softmax(brain.goal_logits(burn_hat), 1).exp());
+        assert_eq!(
+            host_bits(&host.goal_probs(&host_hat, n)),
+            host_bits(&p),
+            "{name}: goal distribution"
+        );
+    }
 }

@@ -36,6 +36,13 @@ fn counted_flops_are_every_product_that_runs_once_and_change_no_result() {
         &brain.memory.recurrent,
     ];
     assert_eq!(flops as usize, layers.iter().map(|l| product(l)).sum::<usize>());
+    // The inference path (host buffers) counts the same products.
+    let host = HostBrain::new(&brain);
+    let pixels: Vec<f32> = views.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+    let obs: Vec<f32> = pixels.chunks(16).flat_map(|v| v.iter().copied().chain([0.0, 0.0])).collect();
+    let zeros = vec![0.0f32; rows * 32];
+    let (_, host_flops) = flops::counted(|| host.observe(&obs, [1, 4, 4], rows, &zeros, &zeros));
+    assert_eq!(host_flops, flops, "the host path counts what it multiplies");
     let (m_again, _) = brain.observe(views, positions, state(), state());
     assert_eq!(m.into_data(), m_again.into_data(), "counting changes no bit");
     let (_, idle) = flops::counted(|| ());

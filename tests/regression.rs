@@ -33,14 +33,14 @@ fn settings(robots: usize, seed: u64) -> MissionSettings {
 fn a_mission_does_not_depend_on_the_batch_it_runs_in() {
     let device = Device::flex();
     let model = load_model(&model_dir(), &device).unwrap();
-    let brain = model.brain().unwrap();
+    let brain = model.host().unwrap();
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
     let samples = load_maps_with(&ds, 0..24, &|img: MapImage| SensedMap::new(&img, VIEW)).unwrap();
     let maps = MissionMap::keyed_by_index(&samples);
     let s = settings(10, 3);
-    let together = run_batch(brain, [7, 7], &maps, &s, &device, Exec::INFER, None);
+    let together = run_batch(Exec::infer(brain), [7, 7], &maps, &s, &device, None);
     for (i, m) in maps.iter().enumerate().step_by(5) {
-        let alone = run_batch(brain, [7, 7], std::slice::from_ref(m), &s, &device, Exec::INFER, None);
+        let alone = run_batch(Exec::infer(brain), [7, 7], std::slice::from_ref(m), &s, &device, None);
         for (a, b) in alone.final_beliefs[0].iter().zip(&together.final_beliefs[i]) {
             for (x, y) in a.iter().zip(b) {
                 assert!((x - y).abs() <= 1e-5, "map {i}: {x} alone vs {y} in a batch");
@@ -50,13 +50,13 @@ fn a_mission_does_not_depend_on_the_batch_it_runs_in() {
 }
 
 /// Every step's beliefs and goals, as the observer sees them.
-fn stream(brain: &mapswarm::brain::Brain, maps: &[MissionMap], s: &MissionSettings, exec: Exec) -> (Vec<Step>, Vec<u64>) {
+fn stream(maps: &[MissionMap], s: &MissionSettings, exec: Exec) -> (Vec<Step>, Vec<u64>) {
     let mut steps = Vec::new();
     let mut obs = |_: usize, step: &Step| {
         steps.push(step.clone());
         true
     };
-    let out = run_batch(brain, [7, 7], maps, s, &Device::flex(), exec, Some(&mut obs));
+    let out = run_batch(exec, [7, 7], maps, s, &Device::flex(), Some(&mut obs));
     (steps, out.degree_histogram)
 }
 
@@ -76,16 +76,16 @@ fn a_mission_split_over_threads_gives_the_same_bits_as_on_one_thread() {
         (&star, Comm::Off, 80, 1),
         (&complete, Comm::Complete, 80, 1),
     ] {
-        let brain = model.brain().unwrap();
+        let brain = model.host().unwrap();
         let s = MissionSettings {
             horizon: 6,
             comm,
             ..settings(robots, 2)
         };
         let case = format!("{comm:?}, {robots} robots on {batch} map(s)");
-        let one = stream(brain, &maps[..batch], &s, Exec::INFER);
+        let one = stream(&maps[..batch], &s, Exec::infer(brain));
         for threads in [2, 3] {
-            let split = stream(brain, &maps[..batch], &s, Exec::Infer { threads });
+            let split = stream(&maps[..batch], &s, Exec::Infer { brain, threads });
             assert_eq!(split.1, one.1, "{case}, {threads} threads: degree histogram");
             assert_eq!(split.0.len(), one.0.len());
             for (a, b) in split.0.iter().zip(&one.0) {
@@ -105,11 +105,11 @@ fn a_mission_split_over_threads_gives_the_same_bits_as_on_one_thread() {
 fn shipped_model_results_equal_the_golden_values() {
     let device = Device::flex();
     let model = load_model(&model_dir(), &device).unwrap();
-    let brain = model.brain().unwrap();
+    let brain = model.host().unwrap();
     let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
     let samples = load_maps_with(&ds, 0..200, &|img: MapImage| SensedMap::new(&img, VIEW)).unwrap();
     let maps = MissionMap::keyed_by_index(&samples);
-    let out = run_batch(brain, [7, 7], &maps, &settings(5, 0), &device, Exec::INFER, None);
+    let out = run_batch(Exec::infer(brain), [7, 7], &maps, &settings(5, 0), &device, None);
     let predictions: Vec<Vec<usize>> = out
         .final_beliefs
         .iter()

@@ -185,7 +185,7 @@ pub fn fly_mission(
     proxy: Option<&str>,
     sink: &mut StepSink,
 ) -> anyhow::Result<serde_json::Value> {
-    let brain = model.brain().context("not a team model")?;
+    let brain = model.host().context("not a team model")?;
     let grid = model.card.brain.as_ref().context("team model card")?.goal_grid;
     let (map, truth) = mission_map(state, spec)?;
     let mut recorder = Recorder::create(&state.store.recording_path(id), &mission_header(id, spec), &map, truth, proxy)?;

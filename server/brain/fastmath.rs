@@ -274,6 +274,29 @@ fn sigmoid_chunks(v: &mut [f32]) {
     chunks.into_remainder().iter_mut().for_each(|x| *x = sigmoid_scalar(*x));
 }
 
+simd_dispatch! {
+    /// `v[i] = exp(v[i])`, as `f32::exp` computes it on glibc 2.36 (softmax's exponentials).
+    pub fn exp_in_place => exp_chunks, else exp_portable
+}
+
+fn exp_portable(v: &mut [f32]) {
+    v.iter_mut().for_each(|x| *x = x.exp());
+}
+
+/// Chunks of 16 lanes, vectorized; a chunk with a lane off the fast path goes through libm.
+#[inline(always)]
+fn exp_chunks(v: &mut [f32]) {
+    let mut chunks = v.chunks_exact_mut(16);
+    for chunk in &mut chunks {
+        if chunk.iter().fold(true, |ok, x| ok & exp_fast_path(*x)) {
+            chunk.iter_mut().for_each(|x| *x = exp_lane(*x));
+        } else {
+            exp_portable(chunk);
+        }
+    }
+    exp_portable(chunks.into_remainder());
+}
+
 /// The LSTM's gate activations over rows `[i, f, g, o]` of `4·hidden` each, in place: σ on
 /// i, f and o, tanh on g.
 pub fn activate_lstm_gates(gates: &mut [f32], hidden: usize) {

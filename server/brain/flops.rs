@@ -30,6 +30,14 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     layer.forward(x)
 }
 
+/// Counts one product of `rows × d_in` by `d_in × d_out` (the host inference path's
+/// products, [`super::host::HostLinear`]).
+pub fn add_product(rows: usize, d_in: usize, d_out: usize) {
+    if COUNTING.load(Ordering::Relaxed) {
+        add(2 * rows * d_in * d_out);
+    }
+}
+
 /// `conv.forward(x)`, counted: 2 · output elements · (input channels per group · kernel area).
 pub fn conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let y = conv.forward(x);

@@ -129,29 +129,25 @@ pub fn shared_gate_fused(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
 /// rows sharing cell state `c[r]`: `c' = σ(f)·c + σ(i)·tanh(g)`, `h' = σ(o)·tanh(c')`.
 /// The gates are activated in place. Returns (h', c') as `[rows·k, hidden]` (c' empty
 /// unless `keep_c`).
-fn cell_rows(g: &mut [f32], c: &[f32], rows: usize, k: usize, hidden: usize, keep_c: bool) -> (Vec<f32>, Vec<f32>) {
+pub(super) fn cell_rows(g: &mut [f32], c: &[f32], rows: usize, k: usize, hidden: usize, keep_c: bool) -> (Vec<f32>, Vec<f32>) {
     let n = rows * k;
     let four = 4 * hidden;
     activate_lstm_gates(g, hidden);
-    let mut c_new = vec![0.0f32; n * hidden];
-    for (j, (row, out)) in g.chunks_exact(four).zip(c_new.chunks_exact_mut(hidden)).enumerate() {
+    // c' row by row into h's buffer, kept aside when asked for, then h' = tanh(c')·σ(o) in place
+    let mut h = Vec::with_capacity(n * hidden);
+    for (j, row) in g.chunks_exact(four).enumerate().take(n) {
         let c_row = &c[(j / k) * hidden..(j / k + 1) * hidden];
         let (si, rest) = row.split_at(hidden);
         let (sf, rest) = rest.split_at(hidden);
         let tg = &rest[..hidden];
-        for q in 0..hidden {
-            out[q] = sf[q] * c_row[q] + si[q] * tg[q];
-        }
+        h.extend((0..hidden).map(|q| sf[q] * c_row[q] + si[q] * tg[q]));
     }
-    let mut h = c_new.clone();
+    let c_new = if keep_c { h.clone() } else { Vec::new() };
     tanh_in_place(&mut h);
     for (row, hv) in g.chunks_exact(four).zip(h.chunks_exact_mut(hidden)) {
         for (h, o) in hv.iter_mut().zip(&row[3 * hidden..]) {
             *h *= *o; // o·h = h·o exactly
         }
-    }
-    if !keep_c {
-        c_new = Vec::new();
     }
     (h, c_new)
 }

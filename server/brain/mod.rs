@@ -12,6 +12,7 @@ pub mod exact_ops;
 pub mod fastmath;
 pub mod flops;
 mod fusion;
+mod host;
 mod lstm;
 mod model_dir;
 mod training_config;
@@ -19,6 +20,7 @@ mod training_config;
 pub use central::{CentralCnn, CentralCnnConfig, central_input, central_pixels, central_predict, central_scale};
 pub use encoders::{PatchEncoder, PatchEncoderConfig};
 pub use fusion::{CompleteFusion, CompleteFusionConfig, DegreeGroup, StarLibrary, StarLibraryConfig, StarProcessor};
+pub use host::{HostBrain, HostLinear};
 pub use lstm::{LstmCell, LstmCellConfig, gate_fused, gate_ops, shared_gate_fused, shared_gate_ops};
 pub use model_dir::{
     LoadedModel, ModelCard, ModelError, ModelKind, Net, TeamSettings, TrainingRecord, load_model, read_card, save_card, save_model,

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{Brain, BrainConfig, CentralCnn, CentralCnnConfig, TrainingConfig};
+use super::{Brain, BrainConfig, CentralCnn, CentralCnnConfig, HostBrain, TrainingConfig};
 use crate::world::ViewSpec;
 
 pub const CONFIG_FILE: &str = "config.json";
@@ -117,6 +117,8 @@ pub struct LoadedModel {
     pub dir: PathBuf,
     pub card: ModelCard,
     pub net: Net,
+    /// A team's networks on the host, for missions and evaluations (`None` for a central CNN).
+    pub host: Option<std::sync::Arc<HostBrain>>,
 }
 
 impl LoadedModel {
@@ -125,6 +127,11 @@ impl LoadedModel {
             Net::Team(b) => Some(b),
             Net::Central(_) => None,
         }
+    }
+
+    /// The team's networks for inference ([`crate::mission::Exec::Infer`]).
+    pub fn host(&self) -> Option<&HostBrain> {
+        self.host.as_deref()
     }
 }
 
@@ -187,6 +194,10 @@ pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel, ModelError
         name,
         dir: dir.to_path_buf(),
         card,
+        host: match &net {
+            Net::Team(brain) => Some(std::sync::Arc::new(HostBrain::new(brain))),
+            Net::Central(_) => None,
+        },
         net,
     })
 }

@@ -13,7 +13,7 @@ use anyhow::{Context, bail};
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::brain::{Brain, LoadedModel, ModelKind, Net};
+use crate::brain::{HostBrain, LoadedModel, ModelKind, Net};
 use crate::brain::{central_predict, central_scale};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch_until, team_belief};
 use crate::world::{CompleteHearing, Dataset, MapImage, SensedMap, Split, load_maps_with};
@@ -326,7 +326,7 @@ impl Default for Parallelism {
 /// (each map has its own random stream), so the tallies do not depend on the order.
 #[allow(clippy::too_many_arguments)]
 fn run_team(
-    brain: &Brain,
+    brain: &HostBrain,
     grid: [usize; 2],
     src: &MapSource,
     s: &MissionSettings,
@@ -373,12 +373,11 @@ fn run_team(
                 true
             };
             let out = run_batch_until(
-                brain,
+                Exec::infer(brain),
                 grid,
                 &mm,
                 s,
                 device,
-                Exec::INFER,
                 if curve { Some(&mut observer) } else { None },
                 ctl.cancel,
             );
@@ -419,13 +418,13 @@ fn run_team(
 
 /// Accuracy (%) of a team on maps in memory, every active robot's final prediction
 /// counted: the parallel path of `run_eval`, used by training's validation and the bench.
-pub fn team_accuracy(brain: &Brain, grid: [usize; 2], maps: &[(SensedMap, usize)], s: &MissionSettings, device: &Device) -> f64 {
+pub fn team_accuracy(brain: &HostBrain, grid: [usize; 2], maps: &[(SensedMap, usize)], s: &MissionSettings, device: &Device) -> f64 {
     team_accuracy_with(brain, grid, maps, s, device, Parallelism::default())
 }
 
 /// [`team_accuracy`] with a given batch size and thread count (the bench's sweep).
 pub fn team_accuracy_with(
-    brain: &Brain,
+    brain: &HostBrain,
     grid: [usize; 2],
     maps: &[(SensedMap, usize)],
     s: &MissionSettings,
@@ -611,7 +610,7 @@ pub fn run_eval(
     let mut tallies = EvalTallies::default();
     for (i, run) in to_run {
         let m = models.get(run.model);
-        let brain = m.brain().context("not a team model")?;
+        let brain = m.host().context("not a team model")?;
         let grid = m.card.brain.as_ref().expect("team model").goal_grid;
         for (k, &seed) in req.seeds.iter().enumerate() {
             let s = run_settings(models, req, run, seed);

@@ -96,7 +96,7 @@ pub fn run_shard(
             let m = models.get(planned.model);
             let src = MapSource::new(ds, offset, shard.len, &[m.card.team.view.scale()])?;
             let s = run_settings(models, req, planned, seed);
-            let brain = m.brain().context("not a team model")?;
+            let brain = m.host().context("not a team model")?;
             let grid = m.card.brain.as_ref().context("team model card")?.goal_grid;
             let par = Parallelism {
                 threads: threads.max(1),

@@ -31,7 +31,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::brain::{Brain, BrainConfig, FusionKind, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_model};
+use crate::brain::{Brain, BrainConfig, FusionKind, HostBrain, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_model};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, argmax, run_batch};
 use crate::world::{DatasetSpec, MapImage, SensedMap, Split, ViewSpec, load_maps_with, open_dataset};
 
@@ -450,6 +450,7 @@ fn train_epoch(
 
 /// Validation accuracy (%) at each team size of [`TrainOptions::validation_team_sizes`].
 fn validate(brain: &Brain, opts: &TrainOptions, maps: &RunMaps, view: ViewSpec, comm: Comm, device: &Device) -> Vec<(usize, f64)> {
+    let brain = HostBrain::new(brain);
     opts.validation_sizes()
         .into_iter()
         .map(|robots| {
@@ -459,7 +460,7 @@ fn validate(brain: &Brain, opts: &TrainOptions, maps: &RunMaps, view: ViewSpec, 
                 comm,
                 ..base_settings(opts, view)
             };
-            (robots, team_accuracy(brain, opts.goal_grid, &maps.validation, &s, device))
+            (robots, team_accuracy(&brain, opts.goal_grid, &maps.validation, &s, device))
         })
         .collect()
 }
@@ -497,7 +498,7 @@ fn rollout(brain: &Brain, opts: &TrainOptions, maps: &[MissionMap], s: &MissionS
     // A fork has fresh autodiff nodes (same parameter ids): two shards never share a graph,
     // so their rollouts and backward passes run on separate threads without one lock.
     let brain = if fork { brain.clone().fork(device) } else { brain.clone() };
-    let out = run_batch(&brain, opts.goal_grid, maps, s, device, Exec::Train, None);
+    let out = run_batch(Exec::Train(&brain), opts.goal_grid, maps, s, device, None);
     let mut tensors = out.train.expect("training mode keeps tensors");
     let labels: Vec<i64> = maps.iter().flat_map(|m| std::iter::repeat_n(m.label as i64, n)).collect();
     let targets = Tensor::<2, Int>::from_data(TensorData::new(labels, [rows, 1]), device);
