@@ -11,37 +11,41 @@
 //! `tests/brain.rs` compares both with libm over a dense sweep of all floats (and, ignored
 //! by default, over every float).
 
-/// `pub fn NAME(v: &mut [f32])` running the `#[inline(always)]` body `CHUNKS` compiled for
-/// AVX-512 or AVX2 (each with FMA), whichever the CPU has, else `FALLBACK`. The results do
-/// not depend on the path: every path does the same IEEE operations.
+/// `pub fn NAME(args)` running the `#[inline(always)]` body `CHUNKS(args)` compiled for
+/// AVX-512 or AVX2 (each with FMA), whichever the CPU has, else `FALLBACK(args)`. The
+/// results do not depend on the path: every path does the same IEEE operations.
 macro_rules! simd_dispatch {
-    ($(#[$doc:meta])* pub fn $name:ident => $chunks:ident, else $fallback:ident) => {
+    ($(#[$doc:meta])* pub fn $name:ident($($arg:ident: $ty:ty),*) => $chunks:ident, else $fallback:ident) => {
         $(#[$doc])*
-        pub fn $name(v: &mut [f32]) {
+        pub fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,fma")]
-                unsafe fn avx512(v: &mut [f32]) {
-                    $chunks(v)
+                unsafe fn avx512($($arg: $ty),*) {
+                    $chunks($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2(v: &mut [f32]) {
-                    $chunks(v)
+                unsafe fn avx2($($arg: $ty),*) {
+                    $chunks($($arg),*)
                 }
                 let fma = std::arch::is_x86_feature_detected!("fma");
                 if fma && std::arch::is_x86_feature_detected!("avx512f") {
                     // SAFETY: the CPU has AVX-512F and FMA (checked just above).
-                    return unsafe { avx512(v) };
+                    return unsafe { avx512($($arg),*) };
                 }
                 if fma && std::arch::is_x86_feature_detected!("avx2") {
                     // SAFETY: the CPU has AVX2 and FMA (checked just above).
-                    return unsafe { avx2(v) };
+                    return unsafe { avx2($($arg),*) };
                 }
             }
-            $fallback(v)
+            $fallback($($arg),*)
         }
     };
 }
+
+/// Lanes a vectorized loop iteration takes: two AVX-512 registers, so that two independent
+/// chains of the long `tanh`/`exp` arithmetic (two divisions each) are in flight at once.
+const LANES: usize = 32;
 
 const LN2_HI: f32 = f32::from_bits(0x3f31_7180); // 6.9313812256e-1
 const LN2_LO: f32 = f32::from_bits(0x3717_f7d1); // 9.0580006145e-6
@@ -136,7 +140,7 @@ fn tanh_lane(x: f32) -> f32 {
 
 simd_dispatch! {
     /// `v[i] = tanh(v[i])`, as `f32::tanh` computes it on glibc 2.36.
-    pub fn tanh_in_place => tanh_chunks, else tanh_portable
+    pub fn tanh_in_place(v: &mut [f32]) => tanh_chunks, else tanh_portable
 }
 
 #[inline(always)]
@@ -146,11 +150,11 @@ fn tanh_portable(v: &mut [f32]) {
     }
 }
 
-/// Chunks of 16 lanes with no branch inside (vectorized); a chunk holding a NaN or an
+/// Chunks of [`LANES`] lanes with no branch inside (vectorized); a chunk holding a NaN or an
 /// infinity goes through libm.
 #[inline(always)]
 fn tanh_chunks(v: &mut [f32]) {
-    let mut chunks = v.chunks_exact_mut(16);
+    let mut chunks = v.chunks_exact_mut(LANES);
     for chunk in &mut chunks {
         let finite = chunk.iter().fold(true, |ok, x| ok & x.is_finite());
         if finite {
@@ -249,7 +253,7 @@ pub fn sigmoid_scalar(x: f32) -> f32 {
 
 simd_dispatch! {
     /// `v[i] = sigmoid(v[i])`, as burn-flex computes it with glibc 2.36's `expf`.
-    pub fn sigmoid_in_place => sigmoid_chunks, else sigmoid_portable
+    pub fn sigmoid_in_place(v: &mut [f32]) => sigmoid_chunks, else sigmoid_portable
 }
 
 /// Without an FMA unit `mul_add` would be a libm call; libm's own `expf` is then faster.
@@ -257,10 +261,10 @@ fn sigmoid_portable(v: &mut [f32]) {
     v.iter_mut().for_each(|x| *x = sigmoid_scalar(*x));
 }
 
-/// Chunks of 16 lanes, vectorized; a chunk with a lane off the fast path goes through libm.
+/// Chunks of [`LANES`] lanes, vectorized; a chunk with a lane off the fast path goes through libm.
 #[inline(always)]
 fn sigmoid_chunks(v: &mut [f32]) {
-    let mut chunks = v.chunks_exact_mut(16);
+    let mut chunks = v.chunks_exact_mut(LANES);
     for chunk in &mut chunks {
         let fast = chunk.iter().fold(true, |ok, x| ok & exp_fast_path(-x.abs()));
         if fast {
@@ -276,17 +280,17 @@ fn sigmoid_chunks(v: &mut [f32]) {
 
 simd_dispatch! {
     /// `v[i] = exp(v[i])`, as `f32::exp` computes it on glibc 2.36 (softmax's exponentials).
-    pub fn exp_in_place => exp_chunks, else exp_portable
+    pub fn exp_in_place(v: &mut [f32]) => exp_chunks, else exp_portable
 }
 
 fn exp_portable(v: &mut [f32]) {
     v.iter_mut().for_each(|x| *x = x.exp());
 }
 
-/// Chunks of 16 lanes, vectorized; a chunk with a lane off the fast path goes through libm.
+/// Chunks of [`LANES`] lanes, vectorized; a chunk with a lane off the fast path goes through libm.
 #[inline(always)]
 fn exp_chunks(v: &mut [f32]) {
-    let mut chunks = v.chunks_exact_mut(16);
+    let mut chunks = v.chunks_exact_mut(LANES);
     for chunk in &mut chunks {
         if chunk.iter().fold(true, |ok, x| ok & exp_fast_path(*x)) {
             chunk.iter_mut().for_each(|x| *x = exp_lane(*x));
@@ -297,14 +301,29 @@ fn exp_chunks(v: &mut [f32]) {
     exp_portable(chunks.into_remainder());
 }
 
-/// The LSTM's gate activations over rows `[i, f, g, o]` of `4·hidden` each, in place: σ on
-/// i, f and o, tanh on g.
-pub fn activate_lstm_gates(gates: &mut [f32], hidden: usize) {
+simd_dispatch! {
+    /// The LSTM's gate activations over rows `[i, f, g, o]` of `4·hidden` each, in place: σ
+    /// on i, f and o, tanh on g (one dispatch for all rows).
+    pub fn activate_lstm_gates(gates: &mut [f32], hidden: usize) => lstm_gates_chunks, else lstm_gates_portable
+}
+
+#[inline(always)]
+fn lstm_gates_chunks(gates: &mut [f32], hidden: usize) {
     for row in gates.chunks_exact_mut(4 * hidden) {
         let (ifg, o) = row.split_at_mut(3 * hidden);
         let (i_f, g) = ifg.split_at_mut(2 * hidden);
-        sigmoid_in_place(i_f);
-        tanh_in_place(g);
-        sigmoid_in_place(o);
+        sigmoid_chunks(i_f);
+        tanh_chunks(g);
+        sigmoid_chunks(o);
+    }
+}
+
+fn lstm_gates_portable(gates: &mut [f32], hidden: usize) {
+    for row in gates.chunks_exact_mut(4 * hidden) {
+        let (ifg, o) = row.split_at_mut(3 * hidden);
+        let (i_f, g) = ifg.split_at_mut(2 * hidden);
+        sigmoid_portable(i_f);
+        tanh_portable(g);
+        sigmoid_portable(o);
     }
 }
