@@ -95,7 +95,14 @@ fn projecting_each_neighbour_once_equals_projecting_every_pair() {
         .collect();
     let m = randn(rows, 32, &device);
     let w = randn(rows, 32, &device);
-    let inference = bits(brain.stars.fuse(m.clone(), w.clone(), &groups));
+    // inference (the host path) projects each distinct neighbour once; training every pair
+    let host = HostBrain::new(&brain);
+    let host_of = |t: &Tensor<2>| t.to_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+    let inference: Vec<u32> = host
+        .fuse_star_rows(&host_of(&m), &host_of(&w), &groups, 0..rows)
+        .iter()
+        .map(|x| x.to_bits())
+        .collect();
     let ad = device.autodiff();
     let trained = brain.stars.clone().fork(&ad);
     let on_ad = |t: &Tensor<2>| Tensor::<2>::from_data(t.to_data(), &ad);
@@ -357,23 +364,19 @@ fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) 
 }
 
 #[test]
-fn the_fused_lstm_gates_equal_the_tensor_ops_bit_for_bit() {
+fn the_lstm_gate_ops_equal_burns_own_activations_bit_for_bit() {
     let device = Device::flex();
     let (rows, k, hidden) = (37, 3, 16);
     let g2 = tensor(gate_inputs(rows * 4 * hidden, 1), [rows, 4 * hidden], &device);
     let c2 = tensor(gate_inputs(rows * hidden, 2), [rows, hidden], &device);
     let (h_ref, c_ref) = burn_cell(g2.clone(), c2.clone());
-    let (h_ops, c_ops) = gate_ops(g2.clone(), c2.clone());
-    let (h_fused, c_fused) = gate_fused(g2, c2.clone());
-    assert_eq!(bits(h_ref.clone()), bits(h_ops));
-    assert_eq!(bits(c_ref.clone()), bits(c_ops));
-    assert_eq!(bits(h_ref), bits(h_fused));
-    assert_eq!(bits(c_ref), bits(c_fused));
+    let (h_ops, c_ops) = gate_ops(g2, c2.clone());
+    assert_eq!(bits(h_ref), bits(h_ops));
+    assert_eq!(bits(c_ref), bits(c_ops));
 
     let g3 = tensor(gate_inputs(rows * k * 4 * hidden, 3), [rows, k, 4 * hidden], &device);
     let reference = bits(burn_shared_cell(g3.clone(), c2.clone()));
-    assert_eq!(reference, bits(shared_gate_ops(g3.clone(), c2.clone())));
-    assert_eq!(reference, bits(shared_gate_fused(g3, c2)));
+    assert_eq!(reference, bits(shared_gate_ops(g3, c2)));
 }
 
 /// Equal bit patterns, except that a zero may differ in sign: the two graphs add a

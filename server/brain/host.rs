@@ -17,8 +17,7 @@ use burn::prelude::*;
 use burn::tensor::activation::relu as relu_tensor;
 use std::ops::Range;
 
-use super::fastmath::exp_in_place;
-use super::lstm::cell_rows;
+use super::fastmath::{activate_lstm_gates, exp_in_place, tanh_in_place};
 use super::{Brain, DegreeGroup, LstmCell, Mlp, PatchEncoder, flops};
 
 /// A linear layer's weight `[d_in, d_out]` (row-major) and bias, on the host.
@@ -515,4 +514,43 @@ fn sum_of_folds(h: &[f32], rows: usize, folds: usize, width: usize) -> Vec<f32> 
         }
     }
     out
+}
+
+/// Gate rows a tile of [`cell_rows`]: 32 rows of 4·128 gates are 64 KB, so the four
+/// passes over a tile (activations, c', tanh(c'), ·σ(o)) read it from cache, not memory.
+const TILE_ROWS: usize = 32;
+
+/// The cell update of `rows × k` gate rows `[i, f, g, o]` (each `4·hidden`), row r's `k`
+/// rows sharing cell state `c[r]`: `c' = σ(f)·c + σ(i)·tanh(g)`, `h' = σ(o)·tanh(c')`.
+/// The gates are activated in place, a tile of rows at a time (each element's arithmetic
+/// is the same in any order). Returns (h', c') as `[rows·k, hidden]` (c' empty unless
+/// `keep_c`).
+fn cell_rows(g: &mut [f32], c: &[f32], rows: usize, k: usize, hidden: usize, keep_c: bool) -> (Vec<f32>, Vec<f32>) {
+    let n = rows * k;
+    let four = 4 * hidden;
+    let mut h = Vec::with_capacity(n * hidden);
+    let mut c_new = Vec::with_capacity(if keep_c { n * hidden } else { 0 });
+    for (t, tile) in g[..n * four].chunks_mut(TILE_ROWS * four).enumerate() {
+        activate_lstm_gates(tile, hidden);
+        // c' row by row into h's buffer (kept aside when asked for), then h' = tanh(c')·σ(o)
+        let start = h.len();
+        for (jt, row) in tile.chunks_exact(four).enumerate() {
+            let j = t * TILE_ROWS + jt;
+            let c_row = &c[(j / k) * hidden..(j / k + 1) * hidden];
+            let (si, rest) = row.split_at(hidden);
+            let (sf, rest) = rest.split_at(hidden);
+            let tg = &rest[..hidden];
+            h.extend((0..hidden).map(|q| sf[q] * c_row[q] + si[q] * tg[q]));
+        }
+        if keep_c {
+            c_new.extend_from_slice(&h[start..]);
+        }
+        tanh_in_place(&mut h[start..]);
+        for (row, hv) in tile.chunks_exact(four).zip(h[start..].chunks_exact_mut(hidden)) {
+            for (h, o) in hv.iter_mut().zip(&row[3 * hidden..]) {
+                *h *= *o; // o·h = h·o exactly
+            }
+        }
+    }
+    (h, c_new)
 }

@@ -21,7 +21,7 @@ pub use central::{CentralCnn, CentralCnnConfig, central_input, central_pixels, c
 pub use encoders::{PatchEncoder, PatchEncoderConfig};
 pub use fusion::{CompleteFusion, CompleteFusionConfig, DegreeGroup, StarLibrary, StarLibraryConfig, StarProcessor};
 pub use host::{HostBrain, HostLinear};
-pub use lstm::{LstmCell, LstmCellConfig, gate_fused, gate_ops, shared_gate_fused, shared_gate_ops};
+pub use lstm::{LstmCell, LstmCellConfig, gate_ops, shared_gate_ops};
 pub use model_dir::{
     LoadedModel, ModelCard, ModelError, ModelKind, Net, TeamSettings, TrainingRecord, load_model, read_card, save_card, save_model,
 };
