@@ -443,7 +443,7 @@ enum Mind<'a> {
     },
     Inferring {
         brain: &'a HostBrain,
-        exec: Exec<'a>,
+        threads: usize,
         m: Vec<f32>,
         w: Vec<f32>,
     },
@@ -466,9 +466,9 @@ impl<'a> Mind<'a> {
                     entropies: Vec::new(),
                 },
             },
-            Exec::Infer { brain, .. } => Mind::Inferring {
+            Exec::Infer { brain, threads } => Mind::Inferring {
                 brain,
-                exec,
+                threads,
                 m: vec![0.0; rows * brain.hidden],
                 w: vec![0.0; rows * brain.hidden],
             },
@@ -532,10 +532,10 @@ impl<'a> Mind<'a> {
                 *memory = Some((m_hat, w_obs));
                 Thoughts { beliefs, probs, stars }
             }
-            Mind::Inferring { brain, exec, m, w } => {
+            Mind::Inferring { brain, threads, m, w } => {
                 let brain: &HostBrain = brain;
                 let rows = m.len() / brain.hidden;
-                let parts = exec.parts(rows);
+                let parts = Exec::Infer { brain, threads: *threads }.parts(rows);
                 let observe = || brain.observe(obs, view_shape, rows, m, w); // [rows, hidden] each
                 // Observe runs on one thread: its networks are small per row, and split over
                 // two threads an 80-robot mission's observe step was slower (measured 5.7 →

@@ -307,23 +307,23 @@ simd_dispatch! {
     pub fn activate_lstm_gates(gates: &mut [f32], hidden: usize) => lstm_gates_chunks, else lstm_gates_portable
 }
 
+/// σ on the i, f and o stripes of each gate row, tanh on g.
 #[inline(always)]
-fn lstm_gates_chunks(gates: &mut [f32], hidden: usize) {
+fn each_gate_row(gates: &mut [f32], hidden: usize, sigmoid: impl Fn(&mut [f32]), tanh: impl Fn(&mut [f32])) {
     for row in gates.chunks_exact_mut(4 * hidden) {
         let (ifg, o) = row.split_at_mut(3 * hidden);
         let (i_f, g) = ifg.split_at_mut(2 * hidden);
-        sigmoid_chunks(i_f);
-        tanh_chunks(g);
-        sigmoid_chunks(o);
+        sigmoid(i_f);
+        tanh(g);
+        sigmoid(o);
     }
 }
 
+#[inline(always)]
+fn lstm_gates_chunks(gates: &mut [f32], hidden: usize) {
+    each_gate_row(gates, hidden, sigmoid_chunks, tanh_chunks)
+}
+
 fn lstm_gates_portable(gates: &mut [f32], hidden: usize) {
-    for row in gates.chunks_exact_mut(4 * hidden) {
-        let (ifg, o) = row.split_at_mut(3 * hidden);
-        let (i_f, g) = ifg.split_at_mut(2 * hidden);
-        sigmoid_portable(i_f);
-        tanh_portable(g);
-        sigmoid_portable(o);
-    }
+    each_gate_row(gates, hidden, sigmoid_portable, tanh_portable)
 }

@@ -67,12 +67,23 @@ pub struct DegreeGroup {
 
 /// The distinct values of `rows` (ascending) and, for each entry of `rows`, its position
 /// among them.
-fn distinct_rows(rows: &[i64]) -> (Vec<i64>, Vec<i64>) {
+pub(super) fn distinct_rows<T: Ord + Copy>(rows: &[T]) -> (Vec<T>, Vec<usize>) {
     let mut distinct = rows.to_vec();
     distinct.sort_unstable();
     distinct.dedup();
-    let slot = rows.iter().map(|r| distinct.binary_search(r).expect("present") as i64).collect();
+    let slot = rows.iter().map(|r| distinct.binary_search(r).expect("present")).collect();
     (distinct, slot)
+}
+
+/// Folds of the slots in `heard` (`rows` rows of `folds · slots` entries each); panics when
+/// `heard` is not a whole number of folds a row.
+pub(super) fn complete_folds(heard: usize, rows: usize, slots: usize) -> usize {
+    let per_row = heard / rows.max(1);
+    assert!(
+        per_row >= slots && per_row.is_multiple_of(slots) && per_row * rows == heard,
+        "{per_row} heard a row for {slots} slots"
+    );
+    per_row / slots
 }
 
 fn index(values: &[i64], device: &Device) -> Tensor<1, Int> {
@@ -179,12 +190,8 @@ impl CompleteFusion {
         let device = m.device();
         let hidden = m.dims()[1];
         let (rows, s) = (part.len(), self.slots);
-        let per_row = heard.len() / rows.max(1);
-        assert!(
-            per_row >= s && per_row.is_multiple_of(s) && per_row * rows == heard.len(),
-            "{per_row} heard a row for {s} slots"
-        );
-        let folds = per_row / s;
+        let folds = complete_folds(heard.len(), rows, s);
+        let per_row = folds * s;
         let nb: Vec<i64> = heard.iter().map(|&j| j.max(0)).collect();
         let mask: Vec<f32> = heard.iter().map(|&j| if j >= 0 { 1.0 } else { 0.0 }).collect();
         let mask = Tensor::<3>::from_data(TensorData::new(mask, [rows, per_row, 1]), &device);
@@ -192,6 +199,7 @@ impl CompleteFusion {
         // once and gather (at 80 robots every row is heard by 79), as the star library does.
         let (distinct, slot) = distinct_rows(&nb);
         let proj = linear(&self.cell.input, m.clone().select(0, index(&distinct, &device))); // [distinct, 4·hidden]
+        let slot: Vec<i64> = slot.into_iter().map(|s| s as i64).collect();
         let x_proj = proj.select(0, index(&slot, &device)).reshape([rows, per_row, 4 * hidden]); // [rows, F·s, 4·hidden]
         let own = m.narrow(0, part.start, rows); // [rows, hidden]
         let w = w.narrow(0, part.start, rows);

@@ -18,6 +18,7 @@ use burn::tensor::activation::relu as relu_tensor;
 use std::ops::Range;
 
 use super::fastmath::{activate_lstm_gates, exp_in_place, tanh_in_place};
+use super::fusion::{complete_folds, distinct_rows};
 use super::{Brain, DegreeGroup, LstmCell, Mlp, PatchEncoder, flops};
 
 /// A linear layer's weight `[d_in, d_out]` (row-major) and bias, on the host.
@@ -50,6 +51,10 @@ impl HostLinear {
     /// `Linear`: one gemm call into an unread destination, then the bias added.
     pub fn forward_into(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32], out_stride: usize) {
         self.product(x, x_stride, rows, out, out_stride, false);
+        self.add_bias(out, out_stride, rows);
+    }
+
+    fn add_bias(&self, out: &mut [f32], out_stride: usize, rows: usize) {
         if let Some(bias) = &self.bias {
             for row in out.chunks_mut(out_stride).take(rows) {
                 row[..self.d_out].iter_mut().zip(bias).for_each(|(o, b)| *o += *b);
@@ -124,11 +129,7 @@ impl HostLinear {
             self.product_to(x, x_stride, rows, out.as_mut_ptr(), self.d_out, false);
             out.set_len(len);
         }
-        if let Some(bias) = &self.bias {
-            for row in out.chunks_exact_mut(self.d_out) {
-                row.iter_mut().zip(bias).for_each(|(o, b)| *o += *b);
-            }
-        }
+        self.add_bias(&mut out, self.d_out, rows);
         out
     }
 }
@@ -322,15 +323,6 @@ fn gather(src: &[f32], width: usize, rows: impl Iterator<Item = usize>) -> Vec<f
     out
 }
 
-/// The distinct values of `rows` (ascending) and, for each entry, its position among them.
-fn distinct_rows(rows: &[usize]) -> (Vec<usize>, Vec<usize>) {
-    let mut distinct = rows.to_vec();
-    distinct.sort_unstable();
-    distinct.dedup();
-    let slot = rows.iter().map(|r| distinct.binary_search(r).expect("present")).collect();
-    (distinct, slot)
-}
-
 impl HostBrain {
     pub fn new(brain: &Brain) -> Self {
         HostBrain {
@@ -416,12 +408,8 @@ impl HostBrain {
         let fusion = self.complete.as_ref().expect("a Complete-⟨N⟩ model");
         let hidden = self.hidden;
         let (rows, s) = (part.len(), fusion.slots);
-        let per_row = heard.len() / rows.max(1);
-        assert!(
-            per_row >= s && per_row.is_multiple_of(s) && per_row * rows == heard.len(),
-            "{per_row} heard a row for {s} slots"
-        );
-        let folds = per_row / s;
+        let folds = complete_folds(heard.len(), rows, s);
+        let per_row = folds * s;
         let nb: Vec<usize> = heard.iter().map(|&j| j.max(0) as usize).collect();
         let (distinct, slot) = distinct_rows(&nb);
         let proj = fusion
@@ -459,14 +447,13 @@ impl HostBrain {
         let cells = self.g2.width();
         // burn: shifted = x − max; logp = shifted − ln(Σ exp(shifted)), the sum burn-flex's
         // SIMD row sum; then exp(logp)
-        let mut sums = vec![0.0f32; rows];
-        let mut exps = logits.clone();
-        for (row, e) in logits.chunks_exact_mut(cells).zip(exps.chunks_exact_mut(cells)) {
+        for row in logits.chunks_exact_mut(cells) {
             let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| if x > m { x } else { m });
             row.iter_mut().for_each(|x| *x -= max);
-            e.copy_from_slice(row);
-            exp_in_place(e);
         }
+        let mut exps = logits.clone();
+        exp_in_place(&mut exps);
+        let mut sums = vec![0.0f32; rows];
         burn_flex::simd::kernels::sum_rows_f32(&exps, &mut sums, rows, cells);
         for (row, sum) in logits.chunks_exact_mut(cells).zip(&sums) {
             let lse = sum.ln();
