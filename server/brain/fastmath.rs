@@ -307,23 +307,32 @@ simd_dispatch! {
     pub fn activate_lstm_gates(gates: &mut [f32], hidden: usize) => lstm_gates_chunks, else lstm_gates_portable
 }
 
-/// σ on the i, f and o stripes of each gate row, tanh on g.
+/// σ on the i, f and o stripes of each gate row, tanh on g: the vectorized kernels when
+/// `SIMD` (called directly, so they are compiled inside the caller's `target_feature`
+/// function; passed as function values they were compiled for the baseline CPU, without
+/// FMA, and every `mul_add` became a libm call — 3× slower evaluations), else libm's.
 #[inline(always)]
-fn each_gate_row(gates: &mut [f32], hidden: usize, sigmoid: impl Fn(&mut [f32]), tanh: impl Fn(&mut [f32])) {
+fn each_gate_row<const SIMD: bool>(gates: &mut [f32], hidden: usize) {
     for row in gates.chunks_exact_mut(4 * hidden) {
         let (ifg, o) = row.split_at_mut(3 * hidden);
         let (i_f, g) = ifg.split_at_mut(2 * hidden);
-        sigmoid(i_f);
-        tanh(g);
-        sigmoid(o);
+        if SIMD {
+            sigmoid_chunks(i_f);
+            tanh_chunks(g);
+            sigmoid_chunks(o);
+        } else {
+            sigmoid_portable(i_f);
+            tanh_portable(g);
+            sigmoid_portable(o);
+        }
     }
 }
 
 #[inline(always)]
 fn lstm_gates_chunks(gates: &mut [f32], hidden: usize) {
-    each_gate_row(gates, hidden, sigmoid_chunks, tanh_chunks)
+    each_gate_row::<true>(gates, hidden)
 }
 
 fn lstm_gates_portable(gates: &mut [f32], hidden: usize) {
-    each_gate_row(gates, hidden, sigmoid_portable, tanh_portable)
+    each_gate_row::<false>(gates, hidden)
 }
