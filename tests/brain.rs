@@ -338,25 +338,65 @@ fn gate_inputs(len: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-/// The bit patterns of a tensor's values.
-fn bits<const D: usize>(t: Tensor<D>) -> Vec<u32> {
-    t.into_data().try_into_vec::<f32>().unwrap().iter().map(|v| v.to_bits()).collect()
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().unwrap()
 }
 
-/// The LSTM cell written with burn's own activations (libm through burn-flex): the
-/// reference both our inference kernel and our training ops must equal.
-fn burn_cell(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
-    use burn::tensor::activation::{sigmoid, tanh};
+fn bits_of(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|v| v.to_bits()).collect()
+}
+
+/// The bit patterns of a tensor's values.
+fn bits<const D: usize>(t: Tensor<D>) -> Vec<u32> {
+    bits_of(&values(t))
+}
+
+/// The LSTM cell written with burn's tensor ops, its activations given: the reference
+/// the gate ops must equal.
+fn cell_with(
+    gates: Tensor<2>,
+    c: Tensor<2>,
+    sigmoid: fn(Tensor<2>) -> Tensor<2>,
+    tanh: fn(Tensor<2>) -> Tensor<2>,
+) -> (Tensor<2>, Tensor<2>) {
     let [i, f, g, o]: [Tensor<2>; 4] = gates.chunk(4, 1).try_into().unwrap();
     let c = sigmoid(f) * c + sigmoid(i) * tanh(g);
     (sigmoid(o) * tanh(c.clone()), c)
 }
 
-fn burn_shared_cell(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
-    use burn::tensor::activation::{sigmoid, tanh};
+fn shared_cell_with(gates: Tensor<3>, c: Tensor<2>, sigmoid: fn(Tensor<3>) -> Tensor<3>, tanh: fn(Tensor<3>) -> Tensor<3>) -> Tensor<3> {
     let [i, f, g, o]: [Tensor<3>; 4] = gates.chunk(4, 2).try_into().unwrap();
     let c = sigmoid(f) * c.unsqueeze_dim::<3>(1) + sigmoid(i) * tanh(g);
     sigmoid(o) * tanh(c)
+}
+
+/// A function applied element by element on the host (no gradient).
+fn each<const D: usize>(t: Tensor<D>, f: fn(f32) -> f32) -> Tensor<D> {
+    let (device, shape) = (t.device(), t.dims());
+    let v: Vec<f32> = t.into_data().try_into_vec::<f32>().unwrap().into_iter().map(f).collect();
+    Tensor::from_data(TensorData::new(v, shape), &device)
+}
+
+/// The cell with fastmath's scalar activations, one element at a time.
+fn lane_cell(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+    use mapswarm::brain::fastmath::{sigmoid_lane, tanh_lane};
+    cell_with(gates, c, |t| each(t, sigmoid_lane), |t| each(t, tanh_lane))
+}
+
+fn lane_shared_cell(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
+    use mapswarm::brain::fastmath::{sigmoid_lane, tanh_lane};
+    shared_cell_with(gates, c, |t| each(t, sigmoid_lane), |t| each(t, tanh_lane))
+}
+
+/// The cell with burn's own activations (libm's through burn-flex) and their gradients.
+fn burn_cell(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+    use burn::tensor::activation::{sigmoid, tanh};
+    cell_with(gates, c, sigmoid, tanh)
+}
+
+fn burn_shared_cell(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
+    use burn::tensor::activation::{sigmoid, tanh};
+    shared_cell_with(gates, c, sigmoid, tanh)
 }
 
 fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
@@ -364,44 +404,38 @@ fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) 
 }
 
 #[test]
-fn the_lstm_gate_ops_equal_burns_own_activations_bit_for_bit() {
+fn the_lstm_gate_ops_equal_the_cell_with_the_scalar_activations_bit_for_bit() {
     let device = Device::flex();
     let (rows, k, hidden) = (37, 3, 16);
     let g2 = tensor(gate_inputs(rows * 4 * hidden, 1), [rows, 4 * hidden], &device);
     let c2 = tensor(gate_inputs(rows * hidden, 2), [rows, hidden], &device);
-    let (h_ref, c_ref) = burn_cell(g2.clone(), c2.clone());
+    let (h_ref, c_ref) = lane_cell(g2.clone(), c2.clone());
     let (h_ops, c_ops) = gate_ops(g2, c2.clone());
     assert_eq!(bits(h_ref), bits(h_ops));
     assert_eq!(bits(c_ref), bits(c_ops));
 
     let g3 = tensor(gate_inputs(rows * k * 4 * hidden, 3), [rows, k, 4 * hidden], &device);
-    let reference = bits(burn_shared_cell(g3.clone(), c2.clone()));
+    let reference = bits(lane_shared_cell(g3.clone(), c2.clone()));
     assert_eq!(reference, bits(shared_gate_ops(g3, c2)));
 }
 
-/// Equal bit patterns, except that a zero may differ in sign: the two graphs add a
-/// gradient's zero contributions in another order, and a zero gradient moves no weight.
-fn same_bits(a: &[Vec<u32>], b: &[Vec<u32>], names: &[&str]) {
-    let same = |p: &u32, q: &u32| p == q || (p << 1 == 0 && q << 1 == 0);
-    for ((x, y), name) in a.iter().zip(b).zip(names) {
+/// Within `tol·(1 + |reference|)` of the reference, element by element.
+fn close(a: &[Vec<f32>], reference: &[Vec<f32>], names: &[&str], tol: f32) {
+    for ((x, y), name) in a.iter().zip(reference).zip(names) {
         assert_eq!(x.len(), y.len(), "{name}: lengths");
-        if let Some(k) = x.iter().zip(y).position(|(p, q)| !same(p, q)) {
-            let n = x.iter().zip(y).filter(|(p, q)| !same(p, q)).count();
-            panic!(
-                "{name}: {n} of {} differ, first at {k}: {} vs {}",
-                x.len(),
-                f32::from_bits(x[k]),
-                f32::from_bits(y[k])
-            );
+        let off = |(p, q): (&f32, &f32)| (p - q).abs() > tol * (1.0 + q.abs());
+        if let Some(k) = x.iter().zip(y).position(off) {
+            let n = x.iter().zip(y).filter(|&pq| off(pq)).count();
+            panic!("{name}: {n} of {} differ, first at {k}: {} vs {}", x.len(), x[k], y[k]);
         }
     }
 }
 
-/// Training's gates (the `exact_ops` backend extension: vectorized activations, our own
-/// backward) give burn's values *and gradients*, to the bit, so a training run is the same
-/// as with burn's ops.
+/// Training's gates (the `activations` backend extension: the vectorized activations, their
+/// backward from the saved output) give the values of the cell with the scalar activations
+/// to the bit, and burn's own ops' values and gradients up to the activations' error.
 #[test]
-fn the_training_gates_have_burns_values_and_gradients_bit_for_bit() {
+fn the_training_gates_have_the_lane_values_and_burns_gradients_up_to_the_activations_error() {
     let device = Device::flex().autodiff();
     let (rows, k, hidden) = (29, 3, 16);
     let leaf = |v: Vec<f32>, shape: [usize; 2]| tensor(v, shape, &device).require_grad();
@@ -417,13 +451,20 @@ fn the_training_gates_have_burns_values_and_gradients_bit_for_bit() {
         let loss = (h.clone() * a).sum() + (c_new.clone() * b).sum();
         let grads = loss.backward();
         [
-            bits(h),
-            bits(c_new),
-            bits(gates.grad(&grads).expect("gates grad")),
-            bits(c.grad(&grads).expect("c grad")),
+            values(h),
+            values(c_new),
+            values(gates.grad(&grads).expect("gates grad")),
+            values(c.grad(&grads).expect("c grad")),
         ]
     };
-    same_bits(&run2(gate_ops), &run2(burn_cell), &["h'", "c'", "∂gates", "∂c"]);
+    let ours = run2(gate_ops);
+    close(&ours, &run2(burn_cell), &["h'", "c'", "∂gates", "∂c"], 2e-6);
+    let (g, c) = (gate_inputs(rows * 4 * hidden, 4), gate_inputs(rows * hidden, 5));
+    let lanes = lane_cell(
+        tensor(g, [rows, 4 * hidden], &Device::flex()),
+        tensor(c, [rows, hidden], &Device::flex()),
+    );
+    assert_eq!([bits_of(&ours[0]), bits_of(&ours[1])], [bits(lanes.0), bits(lanes.1)], "h', c'");
 
     // k rows sharing a state: loss = Σ h·a
     let run3 = |cell: fn(Tensor<3>, Tensor<2>) -> Tensor<3>| {
@@ -433,60 +474,93 @@ fn the_training_gates_have_burns_values_and_gradients_bit_for_bit() {
         let a = tensor(weights(rows * k * hidden, 10), [rows, k, hidden], &device);
         let grads = (h.clone() * a).sum().backward();
         [
-            bits(h),
-            bits(gates.grad(&grads).expect("gates grad")),
-            bits(c.grad(&grads).expect("c grad")),
+            values(h),
+            values(gates.grad(&grads).expect("gates grad")),
+            values(c.grad(&grads).expect("c grad")),
         ]
     };
-    same_bits(&run3(shared_gate_ops), &run3(burn_shared_cell), &["h'", "∂gates", "∂c"]);
+    close(&run3(shared_gate_ops), &run3(burn_shared_cell), &["h'", "∂gates", "∂c"], 2e-6);
 }
 
-/// Compares a vectorized activation with its scalar libm reference over every `step`-th
-/// f32 bit pattern; returns the mismatching bit patterns.
-fn mismatches(step: usize, fast: fn(&mut [f32]), reference: fn(f32) -> f32) -> Vec<u32> {
-    let mut bad = Vec::new();
-    let mut buf = Vec::with_capacity(1 << 16);
+/// Every `step`-th f32 bit pattern, in buffers of 2^16.
+fn sweep(step: usize, mut each_buffer: impl FnMut(&[f32])) {
     let mut start = 0u64;
     while start < 1 << 32 {
-        buf.clear();
-        buf.extend(
-            (0..1u64 << 16)
-                .map(|k| start + k * step as u64)
-                .filter(|b| *b < 1 << 32)
-                .map(|b| f32::from_bits(b as u32)),
-        );
-        let want: Vec<f32> = buf.iter().map(|x| reference(*x)).collect();
-        fast(&mut buf);
-        for (k, (got, want)) in buf.iter().zip(&want).enumerate() {
-            if got.to_bits() != want.to_bits() && !(got.is_nan() && want.is_nan()) {
-                bad.push((start + k as u64 * step as u64) as u32);
-            }
-        }
+        let buf: Vec<f32> = (0..1u64 << 16)
+            .map(|k| start + k * step as u64)
+            .filter(|b| *b < 1 << 32)
+            .map(|b| f32::from_bits(b as u32))
+            .collect();
+        each_buffer(&buf);
         start += (1u64 << 16) * step as u64;
     }
+}
+
+/// The inputs on which a vectorized function's bits differ from its scalar reference's.
+fn mismatches(step: usize, fast: fn(&mut [f32]), reference: fn(f32) -> f32) -> Vec<u32> {
+    let mut bad = Vec::new();
+    sweep(step, |xs| {
+        let mut got = xs.to_vec();
+        fast(&mut got);
+        for (x, got) in xs.iter().zip(got) {
+            let want = reference(*x);
+            if got.to_bits() != want.to_bits() && !(got.is_nan() && want.is_nan()) {
+                bad.push(x.to_bits());
+            }
+        }
+    });
     bad
 }
 
+/// The largest distance from the true function (in f64) over the finite inputs, and where.
+fn worst_error(step: usize, f: fn(f32) -> f32, truth: fn(f64) -> f64) -> (f64, f32) {
+    let mut worst = (0.0, 0.0);
+    sweep(step, |xs| {
+        for x in xs.iter().filter(|x| x.is_finite()) {
+            let err = (f(*x) as f64 - truth(*x as f64)).abs();
+            if err > worst.0 || err.is_nan() {
+                worst = (err, *x);
+            }
+        }
+    });
+    worst
+}
+
+/// tanh and sigmoid: the vectorized kernels give their scalar lane functions' bits (here
+/// compiled for the baseline CPU: `mul_add` through libm) and stay within the bounds
+/// fastmath states; `exp` gives libm's bits.
 fn check_activations(step: usize) {
-    use mapswarm::brain::fastmath::{exp_in_place, sigmoid_in_place, sigmoid_scalar, tanh_in_place};
+    use mapswarm::brain::fastmath::{exp_in_place, sigmoid_in_place, sigmoid_lane, tanh_in_place, tanh_lane};
     for (name, bad) in [
-        ("tanh", mismatches(step, tanh_in_place, f32::tanh)),
-        ("sigmoid", mismatches(step, sigmoid_in_place, sigmoid_scalar)),
+        ("tanh", mismatches(step, tanh_in_place, tanh_lane)),
+        ("sigmoid", mismatches(step, sigmoid_in_place, sigmoid_lane)),
         ("exp", mismatches(step, exp_in_place, f32::exp)),
     ] {
         assert!(bad.is_empty(), "{name}: {} mismatches, first at bits {:#x}", bad.len(), bad[0]);
     }
+    for (name, f, truth, bound) in [
+        ("tanh", tanh_lane as fn(f32) -> f32, f64::tanh as fn(f64) -> f64, 3.3e-7),
+        ("sigmoid", sigmoid_lane, |x| 1.0 / (1.0 + (-x).exp()), 9e-8),
+    ] {
+        let (err, at) = worst_error(step, f, truth);
+        assert!(err <= bound, "{name}: {err:e} from the true value at {at}");
+    }
+    for (x, tanh, sigmoid) in [(f32::INFINITY, 1.0, 1.0), (f32::NEG_INFINITY, -1.0, 0.0), (0.0, 0.0, 0.5)] {
+        assert_eq!(tanh_lane(x), tanh, "tanh({x})");
+        assert!((sigmoid_lane(x) - sigmoid).abs() < 1e-38, "sigmoid({x})");
+    }
+    assert!(tanh_lane(f32::NAN).is_nan() && sigmoid_lane(f32::NAN).is_nan());
 }
 
 #[test]
-fn the_vectorized_activations_equal_libm_on_a_sweep_of_all_floats() {
+fn the_vectorized_activations_equal_their_lanes_and_stay_within_their_bounds_on_a_sweep() {
     check_activations(61);
 }
 
 /// All 2^32 inputs (a few minutes): `cargo test --release --test brain -- --ignored`.
 #[test]
 #[ignore]
-fn the_vectorized_activations_equal_libm_on_every_float() {
+fn the_vectorized_activations_equal_their_lanes_and_stay_within_their_bounds_on_every_float() {
     check_activations(1);
 }
 

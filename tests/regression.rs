@@ -136,7 +136,8 @@ fn shipped_model_results_equal_the_golden_values() {
 #[test]
 fn the_full_test_evaluation_equals_the_committed_report_after_the_speed_ups() {
     // assets/models/mnist-star4/report.json was measured before the fused LSTM gates, the
-    // vectorized activations, sensed maps, the allocator setting, the shared neighbour
+    // vectorized activations (since round 4 fastmath's own tanh and sigmoid, a few ulp off
+    // libm's, so beliefs move in their last bits), sensed maps, the allocator setting, the shared neighbour
     // projections and one-core matmuls; seed 1 of its 10-robot row over all 10,000 test
     // maps must come out the same to the last digit. Run as the binary runs: every product
     // on its calling thread (results must not depend on it).

@@ -1,15 +1,19 @@
-//! `tanh` and `sigmoid` over a slice, vectorized, equal bit for bit to what burn-flex
-//! computes per element through glibc's scalar `tanhf` and `expf`. Why: the LSTM gates' `tanh` was over 40 % of an evaluation
-//! (profile in docs/PERFORMANCE.md), one libm call per element. glibc 2.36's `tanhf` is
-//! fdlibm's (`tanh(x) = ±(1 − 2/(expm1(2|x|) + 2))`, or `−t/(t + 2)` with `t = expm1(−2|x|)`
-//! below 1), whose `expm1f` is plain single-precision arithmetic with integer exponent
-//! tricks. Written here branch-free, every path computed for every lane and the right one
-//! selected, the same operations in the same order (Rust never fuses a multiply-add), so
-//! the compiler can vectorize it and the results do not change. `expf` (sigmoid's) is
-//! glibc's FMA variant, the one its dispatcher picks on this CPU: a double-precision
-//! 2^(k/32) table and a cubic, each step the same fused multiply-add as its machine code.
-//! `tests/brain.rs` compares both with libm over a dense sweep of all floats (and, ignored
-//! by default, over every float).
+//! The LSTM's activations, `tanh` and `sigmoid`, vectorized, and softmax's `exp`. Why: one
+//! libm call per element was over 40 % of an evaluation (docs/PERFORMANCE.md), and a
+//! branch-free copy of glibc's `tanhf` (every path of fdlibm's `expm1f` for every lane)
+//! still a third.
+//!
+//! `tanh` and `sigmoid` are this module's own approximations, cheap enough to be a few
+//! multiply-adds and one division a lane: `tanh` an odd rational function of the clamped
+//! input, `sigmoid` `1/(1 + e^−x)` with `e^x = 2^n·e^r` and a polynomial for `e^r`. Within
+//! 3.3e−7 of the true `tanh` (5 ulp near ±1) and 9e−8 of the true `sigmoid` (2 ulp), on
+//! every float (`tests/brain.rs`). Training (the [`super::activations`] backend extension)
+//! and inference ([`super::host`]) both call them, so the two compute the same bits; every
+//! path (AVX-512, AVX2, portable) runs the same IEEE operations, fused multiply-adds
+//! included, so the bits do not depend on the CPU either.
+//!
+//! `exp` stays glibc's to the bit (the softmax of the goal head, whose training runs burn's
+//! `exp`): glibc 2.36's FMA `expf`, a double-precision 2^(k/32) table and a cubic.
 
 /// `pub fn NAME(args)` running the `#[inline(always)]` body `CHUNKS(args)` compiled for
 /// AVX-512 or AVX2 (each with FMA), whichever the CPU has, else `FALLBACK(args)`. The
@@ -44,126 +48,82 @@ macro_rules! simd_dispatch {
 }
 
 /// Lanes a vectorized loop iteration takes: two AVX-512 registers, so that two independent
-/// chains of the long `tanh`/`exp` arithmetic (two divisions each) are in flight at once.
+/// chains of the arithmetic (and their divisions) are in flight at once.
 const LANES: usize = 32;
 
-const LN2_HI: f32 = f32::from_bits(0x3f31_7180); // 6.9313812256e-1
-const LN2_LO: f32 = f32::from_bits(0x3717_f7d1); // 9.0580006145e-6
-const INV_LN2: f32 = f32::from_bits(0x3fb8_aa3b); // 1.4426950216
-const Q1: f32 = f32::from_bits(0xbd08_8889); // -3.3333335072e-2
-const Q2: f32 = f32::from_bits(0x3ad0_0d01); // 1.5873016091e-3
-const Q3: f32 = f32::from_bits(0xb8a6_70cd); // -7.9365076090e-5
-const Q4: f32 = f32::from_bits(0x3686_7e54); // 4.0082177293e-6
-const Q5: f32 = f32::from_bits(0xb457_edbb); // -2.0109921195e-7
+// tanh as the odd [13/6] rational interpolant of Eigen's `generic_fast_tanh_float` (its
+// coefficients), x clamped to ±7.99881 (where, with fused multiply-adds, it reaches ±1),
+// x itself below 4e-4.
+const TANH_CLAMP: f32 = 7.998_811_7;
+const TANH_TINY: f32 = 0.0004;
+const TANH_P: [f32; 7] = [
+    -2.760_768_4e-16,
+    2.000_188e-13,
+    -8.604_672e-11,
+    5.122_297_3e-8,
+    1.485_722_35e-5,
+    6.372_619_5e-4,
+    4.893_524_6e-3,
+];
+const TANH_Q: [f32; 4] = [1.198_258_4e-6, 1.185_347_1e-4, 2.268_434_7e-3, 4.893_525e-3];
 
-/// fdlibm's `expm1f` for the arguments `tanhf` passes it: `|a| < 44`, not NaN.
+/// Horner's rule with fused multiply-adds, highest coefficient first.
 #[inline(always)]
-fn expm1_lane(a: f32) -> f32 {
-    let bits = a.to_bits();
-    let neg = bits >> 31 != 0;
-    let hx = bits & 0x7fff_ffff;
-    // argument reduction: a = k·ln2 + x (+ c, the rounding error of the reduction)
-    let reduce = hx > 0x3eb1_7218; // |a| > ln2/2
-    let near = hx < 0x3f85_1592; // |a| < 1.5·ln2
-    let half = if neg { -0.5f32 } else { 0.5 };
-    // C's (int) truncation; clamped first so that the conversion is one vector instruction
-    // (`as` saturates lane by lane). Lanes that use k_far have |k_far| < 64.
-    // SAFETY: the clamped value is finite and within i32.
-    let k_far: i32 = unsafe { (INV_LN2 * a + half).clamp(-256.0, 256.0).to_int_unchecked() };
-    let t_far = k_far as f32;
-    let (hi, lo, k) = if near {
-        if neg { (a + LN2_HI, -LN2_LO, -1) } else { (a - LN2_HI, LN2_LO, 1) }
-    } else {
-        (a - t_far * LN2_HI, t_far * LN2_LO, k_far)
-    };
-    let xr_red = hi - lo;
-    let c = (hi - xr_red) - lo;
-    let (x, k) = if reduce { (xr_red, k) } else { (a, 0) };
-    // x is now in the primary range
-    let hfx = 0.5f32 * x;
-    let hxs = x * hfx;
-    let r1 = 1.0f32 + hxs * (Q1 + hxs * (Q2 + hxs * (Q3 + hxs * (Q4 + hxs * Q5))));
-    let t = 3.0f32 - r1 * hfx;
-    let e = hxs * ((r1 - t) / (6.0f32 - x * t));
-    let k0 = x - (x * e - hxs);
-    let e = x * (e - c) - c;
-    let e = e - hxs;
-    let km1 = 0.5f32 * (x - e) - 0.5f32;
-    let k1 = if x < -0.25f32 {
-        -2.0f32 * (e - (x + 0.5f32))
-    } else {
-        1.0f32 + 2.0f32 * (x - e)
-    };
-    let add_exp = |y: f32| f32::from_bits((y.to_bits() as i32).wrapping_add(k.wrapping_shl(23)) as u32);
-    let wide = add_exp(1.0f32 - (e - x)) - 1.0f32; // k <= -2 or k > 56
-    let t_small = f32::from_bits(0x3f80_0000u32.wrapping_sub(0x0100_0000u32.wrapping_shr(k as u32 & 31)));
-    let small = add_exp(t_small - (e - x)); // 2 <= k < 23
-    let t_large = f32::from_bits(((0x7f - k) as u32).wrapping_shl(23));
-    let large = add_exp((x - (e + t_large)) + 1.0f32); // 23 <= k <= 56
-    let r = if k == 0 {
-        k0
-    } else if k == -1 {
-        km1
-    } else if k == 1 {
-        k1
-    } else if k <= -2 || k > 56 {
-        wide
-    } else if k < 23 {
-        small
-    } else {
-        large
-    };
-    if !reduce && hx < 0x3300_0000 { a } else { r } // |a| < 2^-25: a itself
+fn horner<const K: usize>(x: f32, c: [f32; K]) -> f32 {
+    c[1..].iter().fold(c[0], |acc, &ci| acc.mul_add(x, ci))
 }
 
-/// glibc's `tanhf` for one finite lane.
+/// tanh(x): NaN for NaN, ±1 for ±∞.
 #[inline(always)]
-fn tanh_lane(x: f32) -> f32 {
-    let jx = x.to_bits();
-    let ix = jx & 0x7fff_ffff;
-    let ax = f32::from_bits(ix);
-    let big = ix >= 0x3f80_0000; // |x| >= 1
-    // ±2|x| as a sign bit on 2|x| (−2·|x| is exactly −(2·|x|)): written as a select of two
-    // products, LLVM pushed the select down through expm1 and computed it twice
-    let a = f32::from_bits((2.0f32 * ax).to_bits() | ((!big as u32) << 31));
-    let t = expm1_lane(a);
-    // one division for both branches (a vector divide is the costliest instruction here);
-    // the numerator is blended with a bit mask, or LLVM splits the division in two again
-    let keep = (big as u32).wrapping_neg();
-    let num = f32::from_bits((2.0f32.to_bits() & keep) | ((-t).to_bits() & !keep));
-    let q = num / (t + 2.0f32);
-    let z = if big { 1.0f32 - q } else { q };
-    let z = if ix >= 0x41b0_0000 { 1.0f32 } else { z }; // |x| >= 22
-    let z = if jx >> 31 != 0 { -z } else { z };
-    if ix < 0x2400_0000 { x * (1.0f32 + x) } else { z } // |x| < 2^-55, and ±0
+pub fn tanh_lane(x: f32) -> f32 {
+    let xc = x.clamp(-TANH_CLAMP, TANH_CLAMP);
+    let x2 = xc * xc;
+    let r = xc * horner(x2, TANH_P) / horner(x2, TANH_Q);
+    if x.abs() < TANH_TINY { x } else { r }
+}
+
+// e^x as 2^n·e^r, n = round(x/ln 2), |r| ≤ ln2/2, e^r = 1 + r + r²·P(r) (Cephes' expf).
+const EXP_LN2_HI: f32 = 0.693_359_4;
+const EXP_LN2_LO: f32 = -2.121_944_4e-4;
+const EXP_P: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_66, 0.5];
+const ROUND_MAGIC: f32 = 12_582_912.0; // 1.5·2^23: adding and subtracting it rounds to an integer
+
+/// e^x for x clamped to [−87, 88] (2^n stays a normal float); NaN for NaN.
+#[inline(always)]
+fn exp_fast_lane(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let shifted = x * std::f32::consts::LOG2_E + ROUND_MAGIC;
+    let n = shifted - ROUND_MAGIC;
+    let r = n.mul_add(-EXP_LN2_HI, x);
+    let r = n.mul_add(-EXP_LN2_LO, r);
+    let e_r = horner(r, EXP_P).mul_add(r * r, r) + 1.0;
+    // n as an integer from the low bits of the shifted sum (defined for every input)
+    let n_int = (shifted.to_bits() as i32).wrapping_sub(ROUND_MAGIC.to_bits() as i32);
+    e_r * f32::from_bits((n_int.wrapping_add(127) as u32).wrapping_shl(23))
+}
+
+/// σ(x) = 1/(1 + e^−x): NaN for NaN, 1 for +∞, 6e−39 for −∞.
+#[inline(always)]
+pub fn sigmoid_lane(x: f32) -> f32 {
+    1.0 / (1.0 + exp_fast_lane(-x))
 }
 
 simd_dispatch! {
-    /// `v[i] = tanh(v[i])`, as `f32::tanh` computes it on glibc 2.36.
+    /// `v[i] = tanh(v[i])`, [`tanh_lane`] on every element.
     pub fn tanh_in_place(v: &mut [f32]) => tanh_chunks, else tanh_portable
 }
 
 #[inline(always)]
 fn tanh_portable(v: &mut [f32]) {
-    for x in v.iter_mut() {
-        *x = if x.is_finite() { tanh_lane(*x) } else { x.tanh() };
-    }
+    v.iter_mut().for_each(|x| *x = tanh_lane(*x));
 }
 
-/// Chunks of [`LANES`] lanes with no branch inside (vectorized); a chunk holding a NaN or an
-/// infinity goes through libm.
+/// Chunks of [`LANES`] lanes with no branch inside (vectorized).
 #[inline(always)]
 fn tanh_chunks(v: &mut [f32]) {
     let mut chunks = v.chunks_exact_mut(LANES);
     for chunk in &mut chunks {
-        let finite = chunk.iter().fold(true, |ok, x| ok & x.is_finite());
-        if finite {
-            for x in chunk.iter_mut() {
-                *x = tanh_lane(*x);
-            }
-        } else {
-            tanh_portable(chunk);
-        }
+        chunk.iter_mut().for_each(|x| *x = tanh_lane(*x));
     }
     tanh_portable(chunks.into_remainder());
 }
@@ -232,50 +192,26 @@ fn exp_fast_path(x: f32) -> bool {
     (x.to_bits() >> 20) & 0x7ff <= 0x42a
 }
 
-/// burn-flex's f32 sigmoid: `1/(1 + e^−x)` for x ≥ 0, `e^x/(1 + e^x)` below; both use
-/// `e^−|x|`.
-#[inline(always)]
-fn sigmoid_lane(x: f32) -> f32 {
-    let e = exp_lane(-x.abs());
-    (if x >= 0.0 { 1.0 } else { e }) / (1.0 + e) // one division for both branches
-}
-
-/// The scalar reference: burn-flex's sigmoid through libm.
-#[inline(always)]
-pub fn sigmoid_scalar(x: f32) -> f32 {
-    if x >= 0.0 {
-        1.0 / (1.0 + (-x).exp())
-    } else {
-        let e = x.exp();
-        e / (1.0 + e)
-    }
-}
-
 simd_dispatch! {
-    /// `v[i] = sigmoid(v[i])`, as burn-flex computes it with glibc 2.36's `expf`.
+    /// `v[i] = sigmoid(v[i])`, [`sigmoid_lane`] on every element.
     pub fn sigmoid_in_place(v: &mut [f32]) => sigmoid_chunks, else sigmoid_portable
 }
 
-/// Without an FMA unit `mul_add` would be a libm call; libm's own `expf` is then faster.
+/// Without an FMA unit each `mul_add` is a libm call: slow, and the same bits.
 fn sigmoid_portable(v: &mut [f32]) {
-    v.iter_mut().for_each(|x| *x = sigmoid_scalar(*x));
+    v.iter_mut().for_each(|x| *x = sigmoid_lane(*x));
 }
 
-/// Chunks of [`LANES`] lanes, vectorized; a chunk with a lane off the fast path goes through libm.
+/// Chunks of [`LANES`] lanes, vectorized.
 #[inline(always)]
 fn sigmoid_chunks(v: &mut [f32]) {
     let mut chunks = v.chunks_exact_mut(LANES);
     for chunk in &mut chunks {
-        let fast = chunk.iter().fold(true, |ok, x| ok & exp_fast_path(-x.abs()));
-        if fast {
-            for x in chunk.iter_mut() {
-                *x = sigmoid_lane(*x);
-            }
-        } else {
-            chunk.iter_mut().for_each(|x| *x = sigmoid_scalar(*x));
+        for x in chunk.iter_mut() {
+            *x = sigmoid_lane(*x);
         }
     }
-    chunks.into_remainder().iter_mut().for_each(|x| *x = sigmoid_scalar(*x));
+    sigmoid_portable(chunks.into_remainder());
 }
 
 simd_dispatch! {

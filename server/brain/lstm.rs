@@ -5,7 +5,7 @@ use burn::module::Param;
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 
-use super::exact_ops::{exact_tanh, lstm_gate_activations};
+use super::activations::{cell_tanh, lstm_gate_activations};
 use super::flops::linear;
 
 #[derive(Config, Debug)]
@@ -69,8 +69,8 @@ impl LstmCell {
 
 /// The LSTM's element-wise half as tensor ops (training records them; inference computes
 /// the same on host buffers, [`super::HostBrain`]). The
-/// activations are the [`super::exact_ops`] extension ops: burn's values and gradients,
-/// vectorized.
+/// activations are the [`super::activations`] extension ops: fastmath's kernels, burn's
+/// backward formulas.
 ///
 /// # Shapes
 /// - gates: `[rows, 4·hidden]` pre-activations [i, f, g, o]; c: `[rows, hidden]`
@@ -78,7 +78,7 @@ impl LstmCell {
 pub fn gate_ops(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
     let [i, f, g, o]: [Tensor<2>; 4] = lstm_gate_activations(gates).chunk(4, 1).try_into().expect("four gates");
     let c = f * c + i * g; // [rows, hidden]
-    let h = o * exact_tanh(c.clone()); // [rows, hidden]
+    let h = o * cell_tanh(c.clone()); // [rows, hidden]
     (h, c)
 }
 
@@ -86,5 +86,5 @@ pub fn gate_ops(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
 pub fn shared_gate_ops(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
     let [i, f, g, o]: [Tensor<3>; 4] = lstm_gate_activations(gates).chunk(4, 2).try_into().expect("four gates");
     let c = f * c.unsqueeze_dim::<3>(1) + i * g; // [rows, k, hidden]
-    o * exact_tanh(c) // [rows, k, hidden]
+    o * cell_tanh(c) // [rows, k, hidden]
 }

@@ -6,9 +6,9 @@
 //!
 //! This module owns no robots, maps or randomness: the mission loop feeds it tensors.
 
+pub mod activations;
 mod central;
 mod encoders;
-pub mod exact_ops;
 pub mod fastmath;
 pub mod flops;
 mod fusion;

@@ -1,16 +1,16 @@
-//! The LSTM's activations as a burn backend extension, so that training gets the exact
-//! vectorized kernels of [`super::fastmath`] too. burn-flex computes `sigmoid` and `tanh` one
-//! element at a time through libm, and burn's autodiff computes them twice (its backward
-//! recomputes the forward from the saved input): ~30 % of a training step.
+//! The LSTM's activations as a burn backend extension, so that training runs the same
+//! vectorized kernels as inference ([`super::fastmath`]: the same bits in both). burn-flex
+//! computes `sigmoid` and `tanh` one element at a time through libm, and burn's autodiff
+//! computes them twice (its backward recomputes the forward from the saved input).
 //!
-//! [`ExactActivations`] has two ops, each with its backward: [`lstm_gate_activations`] (σ on
+//! [`LstmActivations`] has two ops, each with its backward: [`lstm_gate_activations`] (σ on
 //! the i, f, o quarters of the last axis, tanh on g — one pass over the gates instead of a
-//! narrow and an op per gate) and [`exact_tanh`]. On flex the forward runs in place with
-//! the vectorized kernels (equal to libm bit for bit), and the backward computes, element by
-//! element, the same expressions in the same order as burn's own `sigmoid_backward`
-//! (`g·s·(1−s)`) and `tanh` backward (`g·(−t²+1)`), from the saved output instead of a
-//! recomputed one. So a training step gives the same bits as with burn's ops
-//! (`tests/brain.rs` compares values and gradients). Other backends get burn's ops.
+//! narrow and an op per gate) and [`cell_tanh`]. On flex the forward runs in place with
+//! the vectorized kernels, and the backward computes, element by element, burn's own
+//! `sigmoid_backward` (`g·s·(1−s)`) and `tanh` backward (`g·(−t²+1)`) from the saved output
+//! instead of a recomputed one (`tests/brain.rs` compares values and gradients with burn's
+//! ops). Other backends get burn's ops (libm's activations: the same up to the kernels'
+//! error, not the same bits).
 
 // burn 0.22 deprecates ndarray; it is here only for `bench --backend ndarray`
 #![cfg_attr(feature = "ndarray", allow(deprecated))]
@@ -28,7 +28,7 @@ use burn::tensor::Slice;
 use super::fastmath::{activate_lstm_gates, tanh_in_place};
 
 #[backend_extension(Flex, Autodiff, NdArray: cfg(feature = "ndarray"))]
-pub trait ExactActivations: Backend {
+pub trait LstmActivations: Backend {
     /// σ on the first, second and fourth quarter of the last axis, tanh on the third.
     fn lstm_gate_activations(gates: FloatTensor<Self>) -> FloatTensor<Self> {
         let parts = quarters::<Self>(&gates);
@@ -48,19 +48,19 @@ pub trait ExactActivations: Backend {
             vec![
                 Self::sigmoid_backward(i.0, i.1),
                 Self::sigmoid_backward(f.0, f.1),
-                Self::exact_tanh_backward(g.0, g.1),
+                Self::cell_tanh_backward(g.0, g.1),
                 Self::sigmoid_backward(o.0, o.1),
             ],
             last,
         )
     }
 
-    fn exact_tanh(x: FloatTensor<Self>) -> FloatTensor<Self> {
+    fn cell_tanh(x: FloatTensor<Self>) -> FloatTensor<Self> {
         Self::float_tanh(x)
     }
 
     /// `grad·(−t²+1)`, burn's tanh backward, from the output `t`.
-    fn exact_tanh_backward(output: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
+    fn cell_tanh_backward(output: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
         let t2 = Self::float_mul(output.clone(), output);
         Self::float_mul(grad, Self::float_add_scalar(Self::float_neg(t2), 1f32.into()))
     }
@@ -97,7 +97,7 @@ fn elements(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
     }
 }
 
-impl ExactActivations for Flex {
+impl LstmActivations for Flex {
     fn lstm_gate_activations(gates: FlexTensor) -> FlexTensor {
         let hidden = *gates.shape().last().expect("gates have a last axis") / 4;
         with_elements(gates, |v| activate_lstm_gates(v, hidden))
@@ -120,11 +120,11 @@ impl ExactActivations for Flex {
         })
     }
 
-    fn exact_tanh(x: FlexTensor) -> FlexTensor {
+    fn cell_tanh(x: FlexTensor) -> FlexTensor {
         with_elements(x, tanh_in_place)
     }
 
-    fn exact_tanh_backward(output: FlexTensor, grad: FlexTensor) -> FlexTensor {
+    fn cell_tanh_backward(output: FlexTensor, grad: FlexTensor) -> FlexTensor {
         let t = elements(&output);
         with_elements(grad, |g| tanh_backward(g, &t))
     }
@@ -145,13 +145,13 @@ fn tanh_backward(g: &mut [f32], t: &[f32]) {
 }
 
 #[cfg(feature = "ndarray")]
-impl ExactActivations for burn::backend::NdArray {}
+impl LstmActivations for burn::backend::NdArray {}
 
 /// The backward of an elementwise op whose gradient is a function of its output.
 #[derive(Debug)]
 struct FromOutput<const GATES: bool>;
 
-impl<B: Backend + ExactActivations, const GATES: bool> Backward<B, 1> for FromOutput<GATES> {
+impl<B: Backend + LstmActivations, const GATES: bool> Backward<B, 1> for FromOutput<GATES> {
     type State = FloatTensor<B>;
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
@@ -160,13 +160,13 @@ impl<B: Backend + ExactActivations, const GATES: bool> Backward<B, 1> for FromOu
             if GATES {
                 B::lstm_gate_activations_backward(output, grad)
             } else {
-                B::exact_tanh_backward(output, grad)
+                B::cell_tanh_backward(output, grad)
             }
         });
     }
 }
 
-fn record<B: Backend + ExactActivations, C: CheckpointStrategy, const GATES: bool>(
+fn record<B: Backend + LstmActivations, C: CheckpointStrategy, const GATES: bool>(
     x: FloatTensor<Autodiff<B, C>>,
     forward: fn(FloatTensor<B>) -> FloatTensor<B>,
 ) -> FloatTensor<Autodiff<B, C>> {
@@ -180,22 +180,22 @@ fn record<B: Backend + ExactActivations, C: CheckpointStrategy, const GATES: boo
     }
 }
 
-impl<B: Backend + ExactActivations, C: CheckpointStrategy> ExactActivations for Autodiff<B, C> {
+impl<B: Backend + LstmActivations, C: CheckpointStrategy> LstmActivations for Autodiff<B, C> {
     fn lstm_gate_activations(gates: FloatTensor<Self>) -> FloatTensor<Self> {
         record::<B, C, true>(gates, B::lstm_gate_activations)
     }
 
-    fn exact_tanh(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        record::<B, C, false>(x, B::exact_tanh)
+    fn cell_tanh(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        record::<B, C, false>(x, B::cell_tanh)
     }
 }
 
 /// σ on the i, f, o gates, tanh on g, along the last axis (`[…, 4·hidden]`).
 pub fn lstm_gate_activations<const D: usize>(gates: Tensor<D>) -> Tensor<D> {
-    Tensor::from_dispatch(<Dispatch as ExactActivations>::lstm_gate_activations(gates.into_dispatch()))
+    Tensor::from_dispatch(<Dispatch as LstmActivations>::lstm_gate_activations(gates.into_dispatch()))
 }
 
-/// `tanh`, equal to burn's, through the vectorized kernel.
-pub fn exact_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    Tensor::from_dispatch(<Dispatch as ExactActivations>::exact_tanh(x.into_dispatch()))
+/// `tanh` through the vectorized kernel.
+pub fn cell_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    Tensor::from_dispatch(<Dispatch as LstmActivations>::cell_tanh(x.into_dispatch()))
 }
