@@ -18,8 +18,8 @@ use std::ops::Range;
 
 use crate::brain::{Brain, DegreeGroup, FusionKind, HostBrain, LoadedModel};
 use crate::world::{
-    CommGraph, CompleteHearing, MapImage, SensedMap, ViewSpec, complete_slots, complete_width, crop_into, decompose, move_toward,
-    start_positions, valid_box,
+    CommGraph, CompleteHearing, MapImage, SensedMap, ViewSpec, complete_slots, complete_width, crop_into, move_toward, start_positions,
+    valid_box,
 };
 
 /// How robots choose their goals.
@@ -286,8 +286,8 @@ fn listen(
                 })
                 .collect();
             for bi in 0..b {
-                let graph = CommGraph::within_range(&pos[bi], &active[bi], s.range).cap_degree(s.delta, &mut rngs[bi]);
-                for star in decompose(&graph) {
+                let graph = CommGraph::within_range(&pos[bi], &active[bi], s.range);
+                for star in graph.stars(s.delta, &mut rngs[bi]) {
                     if active[bi][star.center] {
                         hist[star.degree().min(s.delta)] += 1;
                     }

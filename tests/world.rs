@@ -175,6 +175,7 @@ proptest! {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let capped = full.cap_degree(delta, &mut rng);
         let stars = decompose(&capped);
+        prop_assert_eq!(&stars, &full.stars(delta, &mut ChaCha8Rng::seed_from_u64(seed)), "the stars drawn directly");
         prop_assert_eq!(stars.len(), n);
         let union: BTreeSet<(usize, usize)> = stars.iter().flat_map(|s| s.leaves.iter().map(move |&j| (j, s.center))).collect();
         prop_assert_eq!(&union, &capped.links);
@@ -202,12 +203,18 @@ proptest! {
     }
 
     #[test]
-    fn the_range_graph_is_symmetric(n in 2usize..30, seed in any::<u64>()) {
+    fn the_range_graph_is_symmetric_ascending_and_links_every_pair_in_range(n in 2usize..30, seed in any::<u64>()) {
         let pos = positions(n, seed);
-        let g = CommGraph::within_range(&pos, &vec![true; n], 30.0);
+        let active: Vec<bool> = (0..n).map(|i| i % 7 != 3).collect();
+        let g = CommGraph::within_range(&pos, &active, 30.0);
         for (i, list) in g.neighbours.iter().enumerate() {
+            prop_assert!(list.windows(2).all(|w| w[0] < w[1]), "ascending: {:?}", list);
             for &j in list {
                 prop_assert!(g.neighbours[j].contains(&i));
+            }
+            for j in (0..n).filter(|&j| j != i && active[i] && active[j]) {
+                let (dx, dy) = (pos[i][0] - pos[j][0], pos[i][1] - pos[j][1]);
+                prop_assert_eq!(list.contains(&j), dx * dx + dy * dy <= 900.0);
             }
         }
     }

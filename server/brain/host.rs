@@ -268,18 +268,20 @@ impl HostLstm {
         self.recurrent.d_in
     }
 
-    /// The gates of `rows × k` inputs sharing a state row: row (r, j) is
+    /// h' of `rows × k` inputs sharing a state row (h[r], c[r]): input (r, j)'s gates are
     /// `proj[slot[r·k + j]] + h[r] · W_rec` — burn's `x_proj + rec` (the recurrent product
-    /// broadcast over the k inputs), gathered and added in one pass.
-    fn shared_gates(&self, proj: &[f32], slot: &[usize], h: &[f32], rows: usize, k: usize) -> Vec<f32> {
+    /// broadcast over the k inputs) — gathered a tile at a time and updated while in cache
+    /// ([`cell_tiles`]).
+    fn shared_cell(&self, proj: &[f32], slot: &[usize], h: &[f32], c: &[f32], rows: usize, k: usize) -> Vec<f32> {
         let four = 4 * self.hidden();
         let rec = self.recurrent.forward(h, self.hidden(), rows);
-        let mut gates = Vec::with_capacity(rows * k * four);
-        for (jr, &s) in slot.iter().enumerate().take(rows * k) {
-            let (p, r) = (&proj[s * four..(s + 1) * four], &rec[(jr / k) * four..(jr / k + 1) * four]);
-            gates.extend(p.iter().zip(r).map(|(p, r)| p + r));
-        }
-        gates
+        let fill = |first: usize, tile: &mut Vec<f32>| {
+            for jr in first..(first + TILE_ROWS).min(rows * k) {
+                let (p, r) = (&proj[slot[jr] * four..][..four], &rec[(jr / k) * four..][..four]);
+                tile.extend(p.iter().zip(r).map(|(p, r)| p + r));
+            }
+        };
+        cell_tiles(rows * k, fill, c, k, self.hidden(), false).0
     }
 }
 
@@ -367,7 +369,10 @@ impl HostBrain {
         let mut gates = self.memory.input.forward(&x, a + b, rows);
         let four = 4 * self.hidden;
         self.memory.recurrent.add_product_into(m, self.hidden, rows, &mut gates, four);
-        cell_rows(&mut gates, w, rows, 1, self.hidden, true)
+        let fill = |first: usize, tile: &mut Vec<f32>| {
+            tile.extend_from_slice(&gates[first * four..(first + TILE_ROWS).min(rows) * four]);
+        };
+        cell_tiles(rows, fill, w, 1, self.hidden, true)
     }
 
     /// m̂ of the rows `part` by the star library ([`super::StarLibrary::fuse_rows`]): `m`
@@ -389,8 +394,8 @@ impl HostBrain {
                 .cell
                 .input
                 .forward(&gather(m, hidden, distinct.iter().copied()), hidden, distinct.len());
-            let mut gates = star.cell.shared_gates(&proj, &slot, &gather(m, hidden, rows.clone()), n, k); // [n·k, 4·hidden]
-            let (h, _) = cell_rows(&mut gates, &gather(w, hidden, rows.clone()), n, k, hidden, false);
+            let (own_m, own_w) = (gather(m, hidden, rows.clone()), gather(w, hidden, rows.clone()));
+            let h = star.cell.shared_cell(&proj, &slot, &own_m, &own_w, n, k); // [n·k, hidden]
             let mean = mean_of_groups(&h, n, k, hidden);
             let fused = star.fuse.forward(&mean, hidden, n);
             for (r, d) in rows.zip(fused.chunks_exact(hidden)) {
@@ -417,8 +422,8 @@ impl HostBrain {
             .input
             .forward(&gather(m, hidden, distinct.iter().copied()), hidden, distinct.len());
         let own = &m[part.start * hidden..part.end * hidden];
-        let mut gates = fusion.cell.shared_gates(&proj, &slot, own, rows, per_row); // [rows·F·s, 4·hidden]
-        let (mut h, _) = cell_rows(&mut gates, &w[part.start * hidden..part.end * hidden], rows, per_row, hidden, false);
+        let own_w = &w[part.start * hidden..part.end * hidden];
+        let mut h = fusion.cell.shared_cell(&proj, &slot, own, own_w, rows, per_row); // [rows·F·s, hidden]
         for (h_row, &j) in h.chunks_exact_mut(hidden).zip(heard) {
             let mask = if j >= 0 { 1.0f32 } else { 0.0 };
             h_row.iter_mut().for_each(|x| *x *= mask);
@@ -503,27 +508,29 @@ fn sum_of_folds(h: &[f32], rows: usize, folds: usize, width: usize) -> Vec<f32> 
     out
 }
 
-/// Gate rows a tile of [`cell_rows`]: 32 rows of 4·128 gates are 64 KB, so the four
+/// Gate rows a tile of [`cell_tiles`]: 32 rows of 4·128 gates are 64 KB, so the four
 /// passes over a tile (activations, c', tanh(c'), ·σ(o)) read it from cache, not memory.
 const TILE_ROWS: usize = 32;
 
-/// The cell update of `rows × k` gate rows `[i, f, g, o]` (each `4·hidden`), row r's `k`
-/// rows sharing cell state `c[r]`: `c' = σ(f)·c + σ(i)·tanh(g)`, `h' = σ(o)·tanh(c')`.
-/// The gates are activated in place, a tile of rows at a time (each element's arithmetic
-/// is the same in any order). Returns (h', c') as `[rows·k, hidden]` (c' empty unless
+/// The cell update of `n` gate rows `[i, f, g, o]` (each `4·hidden`), gate row j sharing
+/// cell state `c[j / k]`: `c' = σ(f)·c + σ(i)·tanh(g)`, `h' = σ(o)·tanh(c')`. `fill(first,
+/// tile)` appends the pre-activations of rows `first..first + TILE_ROWS` (fewer at the end)
+/// to the empty tile, which is then activated in place and updated (each element's
+/// arithmetic is the same in any order). Returns (h', c') as `[n, hidden]` (c' empty unless
 /// `keep_c`).
-fn cell_rows(g: &mut [f32], c: &[f32], rows: usize, k: usize, hidden: usize, keep_c: bool) -> (Vec<f32>, Vec<f32>) {
-    let n = rows * k;
+fn cell_tiles(n: usize, fill: impl Fn(usize, &mut Vec<f32>), c: &[f32], k: usize, hidden: usize, keep_c: bool) -> (Vec<f32>, Vec<f32>) {
     let four = 4 * hidden;
     let mut h = Vec::with_capacity(n * hidden);
     let mut c_new = Vec::with_capacity(if keep_c { n * hidden } else { 0 });
-    for (t, tile) in g[..n * four].chunks_mut(TILE_ROWS * four).enumerate() {
-        activate_lstm_gates(tile, hidden);
+    let mut tile = Vec::with_capacity(TILE_ROWS * four);
+    for first in (0..n).step_by(TILE_ROWS) {
+        tile.clear();
+        fill(first, &mut tile);
+        activate_lstm_gates(&mut tile, hidden);
         // c' row by row into h's buffer (kept aside when asked for), then h' = tanh(c')·σ(o)
         let start = h.len();
         for (jt, row) in tile.chunks_exact(four).enumerate() {
-            let j = t * TILE_ROWS + jt;
-            let c_row = &c[(j / k) * hidden..(j / k + 1) * hidden];
+            let c_row = &c[((first + jt) / k) * hidden..][..hidden];
             let (si, rest) = row.split_at(hidden);
             let (sf, rest) = rest.split_at(hidden);
             let tg = &rest[..hidden];

@@ -43,42 +43,60 @@ impl CommGraph {
     pub fn within_range(positions: &[[f32; 2]], active: &[bool], range: f32) -> Self {
         let n = positions.len();
         let r2 = range * range;
-        let mut neighbours = vec![Vec::new(); n];
-        for i in 0..n {
-            if !active[i] {
-                continue;
-            }
-            for j in (i + 1)..n {
-                if !active[j] {
-                    continue;
-                }
+        // each pair measured once into a symmetric matrix, then every list sized once and
+        // filled in ascending order (a step builds one graph a map)
+        let mut near = vec![false; n * n];
+        for i in (0..n).filter(|&i| active[i]) {
+            for j in (i + 1..n).filter(|&j| active[j]) {
                 let (dx, dy) = (positions[i][0] - positions[j][0], positions[i][1] - positions[j][1]);
-                if dx * dx + dy * dy <= r2 {
-                    neighbours[i].push(j);
-                    neighbours[j].push(i);
-                }
+                let linked = dx * dx + dy * dy <= r2;
+                near[i * n + j] = linked;
+                near[j * n + i] = linked;
             }
         }
-        for list in &mut neighbours {
-            list.sort_unstable();
-        }
+        let neighbours = near
+            .chunks_exact(n.max(1))
+            .take(n)
+            .map(|row| {
+                let mut list = Vec::with_capacity(row.iter().filter(|&&x| x).count());
+                list.extend(row.iter().enumerate().filter(|(_, x)| **x).map(|(j, _)| j));
+                list
+            })
+            .collect();
         Self { neighbours }
     }
 
-    /// Each robot keeps at most `delta` of its neighbours, chosen uniformly at random; the
-    /// chosen ones stay in ascending order (the fusion is order-invariant anyway).
-    pub fn cap_degree(&self, delta: usize, rng: &mut impl Rng) -> CappedGraph {
-        let mut links = BTreeSet::new();
-        for (i, list) in self.neighbours.iter().enumerate() {
-            let chosen: Vec<usize> = if list.len() > delta {
+    /// Remark 1 and eq. 1 at once: each robot's star, the at most `delta` of its neighbours
+    /// it listens to, chosen uniformly at random and kept in ascending order (the fusion is
+    /// order-invariant anyway). Robots draw in index order, one draw a robot with more than
+    /// `delta` neighbours.
+    pub fn stars(&self, delta: usize, rng: &mut impl Rng) -> Vec<Star> {
+        let chosen = |list: &Vec<usize>, rng: &mut _| {
+            if list.len() > delta {
                 let mut pick: Vec<usize> = list.choose_multiple(rng, delta).copied().collect();
                 pick.sort_unstable();
                 pick
             } else {
                 list.clone()
-            };
-            links.extend(chosen.into_iter().map(|j| (j, i)));
-        }
+            }
+        };
+        self.neighbours
+            .iter()
+            .enumerate()
+            .map(|(center, list)| Star {
+                center,
+                leaves: chosen(list, rng),
+            })
+            .collect()
+    }
+
+    /// [`CommGraph::stars`] as directed links `j → i`.
+    pub fn cap_degree(&self, delta: usize, rng: &mut impl Rng) -> CappedGraph {
+        let links = self
+            .stars(delta, rng)
+            .into_iter()
+            .flat_map(|star| star.leaves.into_iter().map(move |j| (j, star.center)))
+            .collect();
         CappedGraph {
             n: self.neighbours.len(),
             links,
