@@ -273,15 +273,9 @@ impl HostLstm {
     /// broadcast over the k inputs) — gathered a tile at a time and updated while in cache
     /// ([`cell_tiles`]).
     fn shared_cell(&self, proj: &[f32], slot: &[usize], h: &[f32], c: &[f32], rows: usize, k: usize) -> Vec<f32> {
-        let four = 4 * self.hidden();
         let rec = self.recurrent.forward(h, self.hidden(), rows);
-        let fill = |first: usize, tile: &mut Vec<f32>| {
-            for jr in first..(first + TILE_ROWS).min(rows * k) {
-                let (p, r) = (&proj[slot[jr] * four..][..four], &rec[(jr / k) * four..][..four]);
-                tile.extend(p.iter().zip(r).map(|(p, r)| p + r));
-            }
-        };
-        cell_tiles(rows * k, fill, c, k, self.hidden(), false).0
+        let gates = Gates::Gathered { proj, slot, rec: &rec };
+        cell_tiles(rows * k, gates, c, k, self.hidden(), false).0
     }
 }
 
@@ -369,10 +363,7 @@ impl HostBrain {
         let mut gates = self.memory.input.forward(&x, a + b, rows);
         let four = 4 * self.hidden;
         self.memory.recurrent.add_product_into(m, self.hidden, rows, &mut gates, four);
-        let fill = |first: usize, tile: &mut Vec<f32>| {
-            tile.extend_from_slice(&gates[first * four..(first + TILE_ROWS).min(rows) * four]);
-        };
-        cell_tiles(rows, fill, w, 1, self.hidden, true)
+        cell_tiles(rows, Gates::InPlace(&mut gates), w, 1, self.hidden, true)
     }
 
     /// m̂ of the rows `part` by the star library ([`super::StarLibrary::fuse_rows`]): `m`
@@ -512,21 +503,42 @@ fn sum_of_folds(h: &[f32], rows: usize, folds: usize, width: usize) -> Vec<f32> 
 /// passes over a tile (activations, c', tanh(c'), ·σ(o)) read it from cache, not memory.
 const TILE_ROWS: usize = 32;
 
+/// Where [`cell_tiles`] reads a tile's pre-activations.
+enum Gates<'a> {
+    /// Gate rows already computed: activated and updated where they are.
+    InPlace(&'a mut [f32]),
+    /// Gate row j is `proj[slot[j]] + rec[j / k]` (its state's recurrent product), gathered
+    /// into a tile buffer.
+    Gathered {
+        proj: &'a [f32],
+        slot: &'a [usize],
+        rec: &'a [f32],
+    },
+}
+
 /// The cell update of `n` gate rows `[i, f, g, o]` (each `4·hidden`), gate row j sharing
-/// cell state `c[j / k]`: `c' = σ(f)·c + σ(i)·tanh(g)`, `h' = σ(o)·tanh(c')`. `fill(first,
-/// tile)` appends the pre-activations of rows `first..first + TILE_ROWS` (fewer at the end)
-/// to the empty tile, which is then activated in place and updated (each element's
-/// arithmetic is the same in any order). Returns (h', c') as `[n, hidden]` (c' empty unless
-/// `keep_c`).
-fn cell_tiles(n: usize, fill: impl Fn(usize, &mut Vec<f32>), c: &[f32], k: usize, hidden: usize, keep_c: bool) -> (Vec<f32>, Vec<f32>) {
+/// cell state `c[j / k]`: `c' = σ(f)·c + σ(i)·tanh(g)`, `h' = σ(o)·tanh(c')`, a tile of
+/// [`TILE_ROWS`] rows at a time, activated in place (each element's arithmetic is the same
+/// in any order). Returns (h', c') as `[n, hidden]` (c' empty unless `keep_c`).
+fn cell_tiles(n: usize, mut gates: Gates, c: &[f32], k: usize, hidden: usize, keep_c: bool) -> (Vec<f32>, Vec<f32>) {
     let four = 4 * hidden;
     let mut h = Vec::with_capacity(n * hidden);
     let mut c_new = Vec::with_capacity(if keep_c { n * hidden } else { 0 });
-    let mut tile = Vec::with_capacity(TILE_ROWS * four);
+    let mut buffer = Vec::new();
     for first in (0..n).step_by(TILE_ROWS) {
-        tile.clear();
-        fill(first, &mut tile);
-        activate_lstm_gates(&mut tile, hidden);
+        let end = (first + TILE_ROWS).min(n);
+        let tile: &mut [f32] = match &mut gates {
+            Gates::InPlace(g) => &mut g[first * four..end * four],
+            Gates::Gathered { proj, slot, rec } => {
+                buffer.clear();
+                for j in first..end {
+                    let (p, r) = (&proj[slot[j] * four..][..four], &rec[(j / k) * four..][..four]);
+                    buffer.extend(p.iter().zip(r).map(|(p, r)| p + r));
+                }
+                &mut buffer
+            }
+        };
+        activate_lstm_gates(tile, hidden);
         // c' row by row into h's buffer (kept aside when asked for), then h' = tanh(c')·σ(o)
         let start = h.len();
         for (jt, row) in tile.chunks_exact(four).enumerate() {
