@@ -567,26 +567,21 @@ fn the_vectorized_activations_equal_their_lanes_and_stay_within_their_bounds_on_
 /// Regression: the gate kernel once reached the vectorized sigmoid and tanh as function
 /// values, which compiled them for the baseline CPU, every `mul_add` a libm call — the
 /// same bits, 3× slower evaluations. Its cost must stay that of the separate kernels it is
-/// made of (with that bug it was 14× theirs; the bound is 2×, the best of 7 rounds each).
+/// made of (with that bug it was 14× theirs; the bound is 2×, the best of 15 interleaved rounds each).
 #[test]
 fn the_gate_activations_cost_what_the_separate_sigmoid_and_tanh_kernels_cost() {
     use mapswarm::brain::fastmath::{activate_lstm_gates, sigmoid_in_place, tanh_in_place};
     let hidden = 128;
     let gates: Vec<f32> = (0..4 * hidden * 512).map(|i| ((i * 7919) % 2001) as f32 / 250.0 - 4.0).collect();
-    let best_of = |f: &dyn Fn(&mut [f32])| {
-        (0..7)
-            .map(|_| {
-                let mut v = gates.clone();
-                let t = std::time::Instant::now();
-                f(&mut v);
-                std::hint::black_box(&v);
-                t.elapsed()
-            })
-            .min()
-            .unwrap()
+    let time = |f: &dyn Fn(&mut [f32])| {
+        let mut v = gates.clone();
+        let t = std::time::Instant::now();
+        f(&mut v);
+        std::hint::black_box(&v);
+        t.elapsed()
     };
-    let together = best_of(&|v| activate_lstm_gates(v, hidden));
-    let separate = best_of(&|v| {
+    let together = |v: &mut [f32]| activate_lstm_gates(v, hidden);
+    let separate = |v: &mut [f32]| {
         for row in v.chunks_exact_mut(4 * hidden) {
             let (ifg, o) = row.split_at_mut(3 * hidden);
             let (i_f, g) = ifg.split_at_mut(2 * hidden);
@@ -594,7 +589,11 @@ fn the_gate_activations_cost_what_the_separate_sigmoid_and_tanh_kernels_cost() {
             tanh_in_place(g);
             sigmoid_in_place(o);
         }
-    });
+    };
+    // rounds interleaved, so that a busy moment of the machine slows both sides alike
+    let rounds: Vec<_> = (0..15).map(|_| (time(&together), time(&separate))).collect();
+    let together = rounds.iter().map(|r| r.0).min().unwrap();
+    let separate = rounds.iter().map(|r| r.1).min().unwrap();
     assert!(together <= 2 * separate, "gate kernel {together:?}, its parts {separate:?}");
 }
 
