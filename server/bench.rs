@@ -12,7 +12,7 @@ use anyhow::Context;
 use burn::prelude::*;
 use serde::Serialize;
 
-use crate::brain::{LoadedModel, load_model};
+use crate::brain::{HostLinear, LoadedModel, load_model};
 use crate::eval::{Parallelism, team_accuracy, team_accuracy_with};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch, run_one};
 use crate::train::{TrainOptions, TrainingConfig, train_step};
@@ -79,6 +79,12 @@ pub struct BenchReport {
     /// N = 80: executed GFLOP/s over a product of the model's own shape (1024 × hidden ×
     /// 4·hidden) on all cores.
     pub eval_n80_fraction_of_model_shape_matmul: f64,
+    /// The model-shape product as the evaluation runs its products: one gemm call a core
+    /// on host buffers (`HostLinear`), every core at once.
+    pub matmul_gflops_model_shape_host: f64,
+    /// N = 80: executed GFLOP/s over [`Self::matmul_gflops_model_shape_host`] (burn's
+    /// tensor matmul above also pays an allocation and a copy of its output).
+    pub eval_n80_fraction_of_model_shape_host_matmul: f64,
     pub peak_rss_mb: std::collections::BTreeMap<String, f64>,
     pub threads: usize,
     /// Evaluation N = 10 robot-steps/s by robot rows per batch (all cores).
@@ -105,6 +111,25 @@ fn matmul_gflops(n: usize, k: usize, m: usize, device: &Device) -> f64 {
         best = best.min(t.elapsed().as_secs_f64());
     }
     2.0 * (n * k * m) as f64 / best / 1e9
+}
+
+/// `threads` products of `n × k × m` at once, one a core, each one gemm call on host
+/// buffers as the evaluation makes them; GFLOP/s of all of them, best of 5.
+fn host_matmul_gflops(n: usize, k: usize, m: usize, threads: usize, device: &Device) -> f64 {
+    let layer = HostLinear::new(&burn::nn::LinearConfig::new(k, m).with_bias(false).init(device));
+    let x: Vec<f32> = (0..n * k).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
+    let round = || {
+        let started = Instant::now();
+        crate::on_threads((0..threads).collect(), |_| {
+            let mut out = vec![0.0f32; n * m];
+            layer.forward_into(&x, k, n, &mut out, m);
+            std::hint::black_box(out[0])
+        });
+        started.elapsed().as_secs_f64()
+    };
+    round(); // warm-up
+    let best = (0..5).map(|_| round()).fold(f64::MAX, f64::min);
+    2.0 * (n * k * m * threads) as f64 / best / 1e9
 }
 
 fn settings(model: &LoadedModel, robots: usize, horizon: usize) -> MissionSettings {
@@ -175,13 +200,15 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
         gemm_common::gemm::set_threading_threshold(usize::MAX);
         r.matmul_gflops_one_core = matmul_gflops(1024, 1024, 1024, &device);
         gemm_common::gemm::set_threading_threshold(kept);
+        r.matmul_gflops_model_shape_host = host_matmul_gflops(1024, cfg.hidden, 4 * cfg.hidden, r.threads, &device);
         r.peak_rss_mb.insert("matmul".into(), peak_rss_mb());
         eprintln!(
-            "matmul: {:.1} GFLOP/s (1024³, all cores), {:.1} GFLOP/s (1024×{}×{}), {:.1} GFLOP/s (1024³, one core)",
+            "matmul: {:.1} GFLOP/s (1024³, all cores), {:.1} GFLOP/s (1024×{}×{}; {:.1} as the evaluation runs it, one a core), {:.1} GFLOP/s (1024³, one core)",
             r.matmul_gflops,
             r.matmul_gflops_model_shape,
             cfg.hidden,
             4 * cfg.hidden,
+            r.matmul_gflops_model_shape_host,
             r.matmul_gflops_one_core
         );
     }
@@ -211,6 +238,9 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
                 r.mean_degree_n80 = hist.iter().enumerate().map(|(d, c)| d as f64 * *c as f64).sum::<f64>() / total.max(1) as f64;
                 if r.matmul_gflops_model_shape > 0.0 {
                     r.eval_n80_fraction_of_model_shape_matmul = gflops / r.matmul_gflops_model_shape;
+                }
+                if r.matmul_gflops_model_shape_host > 0.0 {
+                    r.eval_n80_fraction_of_model_shape_host_matmul = gflops / r.matmul_gflops_model_shape_host;
                 }
             }
             eprintln!(

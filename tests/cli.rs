@@ -111,9 +111,12 @@ fn bench_only_runs_the_named_sections_and_rejects_unknown_ones() {
 
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("bench.json");
-    mapswarm(&["bench", "--quick", "--only", "mission", "--out", &json.display().to_string()]);
+    mapswarm(&["bench", "--quick", "--only", "matmul,mission", "--out", &json.display().to_string()]);
     let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    assert_eq!(r["only"], serde_json::json!(["mission"]));
+    assert_eq!(r["only"], serde_json::json!(["matmul", "mission"]));
     assert!(r["mission_n80_t15_ms"].as_f64().unwrap() > 0.0, "{r}");
+    for product in ["matmul_gflops_model_shape", "matmul_gflops_model_shape_host"] {
+        assert!(r[product].as_f64().unwrap() > 1.0, "{product}: {r}");
+    }
     assert_eq!(r["train_steps_per_s"].as_f64().unwrap(), 0.0, "train was not asked for");
 }
