@@ -128,6 +128,26 @@ fn tanh_chunks(v: &mut [f32]) {
     tanh_portable(chunks.into_remainder());
 }
 
+simd_dispatch! {
+    /// `v[i] = sigmoid(v[i])`, [`sigmoid_lane`] on every element.
+    pub fn sigmoid_in_place(v: &mut [f32]) => sigmoid_chunks, else sigmoid_portable
+}
+
+/// Without an FMA unit each `mul_add` is a libm call: slow, and the same bits.
+fn sigmoid_portable(v: &mut [f32]) {
+    v.iter_mut().for_each(|x| *x = sigmoid_lane(*x));
+}
+
+/// Chunks of [`LANES`] lanes, vectorized.
+#[inline(always)]
+fn sigmoid_chunks(v: &mut [f32]) {
+    let mut chunks = v.chunks_exact_mut(LANES);
+    for chunk in &mut chunks {
+        chunk.iter_mut().for_each(|x| *x = sigmoid_lane(*x));
+    }
+    sigmoid_portable(chunks.into_remainder());
+}
+
 // glibc 2.36 `__expf_fma`: constants and the 2^(i/32) table (`__exp2f_data`), read from
 // its machine code and data.
 const INV_LN2_N: f64 = f64::from_bits(0x4047_1547_652b_82fe); // 32 / ln 2
@@ -193,28 +213,6 @@ fn exp_fast_path(x: f32) -> bool {
 }
 
 simd_dispatch! {
-    /// `v[i] = sigmoid(v[i])`, [`sigmoid_lane`] on every element.
-    pub fn sigmoid_in_place(v: &mut [f32]) => sigmoid_chunks, else sigmoid_portable
-}
-
-/// Without an FMA unit each `mul_add` is a libm call: slow, and the same bits.
-fn sigmoid_portable(v: &mut [f32]) {
-    v.iter_mut().for_each(|x| *x = sigmoid_lane(*x));
-}
-
-/// Chunks of [`LANES`] lanes, vectorized.
-#[inline(always)]
-fn sigmoid_chunks(v: &mut [f32]) {
-    let mut chunks = v.chunks_exact_mut(LANES);
-    for chunk in &mut chunks {
-        for x in chunk.iter_mut() {
-            *x = sigmoid_lane(*x);
-        }
-    }
-    sigmoid_portable(chunks.into_remainder());
-}
-
-simd_dispatch! {
     /// `v[i] = exp(v[i])`, as `f32::exp` computes it on glibc 2.36 (softmax's exponentials).
     pub fn exp_in_place(v: &mut [f32]) => exp_chunks, else exp_portable
 }
@@ -246,7 +244,8 @@ simd_dispatch! {
 /// σ on the i, f and o stripes of each gate row, tanh on g: the vectorized kernels when
 /// `SIMD` (called directly, so they are compiled inside the caller's `target_feature`
 /// function; passed as function values they were compiled for the baseline CPU, without
-/// FMA, and every `mul_add` became a libm call — 3× slower evaluations), else libm's.
+/// FMA, and every `mul_add` became a libm call — 3× slower evaluations), else the portable
+/// loops (the same bits).
 #[inline(always)]
 fn each_gate_row<const SIMD: bool>(gates: &mut [f32], hidden: usize) {
     for row in gates.chunks_exact_mut(4 * hidden) {
