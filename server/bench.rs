@@ -113,18 +113,15 @@ fn matmul_gflops(n: usize, k: usize, m: usize, device: &Device) -> f64 {
     2.0 * (n * k * m) as f64 / best / 1e9
 }
 
-/// `threads` products of `n × k × m` at once, one a core, each one gemm call on host
-/// buffers as the evaluation makes them; GFLOP/s of all of them, best of 5.
+/// `threads` products of `n × k × m` at once, one a core, each one gemm call into a fresh
+/// unzeroed buffer, as the evaluation makes them ([`HostLinear::forward`]); GFLOP/s of all
+/// of them, best of 5.
 fn host_matmul_gflops(n: usize, k: usize, m: usize, threads: usize, device: &Device) -> f64 {
     let layer = HostLinear::new(&burn::nn::LinearConfig::new(k, m).with_bias(false).init(device));
     let x: Vec<f32> = (0..n * k).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
     let round = || {
         let started = Instant::now();
-        crate::on_threads((0..threads).collect(), |_| {
-            let mut out = vec![0.0f32; n * m];
-            layer.forward_into(&x, k, n, &mut out, m);
-            std::hint::black_box(out[0])
-        });
+        crate::on_threads((0..threads).collect(), |_| std::hint::black_box(layer.forward(&x, k, n)[0]));
         started.elapsed().as_secs_f64()
     };
     round(); // warm-up
