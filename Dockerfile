@@ -1,16 +1,27 @@
 # mapswarm: the server with its default models, MNIST and the dashboard.
 #   docker build -t mapswarm .
 #   docker run -p 8080:8080 -v mapswarm-data:/data mapswarm
+# Trainings on a GPU (README "Training on a GPU"): build with the wgpu backend and give the
+# container the GPU and its Vulkan driver, e.g. with NVIDIA's container toolkit
+#   docker build --build-arg FEATURES=wgpu -t mapswarm:wgpu .
+#   docker run --gpus all -e NVIDIA_DRIVER_CAPABILITIES=compute,graphics,utility \
+#     -e MAPSWARM_TRAINING_DEVICE=wgpu -p 8080:8080 -v mapswarm-data:/data mapswarm:wgpu
 FROM rust:1.95-bookworm AS builder
+# Cargo features: empty (the CPU only) or wgpu.
+ARG FEATURES=""
 WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY server server
 COPY web web
 COPY assets assets
-RUN cargo build --release --locked --bin mapswarm
+RUN cargo build --release --locked --bin mapswarm ${FEATURES:+--features "$FEATURES"}
 
 FROM debian:bookworm-slim
-RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates curl && rm -rf /var/lib/apt/lists/* \
+ARG FEATURES=""
+# wgpu opens the Vulkan loader at run time; the GPU's driver comes with the container runtime.
+RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates curl \
+        $(case "$FEATURES" in *wgpu*) echo libvulkan1;; esac) \
+    && rm -rf /var/lib/apt/lists/* \
     && useradd --system --create-home --uid 10001 mapswarm \
     && mkdir -p /data && chown mapswarm /data
 COPY --from=builder /src/target/release/mapswarm /usr/local/bin/mapswarm

@@ -15,7 +15,7 @@ use serde::Serialize;
 use crate::brain::{HostLinear, LoadedModel, load_model};
 use crate::eval::{Parallelism, team_accuracy, team_accuracy_with};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch, run_one};
-use crate::train::{TrainOptions, TrainingConfig, train_step};
+use crate::train::{TrainOptions, TrainingConfig, TrainingDevice, train_step};
 use crate::world::{Dataset, DatasetSpec, MapImage, MnistDataset, SensedMap, Split};
 
 /// Resets the kernel's peak-RSS mark for this process (Linux ≥ 4.0), after handing the heap
@@ -100,14 +100,22 @@ pub struct BenchReport {
 /// The sections of the bench, in the order they run.
 pub const SECTIONS: [&str; 6] = ["matmul", "eval", "sweeps", "full", "mission", "train"];
 
-fn matmul_gflops(n: usize, k: usize, m: usize, device: &Device) -> f64 {
+/// Best of 5 products `[n, k] × [k, m]` on `device`, read back, GFLOP/s.
+fn matmul_gflops(n: usize, k: usize, m: usize, device: &Device, backend: TrainingDevice) -> f64 {
     let a = Tensor::<2>::random([n, k], burn::tensor::Distribution::Normal(0.0, 1.0), device);
     let b = Tensor::<2>::random([k, m], burn::tensor::Distribution::Normal(0.0, 1.0), device);
-    let _ = a.clone().matmul(b.clone()).into_data(); // warm-up
+    let product = || match backend {
+        // cubecl answered a repeated product's `into_data` in 0.3 ms (1024³ on lavapipe,
+        // whose product takes ~190 ms), so on its devices the timed value is the product's
+        // sum: a read that waits for the product itself.
+        TrainingDevice::Wgpu => drop(a.clone().matmul(b.clone()).sum().into_scalar::<f32>()),
+        TrainingDevice::Flex | TrainingDevice::Ndarray => drop(a.clone().matmul(b.clone()).into_data()),
+    };
+    product(); // warm-up
     let mut best = f64::MAX;
     for _ in 0..5 {
         let t = Instant::now();
-        let _ = a.clone().matmul(b.clone()).into_data();
+        product();
         best = best.min(t.elapsed().as_secs_f64());
     }
     2.0 * (n * k * m) as f64 / best / 1e9
@@ -145,24 +153,14 @@ fn settings(model: &LoadedModel, robots: usize, horizon: usize) -> MissionSettin
     }
 }
 
-/// The burn backend a bench runs on: `flex` (what mapswarm uses), or `ndarray` when built
-/// with `--features ndarray` (deprecated in burn 0.22; kept here only to compare).
-pub fn bench_device(backend: &str) -> anyhow::Result<Device> {
-    match backend {
-        "flex" => Ok(Device::flex()),
-        #[cfg(feature = "ndarray")]
-        #[allow(deprecated)]
-        "ndarray" => Ok(Device::ndarray()),
-        other => anyhow::bail!("backend '{other}' is not available in this build (flex; ndarray with --features ndarray)"),
-    }
-}
-
-pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[String], out: &Path) -> anyhow::Result<()> {
+/// `backend`: where the burn tensors live — the matmul microbenchmark and training (the
+/// evaluation and the mission run on host buffers whatever it is).
+pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice, only: &[String], out: &Path) -> anyhow::Result<()> {
     if let Some(bad) = only.iter().find(|o| !SECTIONS.contains(&o.as_str())) {
         anyhow::bail!("--only: '{bad}' is not one of {}", SECTIONS.join(", "));
     }
     let want = |section: &str| only.is_empty() || only.iter().any(|o| o == section);
-    let device = bench_device(backend)?;
+    let device = backend.device()?;
     let dir = model_dir
         .map(Path::to_path_buf)
         .unwrap_or_else(|| crate::assets::models_dir().join("mnist-star4"));
@@ -192,10 +190,10 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
         // gemm's own multi-core peak (its default threading), then one core as the binary runs it
         let kept = gemm_common::gemm::get_threading_threshold();
         gemm_common::gemm::set_threading_threshold(gemm_common::gemm::DEFAULT_THREADING_THRESHOLD);
-        r.matmul_gflops = matmul_gflops(1024, 1024, 1024, &device);
-        r.matmul_gflops_model_shape = matmul_gflops(1024, cfg.hidden, 4 * cfg.hidden, &device);
+        r.matmul_gflops = matmul_gflops(1024, 1024, 1024, &device, backend);
+        r.matmul_gflops_model_shape = matmul_gflops(1024, cfg.hidden, 4 * cfg.hidden, &device, backend);
         gemm_common::gemm::set_threading_threshold(usize::MAX);
-        r.matmul_gflops_one_core = matmul_gflops(1024, 1024, 1024, &device);
+        r.matmul_gflops_one_core = matmul_gflops(1024, 1024, 1024, &device, backend);
         gemm_common::gemm::set_threading_threshold(kept);
         r.matmul_gflops_model_shape_host = host_matmul_gflops(1024, cfg.hidden, 4 * cfg.hidden, r.threads, &device);
         r.peak_rss_mb.insert("matmul".into(), peak_rss_mb());
@@ -335,6 +333,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: &str, only: &[S
             time_limit_s: None,
             stop_at_validation: None,
             shards: 2,
+            device: backend,
             command: String::new(),
         };
         let mut ts = settings(&model, 5, 12);

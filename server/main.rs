@@ -10,7 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use mapswarm::brain::{FusionKind, load_model};
 use mapswarm::eval::{EvalControl, EvalRequest, Experiment, run_eval};
 use mapswarm::mission::{MissionSettings, Removal, run_one};
-use mapswarm::train::{EpochStats, TrainOptions, TrainProgress, TrainingConfig, train_central, train_team};
+use mapswarm::train::{EpochStats, TrainOptions, TrainProgress, TrainingConfig, TrainingDevice, train_central, train_team};
 use mapswarm::world::{DatasetSpec, Split, open_dataset};
 
 #[derive(Parser)]
@@ -123,6 +123,10 @@ struct ServeArgs {
     /// Trainings run at the same time (each on one thread).
     #[arg(long, default_value_t = 1)]
     training_workers: usize,
+    /// Where trainings' tensors live: flex (the CPU), or wgpu (a GPU) in a build with
+    /// `--features wgpu` (or MAPSWARM_TRAINING_DEVICE). Missions and evaluations run on the CPU.
+    #[arg(long, env = "MAPSWARM_TRAINING_DEVICE", default_value = "flex")]
+    training_device: TrainingDevice,
     /// Jobs each queue holds waiting before it answers 429.
     #[arg(long, default_value_t = 32)]
     queue: usize,
@@ -178,6 +182,7 @@ impl ServeArgs {
         state.workers = if shared { self.workers } else { self.workers.max(1) };
         state.eval_workers = self.eval_workers.max(1);
         state.training_workers = self.training_workers.max(1);
+        state.training_device = self.training_device;
         state.limits = mapswarm::api::Limits {
             max_job_robot_steps: self.max_job_robot_steps,
             disk_quota_bytes: self.disk_quota_mb.saturating_mul(1 << 20),
@@ -262,6 +267,9 @@ struct TrainArgs {
     /// this number (float rounding), not on the cores (the models trained before it existed used 1).
     #[arg(long, default_value_t = 2)]
     shards: usize,
+    /// Where the tensors live: flex (the CPU), or wgpu (a GPU) in a build with `--features wgpu`.
+    #[arg(long, default_value = "flex")]
+    device: TrainingDevice,
     #[arg(long)]
     out: PathBuf,
 }
@@ -439,9 +447,10 @@ struct BenchArgs {
     /// Smaller workloads (a quick look, not the reported figures).
     #[arg(long)]
     quick: bool,
-    /// burn backend: flex, or ndarray in a build with `--features ndarray`.
+    /// burn backend of the matmul and training sections: flex (the CPU), or wgpu / ndarray in
+    /// a build with that feature.
     #[arg(long, default_value = "flex")]
-    backend: String,
+    backend: TrainingDevice,
     /// Run only these sections (matmul, eval, sweeps, full, mission, train), comma-separated.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
@@ -559,6 +568,7 @@ fn main() -> anyhow::Result<()> {
                 time_limit_s: a.time_limit_min.map(|m| m * 60.0),
                 stop_at_validation: a.stop_at_validation,
                 shards: a.shards.max(1),
+                device: a.device,
                 command: command_line(),
             };
             let mut progress = BarProgress { bar: None };
@@ -796,6 +806,6 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::TrainingTime(a) => training_time(&a),
-        Command::Bench(a) => mapswarm::bench::run_bench(a.model.as_deref(), a.quick, &a.backend, &a.only, &a.out),
+        Command::Bench(a) => mapswarm::bench::run_bench(a.model.as_deref(), a.quick, a.backend, &a.only, &a.out),
     }
 }

@@ -4,7 +4,7 @@ use burn::prelude::*;
 use mapswarm::brain::*;
 use mapswarm::eval::{EvalControl, EvalRequest, run_eval};
 use mapswarm::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch};
-use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, train_team};
+use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, TrainingDevice, train_team};
 use mapswarm::world::*;
 
 /// MNIST's 4×4 views.
@@ -273,6 +273,7 @@ fn small_options(out: &std::path::Path, epochs: usize, resume: bool) -> TrainOpt
         time_limit_s: None,
         stop_at_validation: None,
         shards: 2,
+        device: TrainingDevice::Flex,
         command: "test".into(),
     }
 }

@@ -120,3 +120,42 @@ fn bench_only_runs_the_named_sections_and_rejects_unknown_ones() {
     }
     assert_eq!(r["train_steps_per_s"].as_f64().unwrap(), 0.0, "train was not asked for");
 }
+
+/// `train --device` and `serve --training-device` take a backend this build lacks as a
+/// clear error before any work (the GPU backend is a cargo feature, `--features wgpu`), and
+/// reject a name that is no backend at all.
+#[test]
+fn a_device_missing_from_the_build_is_refused_with_the_feature_that_brings_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("model").display().to_string();
+    let run = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_mapswarm"))
+            .args(args)
+            .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "mapswarm {args:?} succeeded");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    if !cfg!(feature = "wgpu") {
+        let device = "wgpu";
+        let err = run(&[
+            "train",
+            "--limit",
+            "600",
+            "--validation",
+            "100",
+            "--device",
+            device,
+            "--out",
+            &out_dir,
+        ]);
+        assert!(err.contains(&format!("--features {device}")), "{err}");
+        assert!(!dir.path().join("model").join("config.json").exists(), "nothing was trained");
+        let data = dir.path().join("data").display().to_string();
+        let err = run(&["serve", "--bind", "127.0.0.1:0", "--data", &data, "--training-device", device]);
+        assert!(err.contains(&format!("--features {device}")), "{err}");
+    }
+    let err = run(&["train", "--device", "cuda", "--out", &out_dir]);
+    assert!(err.contains("'cuda' is not a device (flex, wgpu, ndarray)"), "{err}");
+}

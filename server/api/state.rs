@@ -18,6 +18,7 @@ use super::jobs::{Job, JobKind, LiveJob};
 use super::live::{LiveOptions, LiveProxy};
 use super::store::{DatabaseUrl, Store};
 use crate::brain::{LoadedModel, load_model};
+use crate::train::TrainingDevice;
 use crate::world::{Dataset, DatasetSpec, Split, WorldError, open_dataset};
 
 /// Budgets that keep one client from exhausting the server.
@@ -101,6 +102,8 @@ pub struct StateOptions {
     pub lease_s: f64,
     /// With a shared store: maps per evaluation shard.
     pub shard_maps: usize,
+    /// Where trainings' tensors live (`serve --training-device`).
+    pub training_device: TrainingDevice,
 }
 
 impl StateOptions {
@@ -120,6 +123,7 @@ impl StateOptions {
             runs_trainings: true,
             lease_s: 30.0,
             shard_maps: 1000,
+            training_device: TrainingDevice::Flex,
         }
     }
 }
@@ -166,6 +170,7 @@ pub struct Inner {
     /// When this process started (epoch seconds).
     pub started: f64,
     pub shard_maps: usize,
+    pub training_device: TrainingDevice,
 }
 
 /// The state handlers share; cheap to clone.
@@ -213,6 +218,8 @@ pub fn load_models(dir: &std::path::Path, device: &Device) -> BTreeMap<String, A
 impl AppState {
     /// The state and its queues' receiving ends; `workers::start` gives those to threads.
     pub fn new(opts: &StateOptions) -> anyhow::Result<(Self, QueueReceivers)> {
+        // A device this build lacks is refused here, not by a training job later.
+        opts.training_device.device()?;
         let device = Device::flex();
         let store = Store::open(&opts.data, opts.database.as_ref())?;
         let mut models = load_models(&opts.models, &device);
@@ -278,6 +285,7 @@ impl AppState {
             lease_s: opts.lease_s.clamp(1.0, 3600.0),
             started: super::store::now(),
             shard_maps: opts.shard_maps.clamp(1, 1_000_000),
+            training_device: opts.training_device,
         };
         let receivers = QueueReceivers {
             missions: mission_rx,

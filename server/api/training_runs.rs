@@ -84,6 +84,7 @@ fn train_options(state: &AppState, id: &str, spec: &TrainingSpec) -> anyhow::Res
         limit: spec.limit,
         validation: spec.validation,
         shards: 1,
+        device: state.training_device,
         command: format!("POST /api/trainings {}", serde_json::to_string(spec)?),
     })
 }

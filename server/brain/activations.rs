@@ -9,8 +9,8 @@
 //! the vectorized kernels, and the backward computes, element by element, burn's own
 //! `sigmoid_backward` (`g·s·(1−s)`) and `tanh` backward (`g·(−t²+1)`) from the saved output
 //! instead of a recomputed one (`tests/brain.rs` compares values and gradients with burn's
-//! ops). Other backends get burn's ops (libm's activations: the same up to the kernels'
-//! error, not the same bits).
+//! ops). Other backends — ndarray, and cubecl's GPUs in a `wgpu` build — get the
+//! trait's default bodies, burn's own ops (the same up to the kernels' error, not the same bits).
 
 // burn 0.22 deprecates ndarray; it is here only for `bench --backend ndarray`
 #![cfg_attr(feature = "ndarray", allow(deprecated))]
@@ -27,7 +27,12 @@ use burn::tensor::Slice;
 
 use super::fastmath::{activate_lstm_gates, tanh_in_place};
 
-#[backend_extension(Flex, Autodiff, NdArray: cfg(feature = "ndarray"))]
+#[backend_extension(
+    Flex,
+    Autodiff,
+    NdArray: cfg(feature = "ndarray"),
+    Cube: cfg(feature = "wgpu")
+)]
 pub trait LstmActivations: Backend {
     /// σ on the first, second and fourth quarter of the last axis, tanh on the third.
     fn lstm_gate_activations(gates: FloatTensor<Self>) -> FloatTensor<Self> {
@@ -146,6 +151,9 @@ fn tanh_backward(g: &mut [f32], t: &[f32]) {
 
 #[cfg(feature = "ndarray")]
 impl LstmActivations for burn::backend::NdArray {}
+
+#[cfg(feature = "wgpu")]
+impl LstmActivations for burn::backend::Cube {}
 
 /// The backward of an elementwise op whose gradient is a function of its output.
 #[derive(Debug)]

@@ -73,6 +73,9 @@ pub struct TrainingRecord {
     /// model trained before the option was.
     #[serde(default = "one_shard")]
     pub shards: usize,
+    /// The burn backend it trained on (`train --device`); absent = flex, the CPU.
+    #[serde(default)]
+    pub device: crate::train::TrainingDevice,
     /// Every setting of the run (absent in models trained before it was recorded).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub settings: Option<TrainingConfig>,

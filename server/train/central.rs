@@ -122,7 +122,7 @@ pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> a
     let cfg = CentralCnnConfig::new(ds.channels(), iw, ih, ds.class_names().len())
         .with_hidden(CENTRAL_HIDDEN)
         .with_dropout(CENTRAL_DROPOUT);
-    let device = Device::flex();
+    let device = opts.device.device()?;
     device.seed(t.seed);
     let ad = device.clone().autodiff();
     let mut cnn = cfg.init(&ad);
@@ -136,6 +136,7 @@ pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> a
         lr: t.lr,
         train_maps: train.len(),
         validation_maps: val.len(),
+        device: opts.device,
         settings: Some(t.clone()),
         ..Default::default()
     };

@@ -12,10 +12,12 @@
 //! epoch; the test split is never touched here.
 
 mod central;
+mod device;
 mod time_to_target;
 
 pub use crate::brain::{AdvantageScaling, TrainingConfig};
 pub use central::{CENTRAL_DROPOUT, CENTRAL_HIDDEN, train_central};
+pub use device::TrainingDevice;
 pub use time_to_target::{TimeToTargetReport, TimeToTargetRow, time_to_target};
 
 use std::io::Write;
@@ -70,6 +72,8 @@ pub struct TrainOptions {
     pub stop_at_validation: Option<f64>,
     /// Parts each batch's gradient is computed in, one thread each (see [`batch_gradients`]).
     pub shards: usize,
+    /// The burn backend the tensors live on (validation runs on host buffers whatever it is).
+    pub device: TrainingDevice,
     /// The command line, recorded in config.json.
     pub command: String,
 }
@@ -310,6 +314,7 @@ fn training_record(opts: &TrainOptions, maps: &RunMaps) -> TrainingRecord {
         validation_maps: maps.validation.len(),
         degree_histogram: vec![0; opts.delta + 1],
         shards: opts.shards.max(1),
+        device: opts.device,
         settings: Some(t.clone()),
         validation_team_sizes: opts.validation_sizes(),
         ..Default::default()
@@ -340,7 +345,7 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
         encoder_size: opts.encoder_size,
     };
     let maps = load_run_maps(opts, view)?;
-    let device = Device::flex();
+    let device = opts.device.device()?;
     device.seed(opts.training.seed);
     let ad = device.clone().autodiff();
     let mut run = TeamRun::start(opts, &maps, view, &ad)?;

@@ -1,0 +1,129 @@
+//! Training on cubecl's wgpu backend (`cargo test --release --features wgpu --test
+//! gpu_backend`): the same gradients as on the CPU up to float rounding, and a `train
+//! --device wgpu` run whose model the CPU's host networks read back. On a machine without a
+//! GPU the adapter is Mesa's lavapipe (software Vulkan, Debian's `mesa-vulkan-drivers`,
+//! which `.ci/run` installs), so CI runs the code a GPU runs, not its speed.
+#![cfg(feature = "wgpu")]
+
+use burn::prelude::*;
+use mapswarm::brain::*;
+use mapswarm::mission::{Comm, MissionMap, MissionSettings, Policy};
+use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, TrainingDevice, batch_gradients, train_team};
+use mapswarm::world::*;
+
+const VIEW: ViewSpec = ViewSpec { size: 4, encoder_size: 4 };
+
+fn wgpu() -> Device {
+    TrainingDevice::Wgpu.device().expect("a wgpu build")
+}
+
+fn options(out: &std::path::Path, device: TrainingDevice) -> TrainOptions {
+    TrainOptions {
+        dataset: DatasetSpec::Mnist,
+        out: out.to_path_buf(),
+        robots: 3,
+        delta: 2,
+        horizon: 4,
+        obs: 4,
+        encoder_size: 4,
+        range: 10.0,
+        speed: 6.0,
+        goal_grid: [7, 7],
+        fusion: FusionKind::Star,
+        // 4 batches of the same 64 maps an epoch, the last epoch with communication
+        training: TrainingConfig::new()
+            .with_epochs(3)
+            .with_phase1_epochs(2)
+            .with_batch(16)
+            .with_lr(3e-3)
+            .with_seed(5),
+        validation_team_sizes: vec![],
+        limit: Some(164),
+        validation: 100,
+        resume: false,
+        until_epoch: None,
+        time_limit_s: None,
+        stop_at_validation: None,
+        shards: 1,
+        device,
+        command: String::new(),
+    }
+}
+
+fn host(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec().unwrap()
+}
+
+/// One batch's loss and gradients on wgpu equal flex's up to rounding: burn's `sigmoid` and
+/// `tanh` there (the vectorized kernels are flex's), and the GPU's own summation orders.
+#[test]
+fn a_batch_gradient_on_wgpu_equals_the_cpus_up_to_rounding() {
+    let flex = Device::flex().autodiff();
+    let gpu = wgpu().autodiff();
+    flex.seed(7);
+    let cfg = BrainConfig::new(4, 1, 10, 4, [7, 7], FusionKind::Star)
+        .with_hidden(32)
+        .with_goal_hidden(8);
+    let on_cpu = cfg.init(&flex);
+    // `fork`: moved with its parameters tracked on the new device (`to_device` between two
+    // backends leaves them untracked)
+    let on_gpu = on_cpu.clone().fork(&gpu);
+    let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
+    let samples = load_maps_with(&ds, 0..8, &|img: MapImage| SensedMap::new(&img, VIEW)).unwrap();
+    let maps = MissionMap::keyed_by_index(&samples);
+    let s = MissionSettings {
+        robots: 4,
+        horizon: 4,
+        delta: 4,
+        range: 10.0,
+        speed: 6.0,
+        view: VIEW,
+        policy: Policy::Sample,
+        comm: Comm::Star,
+        removals: vec![],
+        seed: 3,
+    };
+    let opts = options(&std::env::temp_dir(), TrainingDevice::Flex);
+    let a = batch_gradients(&on_cpu, &opts, &maps, &s, &flex);
+    let b = batch_gradients(&on_gpu, &opts, &maps, &s, &gpu);
+    assert!(
+        (a.loss - b.loss).abs() < 1e-4 * a.loss.abs().max(1.0),
+        "loss {} on flex, {} on wgpu",
+        a.loss,
+        b.loss
+    );
+    let params = [
+        ("F", &on_cpu.memory.input.weight, &on_gpu.memory.input.weight),
+        (
+            "H̄_2",
+            &on_cpu.stars.processors[1].fuse.weight,
+            &on_gpu.stars.processors[1].fuse.weight,
+        ),
+        ("G2", &on_cpu.g2.fc1.weight, &on_gpu.g2.fc1.weight),
+    ];
+    for (name, cpu, gpu) in params {
+        let x = host(a.grads.get::<2>(cpu.id).expect("a gradient on flex"));
+        let y = host(b.grads.get::<2>(gpu.id).expect("a gradient on wgpu"));
+        let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert!(scale > 0.0, "{name}: a gradient flows");
+        let worst = x.iter().zip(&y).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+        assert!(worst <= 1e-3 * scale, "{name}: flex and wgpu differ by {worst} (scale {scale})");
+    }
+}
+
+/// `train --device wgpu` end to end: its loss falls epoch after epoch on the same maps, it
+/// records its device in config.json, and its model loads onto the CPU's host networks.
+#[test]
+fn a_training_run_on_wgpu_learns_and_records_its_device() {
+    let dir = tempfile::tempdir().unwrap();
+    let card = train_team(&options(dir.path(), TrainingDevice::Wgpu), &mut Quiet).unwrap();
+    assert_eq!(card.training.device, TrainingDevice::Wgpu);
+    assert_eq!(card.training.epochs_done, 3);
+    let csv = std::fs::read_to_string(dir.path().join("training.csv")).unwrap();
+    let loss: Vec<f64> = csv.lines().skip(1).map(|l| l.split(',').nth(2).unwrap().parse().unwrap()).collect();
+    assert!(loss[2] < loss[1] && loss[1] < loss[0], "the loss does not fall: {loss:?}\n{csv}");
+    let on_disk = read_card(dir.path()).unwrap();
+    assert_eq!(on_disk.training.device, TrainingDevice::Wgpu);
+    let model = load_model(dir.path(), &Device::flex()).unwrap();
+    assert!(model.host().is_some(), "the host networks read the model back");
+}
