@@ -139,17 +139,8 @@ fn a_device_missing_from_the_build_is_refused_with_the_feature_that_brings_it() 
     };
     if !cfg!(feature = "wgpu") {
         let device = "wgpu";
-        let err = run(&[
-            "train",
-            "--limit",
-            "600",
-            "--validation",
-            "100",
-            "--device",
-            device,
-            "--out",
-            &out_dir,
-        ]);
+        let err = run(&["train", "--device", device, "--out", &out_dir]);
+        assert!(!err.contains("loading"), "refused before the maps are loaded: {err}");
         assert!(err.contains(&format!("--features {device}")), "{err}");
         assert!(!dir.path().join("model").join("config.json").exists(), "nothing was trained");
         let data = dir.path().join("data").display().to_string();

@@ -109,6 +109,7 @@ pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> a
     if t.batch == 0 {
         bail!("batch must be at least 1");
     }
+    let device = opts.device.device()?;
     let ds = open_dataset(&opts.dataset, Split::Train, &crate::assets::assets_dir())?;
     let n_total = opts.limit.unwrap_or(ds.len()).min(ds.len());
     if n_total <= opts.validation {
@@ -122,7 +123,6 @@ pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> a
     let cfg = CentralCnnConfig::new(ds.channels(), iw, ih, ds.class_names().len())
         .with_hidden(CENTRAL_HIDDEN)
         .with_dropout(CENTRAL_DROPOUT);
-    let device = opts.device.device()?;
     device.seed(t.seed);
     let ad = device.clone().autodiff();
     let mut cnn = cfg.init(&ad);

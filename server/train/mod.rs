@@ -344,8 +344,8 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
         size: opts.obs,
         encoder_size: opts.encoder_size,
     };
-    let maps = load_run_maps(opts, view)?;
     let device = opts.device.device()?;
+    let maps = load_run_maps(opts, view)?;
     device.seed(opts.training.seed);
     let ad = device.clone().autodiff();
     let mut run = TeamRun::start(opts, &maps, view, &ad)?;
