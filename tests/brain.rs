@@ -1,14 +1,14 @@
 //! The brain: permutation-invariant fusion, save → load, learning beats chance, determinism.
 
+mod common;
+
 use burn::prelude::*;
+use common::rollouts::{VIEW, mnist_test_maps, small_options, star_rollout};
 use mapswarm::brain::*;
 use mapswarm::eval::{EvalControl, EvalRequest, run_eval};
 use mapswarm::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch};
-use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, TrainingDevice, train_team};
+use mapswarm::train::{Quiet, TrainOptions, train_team};
 use mapswarm::world::*;
-
-/// MNIST's 4×4 views.
-const VIEW: ViewSpec = ViewSpec { size: 4, encoder_size: 4 };
 
 fn tiny_brain(device: &Device, fusion: FusionKind) -> Brain {
     device.seed(7);
@@ -243,39 +243,6 @@ fn small_training(out: &std::path::Path, epochs: usize) -> ModelCard {
 
 fn small_training_opts(out: &std::path::Path, epochs: usize, resume: bool) -> ModelCard {
     train_team(&small_options(out, epochs, resume), &mut Quiet).unwrap()
-}
-
-/// The small MNIST runs of these tests: 3 robots, δ = 2, 6 steps, 6,000 maps + 500 held out.
-fn small_options(out: &std::path::Path, epochs: usize, resume: bool) -> TrainOptions {
-    TrainOptions {
-        dataset: DatasetSpec::Mnist,
-        out: out.to_path_buf(),
-        robots: 3,
-        delta: 2,
-        horizon: 6,
-        obs: 4,
-        encoder_size: 4,
-        range: 10.0,
-        speed: 6.0,
-        goal_grid: [7, 7],
-        fusion: FusionKind::Star,
-        training: TrainingConfig::new()
-            .with_epochs(epochs)
-            .with_phase1_epochs(2)
-            .with_batch(32)
-            .with_lr(3e-3)
-            .with_seed(11),
-        validation_team_sizes: vec![],
-        limit: Some(6500),
-        validation: 500,
-        resume,
-        until_epoch: None,
-        time_limit_s: None,
-        stop_at_validation: None,
-        shards: 2,
-        device: TrainingDevice::Flex,
-        command: "test".into(),
-    }
 }
 
 #[test]
@@ -606,21 +573,9 @@ fn gradients_in_two_shards_equal_one_shard_up_to_rounding_and_repeat_exactly() {
     use mapswarm::train::batch_gradients;
     let ad = Device::flex().autodiff();
     let brain = tiny_brain(&ad, FusionKind::Star);
-    let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
-    let samples = load_maps_with(&ds, 0..12, &|img: MapImage| SensedMap::new(&img, VIEW)).unwrap();
+    let samples = mnist_test_maps(12);
     let maps = MissionMap::keyed_by_index(&samples);
-    let s = MissionSettings {
-        robots: 4,
-        horizon: 5,
-        delta: 4,
-        range: 10.0,
-        speed: 6.0,
-        view: VIEW,
-        policy: Policy::Sample,
-        comm: Comm::Star,
-        removals: vec![],
-        seed: 3,
-    };
+    let s = star_rollout(5);
     // batch_gradients reads the goal grid and the shard count of the options
     let opts = |shards| TrainOptions {
         shards,

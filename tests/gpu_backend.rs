@@ -5,48 +5,34 @@
 //! which `.ci/run` installs), so CI runs the code a GPU runs, not its speed.
 #![cfg(feature = "wgpu")]
 
-use burn::prelude::*;
-use mapswarm::brain::*;
-use mapswarm::mission::{Comm, MissionMap, MissionSettings, Policy};
-use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, TrainingDevice, batch_gradients, train_team};
-use mapswarm::world::*;
+mod common;
 
-const VIEW: ViewSpec = ViewSpec { size: 4, encoder_size: 4 };
+use burn::prelude::*;
+use common::rollouts::{mnist_test_maps, small_options, star_rollout};
+use mapswarm::brain::*;
+use mapswarm::mission::MissionMap;
+use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, TrainingDevice, batch_gradients, train_team};
 
 fn wgpu() -> Device {
     TrainingDevice::Wgpu.device().expect("a wgpu build")
 }
 
+/// [`small_options`] shrunk to what software Vulkan runs in seconds: 4 batches of the same
+/// 64 maps an epoch, the last epoch with communication, 4 steps, one shard.
 fn options(out: &std::path::Path, device: TrainingDevice) -> TrainOptions {
     TrainOptions {
-        dataset: DatasetSpec::Mnist,
-        out: out.to_path_buf(),
-        robots: 3,
-        delta: 2,
         horizon: 4,
-        obs: 4,
-        encoder_size: 4,
-        range: 10.0,
-        speed: 6.0,
-        goal_grid: [7, 7],
-        fusion: FusionKind::Star,
-        // 4 batches of the same 64 maps an epoch, the last epoch with communication
         training: TrainingConfig::new()
             .with_epochs(3)
             .with_phase1_epochs(2)
             .with_batch(16)
             .with_lr(3e-3)
             .with_seed(5),
-        validation_team_sizes: vec![],
         limit: Some(164),
         validation: 100,
-        resume: false,
-        until_epoch: None,
-        time_limit_s: None,
-        stop_at_validation: None,
         shards: 1,
         device,
-        command: String::new(),
+        ..small_options(out, 3, false)
     }
 }
 
@@ -68,21 +54,9 @@ fn a_batch_gradient_on_wgpu_equals_the_cpus_up_to_rounding() {
     // `fork`: moved with its parameters tracked on the new device (`to_device` between two
     // backends leaves them untracked)
     let on_gpu = on_cpu.clone().fork(&gpu);
-    let ds = MnistDataset::open(&mapswarm::assets::assets_dir().join("mnist"), Split::Test).unwrap();
-    let samples = load_maps_with(&ds, 0..8, &|img: MapImage| SensedMap::new(&img, VIEW)).unwrap();
+    let samples = mnist_test_maps(8);
     let maps = MissionMap::keyed_by_index(&samples);
-    let s = MissionSettings {
-        robots: 4,
-        horizon: 4,
-        delta: 4,
-        range: 10.0,
-        speed: 6.0,
-        view: VIEW,
-        policy: Policy::Sample,
-        comm: Comm::Star,
-        removals: vec![],
-        seed: 3,
-    };
+    let s = star_rollout(4);
     let opts = options(&std::env::temp_dir(), TrainingDevice::Flex);
     let a = batch_gradients(&on_cpu, &opts, &maps, &s, &flex);
     let b = batch_gradients(&on_gpu, &opts, &maps, &s, &gpu);

@@ -3,6 +3,7 @@
 
 pub mod patterns;
 pub mod postgres;
+pub mod rollouts;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
