@@ -1,6 +1,7 @@
 //! Training on cubecl's wgpu backend (`cargo test --release --features wgpu --test
-//! gpu_backend`): the same gradients as on the CPU up to float rounding, and a `train
-//! --device wgpu` run whose model the CPU's host networks read back. On a machine without a
+//! gpu_backend`): the same gradients as on the CPU up to float rounding, a `train --device
+//! wgpu` run whose model the CPU's host networks read back, and the service's trainings on
+//! `--training-device wgpu`. On a machine without a
 //! GPU the adapter is Mesa's lavapipe (software Vulkan, Debian's `mesa-vulkan-drivers`,
 //! which `.ci/run` installs), so CI runs the code a GPU runs, not its speed.
 #![cfg(feature = "wgpu")]
@@ -100,4 +101,37 @@ fn a_training_run_on_wgpu_learns_and_records_its_device() {
     assert_eq!(on_disk.training.device, TrainingDevice::Wgpu);
     let model = load_model(dir.path(), &Device::flex()).unwrap();
     assert!(model.host().is_some(), "the host networks read the model back");
+}
+
+/// `serve --training-device wgpu`: a training posted to the service runs on wgpu, its
+/// `config.json` says so, and the new model flies a mission on the CPU at once.
+#[test]
+fn the_service_trains_on_its_training_device() {
+    use common::patterns::{pattern_dataset, zip_of};
+    use common::{Server, agent, post_json, wait_job};
+    use serde_json::json;
+    use std::time::Duration;
+
+    let data = tempfile::tempdir().unwrap();
+    let mut opts = Server::options(data.path());
+    opts.training_device = TrainingDevice::Wgpu;
+    let s = Server::start_with(opts);
+    let uploaded = agent()
+        .post(&s.url("/api/datasets?name=patterns"))
+        .set("content-type", "application/zip")
+        .send_bytes(&zip_of(&pattern_dataset(20)));
+    assert_eq!(uploaded.map(|r| r.status()).ok(), Some(201), "the upload is taken");
+    let request = json!({"dataset": "patterns", "name": "patterns-gpu", "robots": 2, "delta": 1, "horizon": 3,
+        "epochs": 2, "phase1": 1, "batch": 16, "lr": 0.01, "seed": 3, "validation": 12});
+    let (code, accepted) = post_json(&s, "/api/trainings", &request);
+    assert_eq!(code, 202, "{accepted}");
+    let id = accepted["id"].as_str().unwrap();
+    let done = wait_job(&s, &format!("/api/trainings/{id}"), Duration::from_secs(300));
+    assert_eq!(done["status"], "done", "{done}");
+    let card = read_card(&data.path().join("models/patterns-gpu")).unwrap();
+    assert_eq!(card.training.device, TrainingDevice::Wgpu);
+    let (code, m) = post_json(&s, "/api/missions", &json!({"model": "patterns-gpu", "index": 0, "seed": 1}));
+    assert_eq!(code, 202, "{m}");
+    let m = wait_job(&s, m["url"].as_str().unwrap(), Duration::from_secs(60));
+    assert_eq!(m["status"], "done", "{m}");
 }
