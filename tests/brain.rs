@@ -3,27 +3,15 @@
 mod common;
 
 use burn::prelude::*;
-use common::rollouts::{VIEW, mnist_test_maps, small_options, star_rollout};
+use common::rollouts::{VIEW, host, mnist_test_maps, small_options, star_rollout, tiny_brain};
 use mapswarm::brain::*;
 use mapswarm::eval::{EvalControl, EvalRequest, run_eval};
 use mapswarm::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch};
 use mapswarm::train::{Quiet, TrainOptions, train_team};
 use mapswarm::world::*;
 
-fn tiny_brain(device: &Device, fusion: FusionKind) -> Brain {
-    device.seed(7);
-    BrainConfig::new(4, 1, 10, 4, [7, 7], fusion)
-        .with_hidden(32)
-        .with_goal_hidden(8)
-        .init(device)
-}
-
 fn randn(rows: usize, cols: usize, device: &Device) -> Tensor<2> {
     Tensor::random([rows, cols], burn::tensor::Distribution::Normal(0.0, 1.0), device)
-}
-
-fn host(t: Tensor<2>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec().unwrap()
 }
 
 #[test]

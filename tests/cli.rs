@@ -16,6 +16,17 @@ fn mapswarm(args: &[&str]) -> std::process::Output {
     out
 }
 
+/// Runs `mapswarm` expecting it to fail; returns its stderr.
+fn mapswarm_fails(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_mapswarm"))
+        .args(args)
+        .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "mapswarm {args:?} succeeded");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
 /// `mapswarm dataset preview` of campus test map `index`; returns the PNG's bytes.
 fn preview(dir: &std::path::Path, index: &str, clouds: bool) -> Vec<u8> {
     let out = dir.join(format!("{index}-{clouds}-{}.png", std::fs::read_dir(dir).unwrap().count()));
@@ -97,13 +108,7 @@ fn a_mission_prints_beliefs_and_writes_a_recording() {
 /// work (and a quick real run of one section writes its JSON).
 #[test]
 fn bench_only_runs_the_named_sections_and_rejects_unknown_ones() {
-    let out = Command::new(env!("CARGO_BIN_EXE_mapswarm"))
-        .args(["bench", "--only", "mission,everything"])
-        .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = mapswarm_fails(&["bench", "--only", "mission,everything"]);
     assert!(
         err.contains("'everything' is not one of matmul, eval, sweeps, full, mission, train"),
         "{err}"
@@ -128,25 +133,16 @@ fn bench_only_runs_the_named_sections_and_rejects_unknown_ones() {
 fn a_device_missing_from_the_build_is_refused_with_the_feature_that_brings_it() {
     let dir = tempfile::tempdir().unwrap();
     let out_dir = dir.path().join("model").display().to_string();
-    let run = |args: &[&str]| {
-        let out = Command::new(env!("CARGO_BIN_EXE_mapswarm"))
-            .args(args)
-            .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
-            .output()
-            .unwrap();
-        assert!(!out.status.success(), "mapswarm {args:?} succeeded");
-        String::from_utf8_lossy(&out.stderr).into_owned()
-    };
     if !cfg!(feature = "wgpu") {
         let device = "wgpu";
-        let err = run(&["train", "--device", device, "--out", &out_dir]);
+        let err = mapswarm_fails(&["train", "--device", device, "--out", &out_dir]);
         assert!(!err.contains("loading"), "refused before the maps are loaded: {err}");
         assert!(err.contains(&format!("--features {device}")), "{err}");
         assert!(!dir.path().join("model").join("config.json").exists(), "nothing was trained");
         let data = dir.path().join("data").display().to_string();
-        let err = run(&["serve", "--bind", "127.0.0.1:0", "--data", &data, "--training-device", device]);
+        let err = mapswarm_fails(&["serve", "--bind", "127.0.0.1:0", "--data", &data, "--training-device", device]);
         assert!(err.contains(&format!("--features {device}")), "{err}");
     }
-    let err = run(&["train", "--device", "cuda", "--out", &out_dir]);
+    let err = mapswarm_fails(&["train", "--device", "cuda", "--out", &out_dir]);
     assert!(err.contains("'cuda' is not a device (flex, wgpu, ndarray)"), "{err}");
 }

@@ -1,15 +1,15 @@
 //! Training on cubecl's wgpu backend (`cargo test --release --features wgpu --test
 //! gpu_backend`): the same gradients as on the CPU up to float rounding, a `train --device
 //! wgpu` run whose model the CPU's host networks read back, and the service's trainings on
-//! `--training-device wgpu`. On a machine without a
-//! GPU the adapter is Mesa's lavapipe (software Vulkan, Debian's `mesa-vulkan-drivers`,
-//! which `.ci/run` installs), so CI runs the code a GPU runs, not its speed.
+//! `--training-device wgpu`. On a machine without a GPU the adapter is Mesa's lavapipe
+//! (software Vulkan, Debian's `mesa-vulkan-drivers`, which `.ci/run` installs), so CI runs
+//! the code a GPU runs, not its speed.
 #![cfg(feature = "wgpu")]
 
 mod common;
 
 use burn::prelude::*;
-use common::rollouts::{mnist_test_maps, small_options, star_rollout};
+use common::rollouts::{host, mnist_test_maps, small_options, star_rollout, tiny_brain};
 use mapswarm::brain::*;
 use mapswarm::mission::MissionMap;
 use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, TrainingDevice, batch_gradients, train_team};
@@ -37,21 +37,13 @@ fn options(out: &std::path::Path, device: TrainingDevice) -> TrainOptions {
     }
 }
 
-fn host(t: Tensor<2>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec().unwrap()
-}
-
 /// One batch's loss and gradients on wgpu equal flex's up to rounding: burn's `sigmoid` and
 /// `tanh` there (the vectorized kernels are flex's), and the GPU's own summation orders.
 #[test]
 fn a_batch_gradient_on_wgpu_equals_the_cpus_up_to_rounding() {
     let flex = Device::flex().autodiff();
     let gpu = wgpu().autodiff();
-    flex.seed(7);
-    let cfg = BrainConfig::new(4, 1, 10, 4, [7, 7], FusionKind::Star)
-        .with_hidden(32)
-        .with_goal_hidden(8);
-    let on_cpu = cfg.init(&flex);
+    let on_cpu = tiny_brain(&flex, FusionKind::Star);
     // `fork`: moved with its parameters tracked on the new device (`to_device` between two
     // backends leaves them untracked)
     let on_gpu = on_cpu.clone().fork(&gpu);
@@ -108,7 +100,7 @@ fn a_training_run_on_wgpu_learns_and_records_its_device() {
 #[test]
 fn the_service_trains_on_its_training_device() {
     use common::patterns::{pattern_dataset, zip_of};
-    use common::{Server, agent, post_json, wait_job};
+    use common::{Server, post_json, upload, wait_job};
     use serde_json::json;
     use std::time::Duration;
 
@@ -116,11 +108,8 @@ fn the_service_trains_on_its_training_device() {
     let mut opts = Server::options(data.path());
     opts.training_device = TrainingDevice::Wgpu;
     let s = Server::start_with(opts);
-    let uploaded = agent()
-        .post(&s.url("/api/datasets?name=patterns"))
-        .set("content-type", "application/zip")
-        .send_bytes(&zip_of(&pattern_dataset(20)));
-    assert_eq!(uploaded.map(|r| r.status()).ok(), Some(201), "the upload is taken");
+    let (code, up) = upload(&s, "patterns", &zip_of(&pattern_dataset(20)));
+    assert_eq!(code, 201, "{up}");
     let request = json!({"dataset": "patterns", "name": "patterns-gpu", "robots": 2, "delta": 1, "horizon": 3,
         "epochs": 2, "phase1": 1, "batch": 16, "lr": 0.01, "seed": 3, "validation": 12});
     let (code, accepted) = post_json(&s, "/api/trainings", &request);

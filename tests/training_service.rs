@@ -10,21 +10,8 @@ use std::io::Write;
 use std::time::Duration;
 
 use common::patterns::{pattern_dataset, zip_of};
-use common::{Server, agent, call, get_json, post_json, sse_events, wait_job};
+use common::{Server, agent, call, get_json, post_json, sse_events, upload, wait_job};
 use serde_json::json;
-
-fn upload(s: &Server, name: &str, zip: &[u8]) -> (u16, serde_json::Value) {
-    let r = agent()
-        .post(&s.url(&format!("/api/datasets?name={name}")))
-        .set("content-type", "application/zip")
-        .send_bytes(zip);
-    let (code, text) = match r {
-        Ok(resp) => (resp.status(), resp.into_string().unwrap()),
-        Err(ureq::Error::Status(code, resp)) => (code, resp.into_string().unwrap()),
-        Err(e) => panic!("transport error: {e}"),
-    };
-    (code, serde_json::from_str(&text).unwrap_or(serde_json::Value::Null))
-}
 
 /// The `progress` events of a training's (finished) stream.
 fn progress_events(s: &Server, id: &str) -> Vec<serde_json::Value> {

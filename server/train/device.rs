@@ -50,10 +50,9 @@ impl TrainingDevice {
         }
     }
 
-    /// The backends this build has, as a sentence's list.
-    pub fn built() -> String {
-        let names: Vec<_> = Self::ALL.iter().filter(|d| d.is_built()).map(|d| d.name()).collect();
-        names.join(", ")
+    /// `devices`' names, comma-separated.
+    fn names(devices: impl Iterator<Item = TrainingDevice>) -> String {
+        devices.map(Self::name).collect::<Vec<_>>().join(", ")
     }
 
     /// The burn device (not yet opened: a GPU that is absent fails at its first tensor).
@@ -68,7 +67,7 @@ impl TrainingDevice {
             #[allow(unreachable_patterns)]
             other => anyhow::bail!(
                 "device '{other}' is not in this build (it has {}): build with `cargo build --release --features {other}`",
-                Self::built()
+                Self::names(Self::ALL.into_iter().filter(|d| d.is_built()))
             ),
         }
     }
@@ -84,10 +83,10 @@ impl FromStr for TrainingDevice {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Self::ALL.into_iter().find(|d| d.name() == s).ok_or_else(|| {
-            let names: Vec<_> = Self::ALL.iter().map(|d| d.name()).collect();
-            format!("'{s}' is not a device ({})", names.join(", "))
-        })
+        Self::ALL
+            .into_iter()
+            .find(|d| d.name() == s)
+            .ok_or_else(|| format!("'{s}' is not a device ({})", Self::names(Self::ALL.into_iter())))
     }
 }
 

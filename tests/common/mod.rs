@@ -92,6 +92,20 @@ pub fn call(req: ureq::Request, body: Option<&str>) -> (u16, String) {
     }
 }
 
+/// `POST /api/datasets?name=NAME` with a zip: (status, JSON body or null).
+pub fn upload(s: &Server, name: &str, zip: &[u8]) -> (u16, serde_json::Value) {
+    let r = agent()
+        .post(&s.url(&format!("/api/datasets?name={name}")))
+        .set("content-type", "application/zip")
+        .send_bytes(zip);
+    let (code, text) = match r {
+        Ok(resp) => (resp.status(), resp.into_string().unwrap()),
+        Err(ureq::Error::Status(code, resp)) => (code, resp.into_string().unwrap()),
+        Err(e) => panic!("transport error: {e}"),
+    };
+    (code, serde_json::from_str(&text).unwrap_or(serde_json::Value::Null))
+}
+
 pub fn get_json(s: &Server, path: &str) -> serde_json::Value {
     let (code, body) = call(agent().get(&s.url(path)), None);
     assert_eq!(code, 200, "GET {path}: {body}");

@@ -1,13 +1,29 @@
-//! The small MNIST runs the training tests share: test maps seen through 4×4 views, a team
-//! of 4 that samples its goals and talks in stars, and the options of a short training.
+//! The small MNIST runs the training tests share: a tiny brain, test maps seen through 4×4
+//! views, a team of 4 that samples its goals and talks in stars, and the options of a short
+//! training.
 
-use mapswarm::brain::FusionKind;
+use burn::prelude::*;
+use mapswarm::brain::{Brain, BrainConfig, FusionKind};
 use mapswarm::mission::{Comm, MissionSettings, Policy};
 use mapswarm::train::{TrainOptions, TrainingConfig, TrainingDevice};
 use mapswarm::world::{DatasetSpec, MapImage, MnistDataset, SensedMap, Split, ViewSpec, load_maps_with};
 
 /// MNIST's 4×4 views.
 pub const VIEW: ViewSpec = ViewSpec { size: 4, encoder_size: 4 };
+
+/// A brain for MNIST's views with 32 hidden units, its weights seeded (7) on `device`.
+pub fn tiny_brain(device: &Device, fusion: FusionKind) -> Brain {
+    device.seed(7);
+    BrainConfig::new(4, 1, 10, 4, [7, 7], fusion)
+        .with_hidden(32)
+        .with_goal_hidden(8)
+        .init(device)
+}
+
+/// A matrix's values on the host.
+pub fn host(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec().unwrap()
+}
 
 /// The first `n` MNIST test maps, sensed through [`VIEW`], with their labels.
 pub fn mnist_test_maps(n: usize) -> Vec<(SensedMap, usize)> {
