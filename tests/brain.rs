@@ -438,6 +438,58 @@ fn the_training_gates_have_the_lane_values_and_burns_gradients_up_to_the_activat
     close(&run3(shared_gate_ops), &run3(burn_shared_cell), &["h'", "∂gates", "∂c"], 2e-6);
 }
 
+/// Training's linear layers (`brain::dense`: one gemm call into a buffer that becomes the
+/// tensor, the bias added in place) give burn's `Linear::forward` to the bit, and its
+/// gradients of x, W and b up to rounding: with and without bias, on a 3-D input, on a
+/// strided one (a column range, as the heads read m̂) and on a product large enough to
+/// split over threads.
+#[test]
+fn the_dense_layers_give_burns_linear_bits_and_its_gradients() {
+    use burn::nn::{Linear, LinearConfig};
+    let device = Device::flex().autodiff();
+    let check = |layer: &Linear, x: Tensor<2>, name: &str| {
+        let run = |forward: &dyn Fn(Tensor<2>) -> Tensor<2>| {
+            let x = x.clone().detach().require_grad();
+            let y = forward(x.clone());
+            let a = tensor(gate_inputs(y.shape().num_elements(), 11), y.dims(), &device);
+            let grads = (y.clone() * a).sum().backward();
+            let mut out = vec![values(y), values(x.grad(&grads).expect("x grad"))];
+            out.push(values(layer.weight.grad(&grads).expect("W grad")));
+            if let Some(b) = &layer.bias {
+                out.push(values(b.grad(&grads).expect("b grad")));
+            }
+            out
+        };
+        let ours = run(&|x| flops::linear(layer, x));
+        let burns = run(&|x| layer.forward(x));
+        assert_eq!(bits_of(&ours[0]), bits_of(&burns[0]), "{name}: y");
+        close(&ours[1..], &burns[1..], &["∂x", "∂W", "∂b"], 1e-5);
+    };
+    let x = |rows: usize, cols: usize, seed: u64| tensor(gate_inputs(rows * cols, seed), [rows, cols], &device);
+    let biased = LinearConfig::new(37, 23).init(&device);
+    let unbiased = LinearConfig::new(37, 23).with_bias(false).init(&device);
+    check(&biased, x(29, 37, 1), "biased");
+    check(&unbiased, x(29, 37, 2), "unbiased");
+    check(&biased, x(29, 50, 3).narrow(1, 13, 37), "strided input");
+    check(&LinearConfig::new(128, 512).init(&device), x(300, 128, 4), "threaded product");
+    // a 3-D input: every leading axis is a row
+    let layer3 = LinearConfig::new(37, 23).init(&device);
+    let x3 = tensor(gate_inputs(5 * 7 * 37, 5), [5, 7, 37], &device);
+    let y3 = |forward: &dyn Fn(Tensor<3>) -> Tensor<3>| {
+        let x = x3.clone().require_grad();
+        let y = forward(x.clone());
+        let grads = y.clone().sum().backward();
+        vec![
+            values(y),
+            values(x.grad(&grads).expect("x grad")),
+            values(layer3.weight.grad(&grads).expect("W grad")),
+        ]
+    };
+    let (ours, burns) = (y3(&|x| flops::linear(&layer3, x)), y3(&|x| layer3.forward(x)));
+    assert_eq!(bits_of(&ours[0]), bits_of(&burns[0]), "3-D: y");
+    close(&ours[1..], &burns[1..], &["∂x", "∂W"], 1e-5);
+}
+
 /// Every `step`-th f32 bit pattern, in buffers of 2^16.
 fn sweep(step: usize, mut each_buffer: impl FnMut(&[f32])) {
     let mut start = 0u64;

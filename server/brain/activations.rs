@@ -95,7 +95,7 @@ fn with_elements(t: FlexTensor, f: impl FnOnce(&mut [f32])) -> FlexTensor {
     t
 }
 
-fn elements(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
+pub(super) fn elements(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
     match t.as_slice::<f32>() {
         Some(s) => std::borrow::Cow::Borrowed(s),
         None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous").to_vec()),

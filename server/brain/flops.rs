@@ -19,7 +19,7 @@ fn add(flops: usize) {
     FLOPS.fetch_add(flops as u64, Ordering::Relaxed);
 }
 
-/// `layer.forward(x)`, counted: 2 · rows · d_in · d_out, rows being every leading dimension.
+/// `layer.forward(x)` (through [`super::dense`]), counted: 2 · rows · d_in · d_out, rows being every leading dimension.
 pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     if COUNTING.load(Ordering::Relaxed) {
         let dims = x.dims();
@@ -27,7 +27,7 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
         let [d_in, d_out] = layer.weight.dims();
         add(2 * rows * d_in * d_out);
     }
-    layer.forward(x)
+    super::dense::dense(layer, x)
 }
 
 /// Counts one product of `rows × d_in` by `d_in × d_out` (the host inference path's

@@ -127,8 +127,14 @@ impl StarLibrary {
             let rows_t = index(&g.rows, &device);
             let m_own = m.clone().select(0, rows_t.clone()); // [rows_k, hidden]
             let w_own = w.clone().select(0, rows_t);
-            let m_nb = m.clone().select(0, index(&g.neighbours, &device)).reshape([n, k, hidden]); // [rows_k, k, hidden]
-            let h = proc.cell.step_shared_state(m_nb, m_own, w_own); // [rows_k, k, hidden]
+            // H_k's input projection depends on the neighbour only: project each distinct
+            // neighbour once and gather the projections (at N = 5 with δ = 4 every robot is
+            // heard by four: a quarter of the product, and of its backward)
+            let (distinct, slot) = distinct_rows(&g.neighbours);
+            let proj = linear(&proc.cell.input, m.clone().select(0, index(&distinct, &device))); // [distinct, 4·hidden]
+            let slot: Vec<i64> = slot.into_iter().map(|s| s as i64).collect();
+            let x_proj = proj.select(0, index(&slot, &device)).reshape([n, k, 4 * hidden]); // [rows_k, k, 4·hidden]
+            let h = proc.cell.step_shared_state_projected(x_proj, m_own, w_own); // [rows_k, k, hidden]
             let mean: Tensor<2> = h.mean_dim(1).reshape([n, hidden]); // [rows_k, hidden]
             updates.push(linear(&proc.fuse, mean)); // [rows_k, hidden]
             updated_rows.extend(g.rows.iter().map(|r| r - part.start as i64));

@@ -46,17 +46,10 @@ impl LstmCell {
         gate_ops(gates, c)
     }
 
-    /// One step of `k` inputs that share one state: the recurrent projection of the state is
-    /// computed once per row and broadcast over its `k` inputs (a star's neighbours).
-    ///
-    /// # Shapes
-    /// - x: `[rows, k, d_input]`, h and c: `[rows, d_hidden]`
-    /// - returns h': `[rows, k, d_hidden]`
-    pub fn step_shared_state(&self, x: Tensor<3>, h: Tensor<2>, c: Tensor<2>) -> Tensor<3> {
-        self.step_shared_state_projected(linear(&self.input, x), h, c)
-    }
-
-    /// [`Self::step_shared_state`] from the inputs' projections `input(x)` (with its bias).
+    /// One step of `k` inputs that share one state (a star's neighbours), from the inputs'
+    /// projections `input(x)` (with its bias): the fusions project each distinct neighbour
+    /// once and gather, and the recurrent projection of the state is computed once per row
+    /// and broadcast over its `k` inputs.
     ///
     /// # Shapes
     /// - x_proj: `[rows, k, 4·d_hidden]`, h and c: `[rows, d_hidden]`

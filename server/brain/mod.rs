@@ -8,6 +8,7 @@
 
 pub mod activations;
 mod central;
+pub mod dense;
 mod encoders;
 pub mod fastmath;
 pub mod flops;

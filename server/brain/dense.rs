@@ -1,0 +1,336 @@
+//! Training's linear layers (`y = x·W + b`) as a burn backend extension, one product a
+//! call each way. Why: burn-flex runs a `Linear` as a matmul into a fresh tensor from
+//! `FlexTensor::empty` — a zero-filled `Vec<u8>` that cubecl then copies again to align it
+//! (it records the byte vector's alignment, 1) — and then adds the bias as a second op; its
+//! backward makes two more such products. In training that allocation was ~19 % of a step
+//! (docs/PERFORMANCE.md, round 6). Here the product writes straight into an uninitialised
+//! `Vec<f32>` that becomes the tensor without a copy, and the bias is added in place.
+//!
+//! The forward is burn-flex's to the bit: the same gemm call (operands, strides, α = 0,
+//! β = 1, the same threading rule), then `out + b` element by element. The backward is
+//! `dx = dy·Wᵀ`, `dW = xᵀ·dy` and `db = Σ_rows dy` (burn's formulas, the sums in gemm's
+//! order, so the gradients equal burn's up to rounding; `tests/brain.rs` compares them).
+//! Other backends (ndarray; cubecl in a `wgpu` build) take the trait's default bodies,
+//! burn's own `linear` and its backward.
+
+#![cfg_attr(feature = "ndarray", allow(deprecated))]
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
+use burn::nn::Linear;
+use burn::prelude::*;
+
+use super::activations::elements;
+
+#[backend_extension(
+    Flex,
+    Autodiff,
+    NdArray: cfg(feature = "ndarray"),
+    Cube: cfg(feature = "wgpu")
+)]
+pub trait Dense: Backend {
+    /// `x·W + b` over the last axis of `x` (`[…, d_in]` by `[d_in, d_out]`).
+    fn dense(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>) -> FloatTensor<Self> {
+        Self::linear(x, weight, Some(bias))
+    }
+
+    /// `x·W`, a layer without bias.
+    fn dense_unbiased(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        Self::linear(x, weight, None)
+    }
+
+    /// `dy·Wᵀ`: the input's gradient, shaped as the input.
+    fn dense_x_backward(weight: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
+        Self::linear_x_backward(weight, grad)
+    }
+
+    /// `xᵀ·dy` over every leading axis: the weight's gradient `[d_in, d_out]`.
+    fn dense_weight_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
+        Self::linear_weight_backward(x, grad)
+    }
+
+    /// `Σ dy` over every leading axis: the bias's gradient `[d_out]`.
+    fn dense_bias_backward(grad: FloatTensor<Self>) -> FloatTensor<Self> {
+        Self::linear_bias_backward(grad)
+    }
+}
+
+/// burn-flex's rule: a product of at least 192³ multiply-adds is split over rayon's threads
+/// (gemm splits the output, never the sums, so the bits are the same either way).
+fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
+    if m.saturating_mul(n).saturating_mul(k) >= 192 * 192 * 192 {
+        gemm::Parallelism::Rayon(0)
+    } else {
+        gemm::Parallelism::None
+    }
+}
+
+/// One operand of [`product`]: element (r, c) is `data[r·row + c·col]`.
+#[derive(Clone, Copy)]
+struct Operand<'a> {
+    data: &'a [f32],
+    row: usize,
+    col: usize,
+}
+
+impl Operand<'_> {
+    /// The largest index element (rows − 1, cols − 1) reads.
+    fn fits(&self, rows: usize, cols: usize) -> bool {
+        rows == 0 || cols == 0 || (rows - 1) * self.row + (cols - 1) * self.col < self.data.len()
+    }
+}
+
+/// `lhs·rhs` (`m × k` by `k × n`) into a new row-major `m × n` buffer, as burn-flex calls
+/// gemm for a matmul (an unread destination, α = 0, β = 1).
+fn product(m: usize, k: usize, n: usize, lhs: Operand, rhs: Operand) -> Vec<f32> {
+    assert!(lhs.fits(m, k) && rhs.fits(k, n), "operands shorter than their shapes");
+    let mut out = Vec::with_capacity(m * n);
+    if k == 0 {
+        out.resize(m * n, 0.0);
+        return out;
+    }
+    // SAFETY: the assert keeps every element gemm reads inside the operands; `out` has room
+    // for m·n elements, which gemm writes (it reads none: `read_dst` is false) before
+    // `set_len` makes them readable.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            out.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.data.as_ptr(),
+            lhs.col as isize,
+            lhs.row as isize,
+            rhs.data.as_ptr(),
+            rhs.col as isize,
+            rhs.row as isize,
+            0.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            parallelism(m, n, k),
+        );
+        out.set_len(m * n);
+    }
+    out
+}
+
+fn tensor(values: Vec<f32>, dims: Vec<usize>) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, dims))
+}
+
+/// `(rows, last)`: every leading axis folded into the rows.
+fn rows_and_width(t: &FlexTensor) -> (usize, usize) {
+    let dims = t.shape().to_vec();
+    let last = *dims.last().expect("at least one axis");
+    (dims[..dims.len() - 1].iter().product(), last)
+}
+
+fn flex_dense(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) -> FlexTensor {
+    let (rows, d_in) = rows_and_width(x);
+    let (w_in, d_out) = (weight.shape()[0], weight.shape()[1]);
+    assert_eq!(d_in, w_in, "dense: input width {d_in} for a weight of {w_in} rows");
+    let (xs, ws) = (elements(x), elements(weight));
+    let x_op = Operand {
+        data: &xs,
+        row: d_in,
+        col: 1,
+    };
+    let w_op = Operand {
+        data: &ws,
+        row: d_out,
+        col: 1,
+    };
+    let mut out = product(rows, d_in, d_out, x_op, w_op);
+    if let Some(bias) = bias {
+        let b = elements(bias);
+        for row in out.chunks_exact_mut(d_out) {
+            row.iter_mut().zip(b.iter()).for_each(|(o, b)| *o += *b);
+        }
+    }
+    let mut dims = x.shape().to_vec();
+    *dims.last_mut().expect("an axis") = d_out;
+    tensor(out, dims)
+}
+
+impl Dense for Flex {
+    fn dense(x: FlexTensor, weight: FlexTensor, bias: FlexTensor) -> FlexTensor {
+        flex_dense(&x, &weight, Some(&bias))
+    }
+
+    fn dense_unbiased(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
+        flex_dense(&x, &weight, None)
+    }
+
+    fn dense_x_backward(weight: FlexTensor, grad: FlexTensor) -> FlexTensor {
+        let (rows, d_out) = rows_and_width(&grad);
+        let d_in = weight.shape()[0];
+        let (gs, ws) = (elements(&grad), elements(&weight));
+        // Wᵀ: element (o, i) is W[i, o]
+        let dx = product(
+            rows,
+            d_out,
+            d_in,
+            Operand {
+                data: &gs,
+                row: d_out,
+                col: 1,
+            },
+            Operand {
+                data: &ws,
+                row: 1,
+                col: d_out,
+            },
+        );
+        let mut dims = grad.shape().to_vec();
+        *dims.last_mut().expect("an axis") = d_in;
+        tensor(dx, dims)
+    }
+
+    fn dense_weight_backward(x: FlexTensor, grad: FlexTensor) -> FlexTensor {
+        let (rows, d_in) = rows_and_width(&x);
+        let (_, d_out) = rows_and_width(&grad);
+        let (xs, gs) = (elements(&x), elements(&grad));
+        // xᵀ: element (i, r) is x[r, i]
+        let dw = product(
+            d_in,
+            rows,
+            d_out,
+            Operand {
+                data: &xs,
+                row: 1,
+                col: d_in,
+            },
+            Operand {
+                data: &gs,
+                row: d_out,
+                col: 1,
+            },
+        );
+        tensor(dw, vec![d_in, d_out])
+    }
+
+    fn dense_bias_backward(grad: FlexTensor) -> FlexTensor {
+        let (_, d_out) = rows_and_width(&grad);
+        let gs = elements(&grad);
+        let mut db = vec![0.0f32; d_out];
+        for row in gs.chunks_exact(d_out) {
+            db.iter_mut().zip(row).for_each(|(s, g)| *s += *g);
+        }
+        tensor(db, vec![d_out])
+    }
+}
+
+#[cfg(feature = "ndarray")]
+impl Dense for burn::backend::NdArray {}
+
+#[cfg(feature = "wgpu")]
+impl Dense for burn::backend::Cube {}
+
+/// The backward of [`Dense::dense`]: x is kept for W's gradient, W for x's.
+#[derive(Debug)]
+struct DenseBackward;
+
+type Kept<B> = (Option<FloatTensor<B>>, Option<FloatTensor<B>>);
+
+fn register_grads<B: Backend + Dense, const N: usize>(ops: Ops<Kept<B>, N>, grads: &mut Gradients) {
+    let grad = grads.consume::<B>(&ops.node);
+    let (x, weight) = ops.state;
+    let [node_x, node_w, node_b] = std::array::from_fn(|i| ops.parents.get(i).cloned().flatten());
+    if let Some(node) = node_x {
+        grads.register::<B>(node.id, B::dense_x_backward(weight.expect("kept for x"), grad.clone()));
+    }
+    if let Some(node) = node_w {
+        grads.register::<B>(node.id, B::dense_weight_backward(x.expect("kept for W"), grad.clone()));
+    }
+    if let Some(node) = node_b {
+        grads.register::<B>(node.id, B::dense_bias_backward(grad));
+    }
+}
+
+impl<B: Backend + Dense> Backward<B, 3> for DenseBackward {
+    type State = Kept<B>;
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        register_grads::<B, 3>(ops, grads);
+    }
+}
+
+impl<B: Backend + Dense> Backward<B, 2> for DenseBackward {
+    type State = Kept<B>;
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        register_grads::<B, 2>(ops, grads);
+    }
+}
+
+impl<B: Backend + Dense, C: CheckpointStrategy> Dense for Autodiff<B, C> {
+    fn dense(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>) -> FloatTensor<Self> {
+        let nodes = [x.node(), weight.node(), bias.node()];
+        let keep = KeptFor::new::<B, C>(&x, &weight);
+        let (x, weight, bias) = (x.into_primitive(), weight.into_primitive(), bias.into_primitive());
+        match <DenseBackward as Backward<B, 3>>::prepare::<C>(DenseBackward, nodes)
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                let state = keep.state::<B>(&x, &weight);
+                prep.finish(state, B::dense(x, weight, bias))
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::dense(x, weight, bias)),
+        }
+    }
+
+    fn dense_unbiased(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        let nodes = [x.node(), weight.node()];
+        let keep = KeptFor::new::<B, C>(&x, &weight);
+        let (x, weight) = (x.into_primitive(), weight.into_primitive());
+        match <DenseBackward as Backward<B, 2>>::prepare::<C>(DenseBackward, nodes)
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                let state = keep.state::<B>(&x, &weight);
+                prep.finish(state, B::dense_unbiased(x, weight))
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::dense_unbiased(x, weight)),
+        }
+    }
+}
+
+/// Which operands the backward keeps: x only for W's gradient, W only for x's.
+struct KeptFor {
+    x: bool,
+    weight: bool,
+}
+
+impl KeptFor {
+    fn new<B: Backend, C: CheckpointStrategy>(x: &FloatTensor<Autodiff<B, C>>, weight: &FloatTensor<Autodiff<B, C>>) -> KeptFor {
+        KeptFor {
+            x: weight.is_tracked(),
+            weight: x.is_tracked(),
+        }
+    }
+
+    fn state<B: Backend>(&self, x: &FloatTensor<B>, weight: &FloatTensor<B>) -> Kept<B> {
+        (self.x.then(|| x.clone()), self.weight.then(|| weight.clone()))
+    }
+}
+
+/// `layer.forward(x)` through [`Dense`].
+pub fn dense<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    let (x, weight) = (x.into_dispatch(), layer.weight.val().into_dispatch());
+    Tensor::from_dispatch(match &layer.bias {
+        Some(bias) => <Dispatch as Dense>::dense(x, weight, bias.val().into_dispatch()),
+        None => <Dispatch as Dense>::dense_unbiased(x, weight),
+    })
+}
