@@ -64,6 +64,59 @@ pub trait LstmActivations: Backend {
         Self::float_tanh(x)
     }
 
+    /// The cell's state update from activated gate rows `[σi, σf, g̃, σo]` (`[rows,
+    /// 4·hidden]`) whose row r shares the cell state `c[r / k]` (`c`: `[rows / k, hidden]`):
+    /// `c' = σf·c + σi·g̃`, `h' = σo·tanh(c')`. Returns h' `[rows, hidden]`, or `[h'; c']`
+    /// `[rows, 2·hidden]` when `with_c`.
+    fn lstm_state_update(act: FloatTensor<Self>, c: FloatTensor<Self>, with_c: bool) -> FloatTensor<Self> {
+        let (rows, hidden) = (act.shape()[0], act.shape()[1] / 4);
+        let states = c.shape()[0];
+        let [i, f, g, o] = state_quarters::<Self>(act, &c);
+        let c3 = Self::float_reshape(c, [states, 1, hidden].into());
+        let c_new = Self::float_add(Self::float_mul(f, c3), Self::float_mul(i, g));
+        let h = Self::float_mul(o, Self::cell_tanh(c_new.clone()));
+        let out = if with_c { Self::float_cat(vec![h, c_new], 2) } else { h };
+        Self::float_reshape(out, [rows, if with_c { 2 * hidden } else { hidden }].into())
+    }
+
+    /// The gradients of [`Self::lstm_state_update`]'s `act` and `c` from its output's.
+    fn lstm_state_update_backward(
+        act: FloatTensor<Self>,
+        c: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        with_c: bool,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let (rows, hidden) = (act.shape()[0], act.shape()[1] / 4);
+        let states = c.shape()[0];
+        let [i, f, g, o] = state_quarters::<Self>(act, &c);
+        let c3 = Self::float_reshape(c, [states, 1, hidden].into());
+        let c_new = Self::float_add(Self::float_mul(f.clone(), c3.clone()), Self::float_mul(i.clone(), g.clone()));
+        let t = Self::cell_tanh(c_new);
+        let k = rows / states.max(1);
+        let width = if with_c { 2 * hidden } else { hidden };
+        let grad = Self::float_reshape(grad, [states, k, width].into());
+        let dh = Self::float_slice(grad.clone(), &last_range(3, 0, hidden));
+        let one_minus_t2 = Self::float_add_scalar(Self::float_neg(Self::float_mul(t.clone(), t.clone())), 1f32.into());
+        let mut dc_new = Self::float_mul(Self::float_mul(dh.clone(), o), one_minus_t2);
+        if with_c {
+            dc_new = Self::float_add(dc_new, Self::float_slice(grad, &last_range(3, hidden, 2 * hidden)));
+        }
+        let d_act = Self::float_cat(
+            vec![
+                Self::float_mul(dc_new.clone(), g),
+                Self::float_mul(dc_new.clone(), c3),
+                Self::float_mul(dc_new.clone(), i),
+                Self::float_mul(dh, t),
+            ],
+            2,
+        );
+        let dc = Self::float_sum_dim(Self::float_mul(dc_new, f), 1);
+        (
+            Self::float_reshape(d_act, [rows, 4 * hidden].into()),
+            Self::float_reshape(dc, [states, hidden].into()),
+        )
+    }
+
     /// `grad·(−t²+1)`, burn's tanh backward, from the output `t`.
     fn cell_tanh_backward(output: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
         let t2 = Self::float_mul(output.clone(), output);
@@ -85,6 +138,22 @@ fn quarters<B: Backend>(t: &FloatTensor<B>) -> [Vec<Slice>; 4] {
             })
             .collect()
     })
+}
+
+/// The activated gates `[rows, 4·hidden]` as `[states, k, hidden]` quarters, `states` the
+/// rows of `c`.
+fn state_quarters<B: Backend>(act: FloatTensor<B>, c: &FloatTensor<B>) -> [FloatTensor<B>; 4] {
+    let (rows, four) = (act.shape()[0], act.shape()[1]);
+    let states = c.shape()[0];
+    let act = B::float_reshape(act, [states, rows / states.max(1), four].into());
+    quarters::<B>(&act).map(|s| B::float_slice(act.clone(), &s))
+}
+
+/// Columns `a..b` of the last of `rank` axes, every other axis whole.
+fn last_range(rank: usize, a: usize, b: usize) -> Vec<Slice> {
+    (0..rank)
+        .map(|d| if d + 1 == rank { Slice::new(a as isize, Some(b as isize), 1) } else { Slice::new(0, None, 1) })
+        .collect()
 }
 
 /// The tensor's elements as one mutable contiguous slice (copied first if shared or strided).
@@ -133,6 +202,68 @@ impl LstmActivations for Flex {
         let t = elements(&output);
         with_elements(grad, |g| tanh_backward(g, &t))
     }
+
+    fn lstm_state_update(act: FlexTensor, c: FlexTensor, with_c: bool) -> FlexTensor {
+        let (rows, hidden) = (act.shape()[0], act.shape()[1] / 4);
+        let (a, cs) = (elements(&act), elements(&c));
+        let k = rows / c.shape()[0].max(1);
+        let width = if with_c { 2 * hidden } else { hidden };
+        let mut out = Vec::with_capacity(rows * width);
+        for (r, row) in a.chunks_exact(4 * hidden).enumerate() {
+            let c_row = &cs[(r / k) * hidden..][..hidden];
+            let (si, sf, tg, so) = gate_quarters(row, hidden);
+            // c' = σf·c + σi·g̃ (burn: `f * c + i * g`), then h' = σo·tanh(c') (`o * tanh(c')`)
+            let start = out.len();
+            out.extend((0..hidden).map(|q| sf[q] * c_row[q] + si[q] * tg[q]));
+            if with_c {
+                out.extend_from_within(start..start + hidden);
+            }
+            let h = &mut out[start..start + hidden];
+            tanh_in_place(h);
+            h.iter_mut().zip(so).for_each(|(h, o)| *h *= *o);
+        }
+        FlexTensor::from_data(TensorData::new(out, [rows, width]))
+    }
+
+    fn lstm_state_update_backward(act: FlexTensor, c: FlexTensor, grad: FlexTensor, with_c: bool) -> (FlexTensor, FlexTensor) {
+        let (rows, hidden) = (act.shape()[0], act.shape()[1] / 4);
+        let states = c.shape()[0];
+        let (a, cs, g) = (elements(&act), elements(&c), elements(&grad));
+        let k = rows / states.max(1);
+        let width = if with_c { 2 * hidden } else { hidden };
+        let mut d_act = Vec::with_capacity(rows * 4 * hidden);
+        let mut dc = vec![0.0f32; states * hidden];
+        let (mut t, mut dc_new) = (vec![0.0f32; hidden], vec![0.0f32; hidden]);
+        for (r, (row, g_row)) in a.chunks_exact(4 * hidden).zip(g.chunks_exact(width)).enumerate() {
+            let c_row = &cs[(r / k) * hidden..][..hidden];
+            let (si, sf, tg, so) = gate_quarters(row, hidden);
+            t.iter_mut().enumerate().for_each(|(q, t)| *t = sf[q] * c_row[q] + si[q] * tg[q]);
+            tanh_in_place(&mut t);
+            let dh = &g_row[..hidden];
+            for q in 0..hidden {
+                let from_c = if with_c { g_row[hidden + q] } else { 0.0 };
+                dc_new[q] = dh[q] * so[q] * (-(t[q] * t[q]) + 1.0) + from_c;
+            }
+            d_act.extend((0..hidden).map(|q| dc_new[q] * tg[q]));
+            d_act.extend((0..hidden).map(|q| dc_new[q] * c_row[q]));
+            d_act.extend((0..hidden).map(|q| dc_new[q] * si[q]));
+            d_act.extend((0..hidden).map(|q| dh[q] * t[q]));
+            let dc_row = &mut dc[(r / k) * hidden..][..hidden];
+            dc_row.iter_mut().enumerate().for_each(|(q, d)| *d += dc_new[q] * sf[q]);
+        }
+        (
+            FlexTensor::from_data(TensorData::new(d_act, [rows, 4 * hidden])),
+            FlexTensor::from_data(TensorData::new(dc, [states, hidden])),
+        )
+    }
+}
+
+/// A gate row's `(σi, σf, g̃, σo)`.
+fn gate_quarters(row: &[f32], hidden: usize) -> (&[f32], &[f32], &[f32], &[f32]) {
+    let (si, rest) = row.split_at(hidden);
+    let (sf, rest) = rest.split_at(hidden);
+    let (tg, so) = rest.split_at(hidden);
+    (si, sf, tg, so)
 }
 
 /// `g ← g·s·(1−s)`: burn-flex's `sigmoid_backward`, same order.
@@ -188,6 +319,30 @@ fn record<B: Backend + LstmActivations, C: CheckpointStrategy, const GATES: bool
     }
 }
 
+/// The backward of [`LstmActivations::lstm_state_update`]: it keeps the activated gates
+/// and the cell state, and recomputes `tanh(c')`.
+#[derive(Debug)]
+struct StateUpdate {
+    with_c: bool,
+}
+
+impl<B: Backend + LstmActivations> Backward<B, 2> for StateUpdate {
+    type State = (FloatTensor<B>, FloatTensor<B>);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let grad = grads.consume::<B>(&ops.node);
+        let (act, c) = ops.state;
+        let (d_act, dc) = B::lstm_state_update_backward(act, c, grad, self.with_c);
+        let [node_act, node_c] = ops.parents;
+        if let Some(node) = node_act {
+            grads.register::<B>(node.id, d_act);
+        }
+        if let Some(node) = node_c {
+            grads.register::<B>(node.id, dc);
+        }
+    }
+}
+
 impl<B: Backend + LstmActivations, C: CheckpointStrategy> LstmActivations for Autodiff<B, C> {
     fn lstm_gate_activations(gates: FloatTensor<Self>) -> FloatTensor<Self> {
         record::<B, C, true>(gates, B::lstm_gate_activations)
@@ -195,6 +350,18 @@ impl<B: Backend + LstmActivations, C: CheckpointStrategy> LstmActivations for Au
 
     fn cell_tanh(x: FloatTensor<Self>) -> FloatTensor<Self> {
         record::<B, C, false>(x, B::cell_tanh)
+    }
+
+    fn lstm_state_update(act: FloatTensor<Self>, c: FloatTensor<Self>, with_c: bool) -> FloatTensor<Self> {
+        let nodes = [act.node(), c.node()];
+        let (act, c) = (act.into_primitive(), c.into_primitive());
+        match (StateUpdate { with_c }).prepare::<C>(nodes).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let state = (act.clone(), c.clone());
+                prep.finish(state, B::lstm_state_update(act, c, with_c))
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::lstm_state_update(act, c, with_c)),
+        }
     }
 }
 
@@ -206,4 +373,10 @@ pub fn lstm_gate_activations<const D: usize>(gates: Tensor<D>) -> Tensor<D> {
 /// `tanh` through the vectorized kernel.
 pub fn cell_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     Tensor::from_dispatch(<Dispatch as LstmActivations>::cell_tanh(x.into_dispatch()))
+}
+
+/// [`LstmActivations::lstm_state_update`]: h' `[rows, hidden]` (or `[h'; c']`) of activated
+/// gate rows `[rows, 4·hidden]` sharing the state rows `c` `[rows / k, hidden]`.
+pub fn lstm_state_update(act: Tensor<2>, c: Tensor<2>, with_c: bool) -> Tensor<2> {
+    Tensor::from_dispatch(<Dispatch as LstmActivations>::lstm_state_update(act.into_dispatch(), c.into_dispatch(), with_c))
 }

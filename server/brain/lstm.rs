@@ -5,7 +5,7 @@ use burn::module::Param;
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 
-use super::activations::{cell_tanh, lstm_gate_activations};
+use super::activations::{lstm_gate_activations, lstm_state_update};
 use super::flops::linear;
 
 #[derive(Config, Debug)]
@@ -61,23 +61,24 @@ impl LstmCell {
 }
 
 /// The LSTM's element-wise half as tensor ops (training records them; inference computes
-/// the same on host buffers, [`super::HostBrain`]). The
-/// activations are the [`super::activations`] extension ops: fastmath's kernels, burn's
-/// backward formulas.
+/// the same on host buffers, [`super::HostBrain`]): the [`super::activations`] extension's
+/// gate activations (fastmath's kernels, burn's backward formulas), then its state update
+/// (`c' = σf·c + σi·g̃`, `h' = σo·tanh(c')` in one op with its own backward, where burn's ops
+/// recorded seven, and the backward of `chunk` zero-filled a gates-sized gradient for each
+/// quarter).
 ///
 /// # Shapes
 /// - gates: `[rows, 4·hidden]` pre-activations [i, f, g, o]; c: `[rows, hidden]`
 /// - returns `(h', c')`, each `[rows, hidden]`
 pub fn gate_ops(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
-    let [i, f, g, o]: [Tensor<2>; 4] = lstm_gate_activations(gates).chunk(4, 1).try_into().expect("four gates");
-    let c = f * c + i * g; // [rows, hidden]
-    let h = o * cell_tanh(c.clone()); // [rows, hidden]
-    (h, c)
+    let hidden = c.dims()[1];
+    let hc = lstm_state_update(lstm_gate_activations(gates), c, true); // [rows, 2·hidden]
+    (hc.clone().narrow(1, 0, hidden), hc.narrow(1, hidden, hidden))
 }
 
 /// [`gate_ops`] for `k` gate rows sharing one cell state. Returns h': `[rows, k, hidden]`.
 pub fn shared_gate_ops(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
-    let [i, f, g, o]: [Tensor<3>; 4] = lstm_gate_activations(gates).chunk(4, 2).try_into().expect("four gates");
-    let c = f * c.unsqueeze_dim::<3>(1) + i * g; // [rows, k, hidden]
-    o * cell_tanh(c) // [rows, k, hidden]
+    let [rows, k, four] = gates.dims();
+    let act = lstm_gate_activations(gates).reshape([rows * k, four]);
+    lstm_state_update(act, c, false).reshape([rows, k, four / 4])
 }
