@@ -212,7 +212,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
         for n in [1usize, 10, 80] {
             reset_peak();
             let s = settings(&model, n, 12);
-            // full batches of the default ~256 robot rows, through the evaluation's own path (all cores)
+            // full batches of the default ~512 robot rows, through the evaluation's own path (all cores)
             let count = ((if quick { 100_000 } else { 600_000 }) / (n * 12)).clamp(1, maps.len());
             let started = Instant::now();
             team_accuracy(brain, grid, &sensed[..count], &s, &device);

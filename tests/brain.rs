@@ -441,8 +441,8 @@ fn the_training_gates_have_the_lane_values_and_burns_gradients_up_to_the_activat
 /// Training's linear layers (`brain::dense`: one gemm call into a buffer that becomes the
 /// tensor, the bias added in place) give burn's `Linear::forward` to the bit, and its
 /// gradients of x, W and b up to rounding: with and without bias, on a 3-D input, on a
-/// strided one (a column range, as the heads read m̂) and on a product large enough to
-/// split over threads.
+/// strided one (a column range, as the heads read m̂) and on a product of the memory
+/// cell's size.
 #[test]
 fn the_dense_layers_give_burns_linear_bits_and_its_gradients() {
     use burn::nn::{Linear, LinearConfig};
@@ -471,7 +471,11 @@ fn the_dense_layers_give_burns_linear_bits_and_its_gradients() {
     check(&biased, x(29, 37, 1), "biased");
     check(&unbiased, x(29, 37, 2), "unbiased");
     check(&biased, x(29, 50, 3).narrow(1, 13, 37), "strided input");
-    check(&LinearConfig::new(128, 512).init(&device), x(300, 128, 4), "threaded product");
+    check(
+        &LinearConfig::new(128, 512).init(&device),
+        x(300, 128, 4),
+        "a memory-cell-sized product",
+    );
     // a 3-D input: every leading axis is a row
     let layer3 = LinearConfig::new(37, 23).init(&device);
     let x3 = tensor(gate_inputs(5 * 7 * 37, 5), [5, 7, 37], &device);

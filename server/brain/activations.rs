@@ -1,16 +1,19 @@
-//! The LSTM's activations as a burn backend extension, so that training runs the same
-//! vectorized kernels as inference ([`super::fastmath`]: the same bits in both). burn-flex
-//! computes `sigmoid` and `tanh` one element at a time through libm, and burn's autodiff
-//! computes them twice (its backward recomputes the forward from the saved input).
+//! The LSTM's element-wise half as a burn backend extension, so that training runs the
+//! same vectorized kernels as inference ([`super::fastmath`]: the same bits in both) and
+//! records two ops a cell where burn's tensor ops recorded a dozen. burn-flex computes
+//! `sigmoid` and `tanh` one element at a time through libm, burn's autodiff computes them
+//! twice (its backward recomputes the forward from the saved input), and the backward of
+//! `chunk` zero-fills a gates-sized gradient for each of the four gates.
 //!
 //! [`LstmActivations`] has two ops, each with its backward: [`lstm_gate_activations`] (σ on
-//! the i, f, o quarters of the last axis, tanh on g — one pass over the gates instead of a
-//! narrow and an op per gate) and [`cell_tanh`]. On flex the forward runs in place with
-//! the vectorized kernels, and the backward computes, element by element, burn's own
-//! `sigmoid_backward` (`g·s·(1−s)`) and `tanh` backward (`g·(−t²+1)`) from the saved output
-//! instead of a recomputed one (`tests/brain.rs` compares values and gradients with burn's
-//! ops). Other backends — ndarray, and cubecl's GPUs in a `wgpu` build — get the
-//! trait's default bodies, burn's own ops (the same up to the kernels' error, not the same bits).
+//! the i, f, o quarters of the last axis, tanh on g, in place; its backward, burn's own
+//! `sigmoid_backward` `g·s·(1−s)` and `tanh` backward `g·(−t²+1)`, from the saved output)
+//! and [`lstm_state_update`] (`c' = σf·c + σi·g̃`, `h' = σo·tanh(c')` for gate rows sharing
+//! a state row, in burn's order of operations: the same bits as burn's ops and the host
+//! path; its backward recomputes `tanh(c')` and writes the gates' and the state's
+//! gradients in one pass). `tests/brain.rs` compares values and gradients with burn's ops.
+//! Other backends — ndarray, and cubecl's GPUs in a `wgpu` build — get the trait's default
+//! bodies, burn's own ops (the same up to the kernels' error, not the same bits).
 
 // burn 0.22 deprecates ndarray; it is here only for `bench --backend ndarray`
 #![cfg_attr(feature = "ndarray", allow(deprecated))]
@@ -152,7 +155,13 @@ fn state_quarters<B: Backend>(act: FloatTensor<B>, c: &FloatTensor<B>) -> [Float
 /// Columns `a..b` of the last of `rank` axes, every other axis whole.
 fn last_range(rank: usize, a: usize, b: usize) -> Vec<Slice> {
     (0..rank)
-        .map(|d| if d + 1 == rank { Slice::new(a as isize, Some(b as isize), 1) } else { Slice::new(0, None, 1) })
+        .map(|d| {
+            if d + 1 == rank {
+                Slice::new(a as isize, Some(b as isize), 1)
+            } else {
+                Slice::new(0, None, 1)
+            }
+        })
         .collect()
 }
 
@@ -192,15 +201,6 @@ impl LstmActivations for Flex {
                 sigmoid_backward(g_o, a_o);
             }
         })
-    }
-
-    fn cell_tanh(x: FlexTensor) -> FlexTensor {
-        with_elements(x, tanh_in_place)
-    }
-
-    fn cell_tanh_backward(output: FlexTensor, grad: FlexTensor) -> FlexTensor {
-        let t = elements(&output);
-        with_elements(grad, |g| tanh_backward(g, &t))
     }
 
     fn lstm_state_update(act: FlexTensor, c: FlexTensor, with_c: bool) -> FlexTensor {
@@ -286,36 +286,16 @@ impl LstmActivations for burn::backend::NdArray {}
 #[cfg(feature = "wgpu")]
 impl LstmActivations for burn::backend::Cube {}
 
-/// The backward of an elementwise op whose gradient is a function of its output.
+/// The backward of the gate activations: the gradient is a function of their output.
 #[derive(Debug)]
-struct FromOutput<const GATES: bool>;
+struct GatesFromOutput;
 
-impl<B: Backend + LstmActivations, const GATES: bool> Backward<B, 1> for FromOutput<GATES> {
+impl<B: Backend + LstmActivations> Backward<B, 1> for GatesFromOutput {
     type State = FloatTensor<B>;
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let output = ops.state;
-        unary::<B, _>(ops.parents, ops.node, grads, |grad| {
-            if GATES {
-                B::lstm_gate_activations_backward(output, grad)
-            } else {
-                B::cell_tanh_backward(output, grad)
-            }
-        });
-    }
-}
-
-fn record<B: Backend + LstmActivations, C: CheckpointStrategy, const GATES: bool>(
-    x: FloatTensor<Autodiff<B, C>>,
-    forward: fn(FloatTensor<B>) -> FloatTensor<B>,
-) -> FloatTensor<Autodiff<B, C>> {
-    let node = x.node();
-    match FromOutput::<GATES>.prepare::<C>([node]).compute_bound().stateful() {
-        OpsKind::Tracked(prep) => {
-            let out = forward(x.into_primitive());
-            prep.finish(out.clone(), out)
-        }
-        OpsKind::UnTracked(prep) => prep.finish(forward(x.into_primitive())),
+        unary::<B, _>(ops.parents, ops.node, grads, |grad| B::lstm_gate_activations_backward(output, grad));
     }
 }
 
@@ -345,11 +325,14 @@ impl<B: Backend + LstmActivations> Backward<B, 2> for StateUpdate {
 
 impl<B: Backend + LstmActivations, C: CheckpointStrategy> LstmActivations for Autodiff<B, C> {
     fn lstm_gate_activations(gates: FloatTensor<Self>) -> FloatTensor<Self> {
-        record::<B, C, true>(gates, B::lstm_gate_activations)
-    }
-
-    fn cell_tanh(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        record::<B, C, false>(x, B::cell_tanh)
+        let node = gates.node();
+        match GatesFromOutput.prepare::<C>([node]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let out = B::lstm_gate_activations(gates.into_primitive());
+                prep.finish(out.clone(), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::lstm_gate_activations(gates.into_primitive())),
+        }
     }
 
     fn lstm_state_update(act: FloatTensor<Self>, c: FloatTensor<Self>, with_c: bool) -> FloatTensor<Self> {
@@ -370,13 +353,12 @@ pub fn lstm_gate_activations<const D: usize>(gates: Tensor<D>) -> Tensor<D> {
     Tensor::from_dispatch(<Dispatch as LstmActivations>::lstm_gate_activations(gates.into_dispatch()))
 }
 
-/// `tanh` through the vectorized kernel.
-pub fn cell_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    Tensor::from_dispatch(<Dispatch as LstmActivations>::cell_tanh(x.into_dispatch()))
-}
-
 /// [`LstmActivations::lstm_state_update`]: h' `[rows, hidden]` (or `[h'; c']`) of activated
 /// gate rows `[rows, 4·hidden]` sharing the state rows `c` `[rows / k, hidden]`.
 pub fn lstm_state_update(act: Tensor<2>, c: Tensor<2>, with_c: bool) -> Tensor<2> {
-    Tensor::from_dispatch(<Dispatch as LstmActivations>::lstm_state_update(act.into_dispatch(), c.into_dispatch(), with_c))
+    Tensor::from_dispatch(<Dispatch as LstmActivations>::lstm_state_update(
+        act.into_dispatch(),
+        c.into_dispatch(),
+        with_c,
+    ))
 }

@@ -7,7 +7,9 @@
 //! `Vec<f32>` that becomes the tensor without a copy, and the bias is added in place.
 //!
 //! The forward is burn-flex's to the bit: the same gemm call (operands, strides, α = 0,
-//! β = 1, the same threading rule), then `out + b` element by element. The backward is
+//! β = 1; on the calling thread, as the binary keeps every product — gemm splits the
+//! output, never the sums, so threads would not change a bit), then `out + b` element by
+//! element. The backward is
 //! `dx = dy·Wᵀ`, `dW = xᵀ·dy` and `db = Σ_rows dy` (burn's formulas, the sums in gemm's
 //! order, so the gradients equal burn's up to rounding; `tests/brain.rs` compares them).
 //! Other backends (ndarray; cubecl in a `wgpu` build) take the trait's default bodies,
@@ -60,16 +62,6 @@ pub trait Dense: Backend {
     }
 }
 
-/// burn-flex's rule: a product of at least 192³ multiply-adds is split over rayon's threads
-/// (gemm splits the output, never the sums, so the bits are the same either way).
-fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
-    if m.saturating_mul(n).saturating_mul(k) >= 192 * 192 * 192 {
-        gemm::Parallelism::Rayon(0)
-    } else {
-        gemm::Parallelism::None
-    }
-}
-
 /// One operand of [`product`]: element (r, c) is `data[r·row + c·col]`.
 #[derive(Clone, Copy)]
 struct Operand<'a> {
@@ -117,7 +109,7 @@ fn product(m: usize, k: usize, n: usize, lhs: Operand, rhs: Operand) -> Vec<f32>
             false,
             false,
             false,
-            parallelism(m, n, k),
+            gemm::Parallelism::None,
         );
         out.set_len(m * n);
     }

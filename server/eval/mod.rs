@@ -305,8 +305,9 @@ pub fn settings_for(model: &LoadedModel, req: &EvalRequest, robots: usize, horiz
 }
 
 /// How an evaluation spreads over the machine: robot rows per batch of the mission loop
-/// (whole maps, at least one) and threads running batches. The default, ~256 rows on
-/// every core, is the fastest measured (`mapswarm bench`'s sweep, docs/PERFORMANCE.md).
+/// (whole maps, at least one) and threads running batches. The default, ~512 rows on
+/// every core, is the fastest measured (`mapswarm bench`'s sweep: ahead of 256 in five of
+/// round 5's six runs at N = 10, docs/PERFORMANCE.md).
 #[derive(Clone, Copy, Debug)]
 pub struct Parallelism {
     pub rows_per_batch: usize,
@@ -316,7 +317,7 @@ pub struct Parallelism {
 impl Default for Parallelism {
     fn default() -> Self {
         Self {
-            rows_per_batch: 256,
+            rows_per_batch: 512,
             threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         }
     }
