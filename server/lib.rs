@@ -11,6 +11,7 @@ pub mod api;
 pub mod assets;
 pub mod bench;
 pub mod brain;
+pub mod crew;
 pub mod eval;
 pub mod mission;
 pub mod record;
@@ -56,7 +57,8 @@ pub fn one_core_matmuls() {
 
 /// Runs `f` on each item — the first on this thread, the others on rayon's (persistent)
 /// threads, so a call pays neither a thread start nor a second wake-up — and returns the
-/// results in order. A mission's parts of rows and training's shards run through it.
+/// results in order. Training's shards run through it (a mission's parts of rows, a few
+/// hundred microseconds each, run on a [`crew::Crew`], which does not sleep between them).
 pub fn on_threads<I: Send, R: Send>(items: Vec<I>, f: impl Fn(I) -> R + Sync + Send) -> Vec<R> {
     let mut items = items.into_iter();
     let Some(first) = items.next() else { return Vec::new() };

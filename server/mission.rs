@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use std::ops::Range;
 
 use crate::brain::{Brain, DegreeGroup, FusionKind, HostBrain, LoadedModel};
+use crate::crew::{Crew, with_crew};
 use crate::world::{
     CommGraph, CompleteHearing, MapImage, SensedMap, ViewSpec, complete_slots, complete_width, crop_into, move_toward, start_positions,
     valid_box,
@@ -233,16 +234,6 @@ impl<'a> Exec<'a> {
     }
 }
 
-/// Runs `a` on this thread and `b` on one of rayon's; returns both results.
-fn alongside<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
-    let mut out_b = None;
-    let out_a = rayon::in_place_scope(|scope| {
-        scope.spawn(|_| out_b = Some(b()));
-        a()
-    });
-    (out_a, out_b.expect("ran"))
-}
-
 /// Who each robot of a part of the rows hears this step.
 enum Hearing {
     Off,
@@ -444,13 +435,15 @@ enum Mind<'a> {
     Inferring {
         brain: &'a HostBrain,
         threads: usize,
+        /// The threads a step's parts of rows run on.
+        crew: &'a Crew,
         m: Vec<f32>,
         w: Vec<f32>,
     },
 }
 
 impl<'a> Mind<'a> {
-    fn new(exec: Exec<'a>, rows: usize, device: &'a Device) -> Mind<'a> {
+    fn new(exec: Exec<'a>, rows: usize, device: &'a Device, crew: &'a Crew) -> Mind<'a> {
         match exec {
             Exec::Train(brain) => Mind::Learning {
                 brain,
@@ -469,6 +462,7 @@ impl<'a> Mind<'a> {
             Exec::Infer { brain, threads } => Mind::Inferring {
                 brain,
                 threads,
+                crew,
                 m: vec![0.0; rows * brain.hidden],
                 w: vec![0.0; rows * brain.hidden],
             },
@@ -532,16 +526,23 @@ impl<'a> Mind<'a> {
                 *memory = Some((m_hat, w_obs));
                 Thoughts { beliefs, probs, stars }
             }
-            Mind::Inferring { brain, threads, m, w } => {
+            Mind::Inferring {
+                brain,
+                threads,
+                crew,
+                m,
+                w,
+            } => {
                 let brain: &HostBrain = brain;
                 let rows = m.len() / brain.hidden;
                 let parts = Exec::Infer { brain, threads: *threads }.parts(rows);
                 let observe = || brain.observe(obs, view_shape, rows, m, w); // [rows, hidden] each
-                // Observe runs on one thread: its networks are small per row, and split over
-                // two threads an 80-robot mission's observe step was slower (measured 5.7 →
-                // 7.9 ms a mission); the fusion, every robot hearing up to δ, is the work.
+                // Observe runs on one thread while another builds who hears whom: its networks
+                // are small per row, and split over the crew too an 80-robot mission was slower
+                // (7.6–8.0 → 8.2–9.8 ms, interleaved); the fusion, every robot hearing up to δ,
+                // is the work.
                 let ((m_obs, w_obs), (hearings, stars)) = if parts.len() > 1 {
-                    alongside(observe, || listen(&parts))
+                    crew.alongside(observe, || listen(&parts))
                 } else {
                     (observe(), listen(&parts))
                 };
@@ -555,7 +556,7 @@ impl<'a> Mind<'a> {
                     let p = want_goals.then(|| brain.goal_probs(&m_hat, part.len()));
                     (m_hat, q, p)
                 };
-                let thought: Vec<_> = crate::on_threads(parts.into_iter().zip(hearings).collect(), think);
+                let thought: Vec<_> = crew.each(parts.into_iter().zip(hearings).collect(), think);
                 let mut m_hat = Vec::with_capacity(rows * brain.hidden);
                 let (mut beliefs, mut probs) = (Some(Vec::new()), Some(Vec::new()));
                 for (m_part, q, p) in thought {
@@ -675,6 +676,22 @@ pub fn run_batch_until(
     maps: &[MissionMap],
     s: &MissionSettings,
     device: &Device,
+    observer: Option<Observer>,
+    stop: &dyn Fn() -> bool,
+) -> BatchOutcome {
+    let rows = maps.len() * s.robots;
+    // a crew for each step's parts of rows beyond the first, awake for this batch
+    with_crew(exec.parts(rows).len() - 1, |crew| {
+        run_steps(Mind::new(exec, rows, device, crew), goal_grid, maps, s, observer, stop)
+    })
+}
+
+/// The steps of [`run_batch_until`]: sense, think, choose goals, report, move.
+fn run_steps(
+    mut mind: Mind,
+    goal_grid: [usize; 2],
+    maps: &[MissionMap],
+    s: &MissionSettings,
     mut observer: Option<Observer>,
     stop: &dyn Fn() -> bool,
 ) -> BatchOutcome {
@@ -687,7 +704,6 @@ pub fn run_batch_until(
     let cells = goal_grid[0] * goal_grid[1];
     let policy = s.policy.resolved();
     let mut team = Team::start(maps, s);
-    let mut mind = Mind::new(exec, rows, device);
     let (classes, slots) = (mind.classes(), mind.complete_slots());
     let mut obs = vec![0.0f32; rows * (patch + 2)];
     let mut final_beliefs = vec![vec![Vec::new(); n]; b];
