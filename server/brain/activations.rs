@@ -69,8 +69,9 @@ pub trait LstmActivations: Backend {
 
     /// The cell's state update from activated gate rows `[σi, σf, g̃, σo]` (`[rows,
     /// 4·hidden]`) whose row r shares the cell state `c[r / k]` (`c`: `[rows / k, hidden]`):
-    /// `c' = σf·c + σi·g̃`, `h' = σo·tanh(c')`. Returns h' `[rows, hidden]`, or `[h'; c']`
-    /// `[rows, 2·hidden]` when `with_c`.
+    /// `c' = σf·c + σi·g̃`, `h' = σo·tanh(c')`. Returns h' `[rows, hidden]`, or, when
+    /// `with_c`, h' stacked over c' `[2·rows, hidden]` (each half a contiguous block, so
+    /// the ops that read them need no copy).
     fn lstm_state_update(act: FloatTensor<Self>, c: FloatTensor<Self>, with_c: bool) -> FloatTensor<Self> {
         let (rows, hidden) = (act.shape()[0], act.shape()[1] / 4);
         let states = c.shape()[0];
@@ -78,8 +79,12 @@ pub trait LstmActivations: Backend {
         let c3 = Self::float_reshape(c, [states, 1, hidden].into());
         let c_new = Self::float_add(Self::float_mul(f, c3), Self::float_mul(i, g));
         let h = Self::float_mul(o, Self::cell_tanh(c_new.clone()));
-        let out = if with_c { Self::float_cat(vec![h, c_new], 2) } else { h };
-        Self::float_reshape(out, [rows, if with_c { 2 * hidden } else { hidden }].into())
+        let h = Self::float_reshape(h, [rows, hidden].into());
+        if with_c {
+            Self::float_cat(vec![h, Self::float_reshape(c_new, [rows, hidden].into())], 0)
+        } else {
+            h
+        }
     }
 
     /// The gradients of [`Self::lstm_state_update`]'s `act` and `c` from its output's.
@@ -96,13 +101,15 @@ pub trait LstmActivations: Backend {
         let c_new = Self::float_add(Self::float_mul(f.clone(), c3.clone()), Self::float_mul(i.clone(), g.clone()));
         let t = Self::cell_tanh(c_new);
         let k = rows / states.max(1);
-        let width = if with_c { 2 * hidden } else { hidden };
-        let grad = Self::float_reshape(grad, [states, k, width].into());
-        let dh = Self::float_slice(grad.clone(), &last_range(3, 0, hidden));
+        let half = |a: usize| {
+            let rows_a_to_b = [Slice::new(a as isize, Some((a + rows) as isize), 1), Slice::new(0, None, 1)];
+            Self::float_reshape(Self::float_slice(grad.clone(), &rows_a_to_b), [states, k, hidden].into())
+        };
+        let dh = half(0);
         let one_minus_t2 = Self::float_add_scalar(Self::float_neg(Self::float_mul(t.clone(), t.clone())), 1f32.into());
         let mut dc_new = Self::float_mul(Self::float_mul(dh.clone(), o), one_minus_t2);
         if with_c {
-            dc_new = Self::float_add(dc_new, Self::float_slice(grad, &last_range(3, hidden, 2 * hidden)));
+            dc_new = Self::float_add(dc_new, half(rows));
         }
         let d_act = Self::float_cat(
             vec![
@@ -152,19 +159,6 @@ fn state_quarters<B: Backend>(act: FloatTensor<B>, c: &FloatTensor<B>) -> [Float
     quarters::<B>(&act).map(|s| B::float_slice(act.clone(), &s))
 }
 
-/// Columns `a..b` of the last of `rank` axes, every other axis whole.
-fn last_range(rank: usize, a: usize, b: usize) -> Vec<Slice> {
-    (0..rank)
-        .map(|d| {
-            if d + 1 == rank {
-                Slice::new(a as isize, Some(b as isize), 1)
-            } else {
-                Slice::new(0, None, 1)
-            }
-        })
-        .collect()
-}
-
 /// The tensor's elements as one mutable contiguous slice (copied first if shared or strided).
 fn with_elements(t: FlexTensor, f: impl FnOnce(&mut [f32])) -> FlexTensor {
     let mut t = if t.is_contiguous() { t } else { t.to_contiguous() };
@@ -207,22 +201,24 @@ impl LstmActivations for Flex {
         let (rows, hidden) = (act.shape()[0], act.shape()[1] / 4);
         let (a, cs) = (elements(&act), elements(&c));
         let k = rows / c.shape()[0].max(1);
-        let width = if with_c { 2 * hidden } else { hidden };
-        let mut out = Vec::with_capacity(rows * width);
+        // c' = σf·c + σi·g̃ (burn: `f * c + i * g`), then h' = σo·tanh(c') (`o * tanh(c')`)
+        let mut c_new = Vec::with_capacity(rows * hidden);
         for (r, row) in a.chunks_exact(4 * hidden).enumerate() {
             let c_row = &cs[(r / k) * hidden..][..hidden];
-            let (si, sf, tg, so) = gate_quarters(row, hidden);
-            // c' = σf·c + σi·g̃ (burn: `f * c + i * g`), then h' = σo·tanh(c') (`o * tanh(c')`)
-            let start = out.len();
-            out.extend((0..hidden).map(|q| sf[q] * c_row[q] + si[q] * tg[q]));
-            if with_c {
-                out.extend_from_within(start..start + hidden);
-            }
-            let h = &mut out[start..start + hidden];
-            tanh_in_place(h);
-            h.iter_mut().zip(so).for_each(|(h, o)| *h *= *o);
+            let (si, sf, tg, _) = gate_quarters(row, hidden);
+            c_new.extend((0..hidden).map(|q| sf[q] * c_row[q] + si[q] * tg[q]));
         }
-        FlexTensor::from_data(TensorData::new(out, [rows, width]))
+        let mut out = Vec::with_capacity(if with_c { 2 } else { 1 } * rows * hidden);
+        out.extend_from_slice(&c_new);
+        tanh_in_place(&mut out);
+        for (h, row) in out.chunks_exact_mut(hidden).zip(a.chunks_exact(4 * hidden)) {
+            h.iter_mut().zip(&row[3 * hidden..]).for_each(|(h, o)| *h *= *o);
+        }
+        if with_c {
+            out.extend_from_slice(&c_new);
+        }
+        let stacked = if with_c { 2 * rows } else { rows };
+        FlexTensor::from_data(TensorData::new(out, [stacked, hidden]))
     }
 
     fn lstm_state_update_backward(act: FlexTensor, c: FlexTensor, grad: FlexTensor, with_c: bool) -> (FlexTensor, FlexTensor) {
@@ -230,18 +226,18 @@ impl LstmActivations for Flex {
         let states = c.shape()[0];
         let (a, cs, g) = (elements(&act), elements(&c), elements(&grad));
         let k = rows / states.max(1);
-        let width = if with_c { 2 * hidden } else { hidden };
         let mut d_act = Vec::with_capacity(rows * 4 * hidden);
         let mut dc = vec![0.0f32; states * hidden];
         let (mut t, mut dc_new) = (vec![0.0f32; hidden], vec![0.0f32; hidden]);
-        for (r, (row, g_row)) in a.chunks_exact(4 * hidden).zip(g.chunks_exact(width)).enumerate() {
+        // the gradient of h' (rows 0..rows) and, when `with_c`, of c' (rows rows..2·rows)
+        let (g_h, g_c) = g.split_at(rows * hidden);
+        for (r, (row, dh)) in a.chunks_exact(4 * hidden).zip(g_h.chunks_exact(hidden)).enumerate() {
             let c_row = &cs[(r / k) * hidden..][..hidden];
             let (si, sf, tg, so) = gate_quarters(row, hidden);
             t.iter_mut().enumerate().for_each(|(q, t)| *t = sf[q] * c_row[q] + si[q] * tg[q]);
             tanh_in_place(&mut t);
-            let dh = &g_row[..hidden];
             for q in 0..hidden {
-                let from_c = if with_c { g_row[hidden + q] } else { 0.0 };
+                let from_c = if with_c { g_c[r * hidden + q] } else { 0.0 };
                 dc_new[q] = dh[q] * so[q] * (-(t[q] * t[q]) + 1.0) + from_c;
             }
             d_act.extend((0..hidden).map(|q| dc_new[q] * tg[q]));

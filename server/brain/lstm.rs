@@ -71,9 +71,9 @@ impl LstmCell {
 /// - gates: `[rows, 4·hidden]` pre-activations [i, f, g, o]; c: `[rows, hidden]`
 /// - returns `(h', c')`, each `[rows, hidden]`
 pub fn gate_ops(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
-    let hidden = c.dims()[1];
-    let hc = lstm_state_update(lstm_gate_activations(gates), c, true); // [rows, 2·hidden]
-    (hc.clone().narrow(1, 0, hidden), hc.narrow(1, hidden, hidden))
+    let rows = gates.dims()[0];
+    let hc = lstm_state_update(lstm_gate_activations(gates), c, true); // [h'; c']: [2·rows, hidden]
+    (hc.clone().narrow(0, 0, rows), hc.narrow(0, rows, rows))
 }
 
 /// [`gate_ops`] for `k` gate rows sharing one cell state. Returns h': `[rows, k, hidden]`.
