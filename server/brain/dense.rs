@@ -70,7 +70,17 @@ struct Operand<'a> {
     col: usize,
 }
 
-impl Operand<'_> {
+impl<'a> Operand<'a> {
+    /// A row-major matrix `width` wide.
+    fn rows(data: &'a [f32], width: usize) -> Self {
+        Operand { data, row: width, col: 1 }
+    }
+
+    /// The transpose of a row-major matrix `width` wide: element (r, c) is its (c, r).
+    fn transposed(data: &'a [f32], width: usize) -> Self {
+        Operand { data, row: 1, col: width }
+    }
+
     /// The largest index element (rows − 1, cols − 1) reads.
     fn fits(&self, rows: usize, cols: usize) -> bool {
         rows == 0 || cols == 0 || (rows - 1) * self.row + (cols - 1) * self.col < self.data.len()
@@ -132,17 +142,7 @@ fn flex_dense(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) ->
     let (w_in, d_out) = (weight.shape()[0], weight.shape()[1]);
     assert_eq!(d_in, w_in, "dense: input width {d_in} for a weight of {w_in} rows");
     let (xs, ws) = (elements(x), elements(weight));
-    let x_op = Operand {
-        data: &xs,
-        row: d_in,
-        col: 1,
-    };
-    let w_op = Operand {
-        data: &ws,
-        row: d_out,
-        col: 1,
-    };
-    let mut out = product(rows, d_in, d_out, x_op, w_op);
+    let mut out = product(rows, d_in, d_out, Operand::rows(&xs, d_in), Operand::rows(&ws, d_out));
     if let Some(bias) = bias {
         let b = elements(bias);
         for row in out.chunks_exact_mut(d_out) {
@@ -167,22 +167,7 @@ impl Dense for Flex {
         let (rows, d_out) = rows_and_width(&grad);
         let d_in = weight.shape()[0];
         let (gs, ws) = (elements(&grad), elements(&weight));
-        // Wᵀ: element (o, i) is W[i, o]
-        let dx = product(
-            rows,
-            d_out,
-            d_in,
-            Operand {
-                data: &gs,
-                row: d_out,
-                col: 1,
-            },
-            Operand {
-                data: &ws,
-                row: 1,
-                col: d_out,
-            },
-        );
+        let dx = product(rows, d_out, d_in, Operand::rows(&gs, d_out), Operand::transposed(&ws, d_out));
         let mut dims = grad.shape().to_vec();
         *dims.last_mut().expect("an axis") = d_in;
         tensor(dx, dims)
@@ -192,22 +177,7 @@ impl Dense for Flex {
         let (rows, d_in) = rows_and_width(&x);
         let (_, d_out) = rows_and_width(&grad);
         let (xs, gs) = (elements(&x), elements(&grad));
-        // xᵀ: element (i, r) is x[r, i]
-        let dw = product(
-            d_in,
-            rows,
-            d_out,
-            Operand {
-                data: &xs,
-                row: 1,
-                col: d_in,
-            },
-            Operand {
-                data: &gs,
-                row: d_out,
-                col: 1,
-            },
-        );
+        let dw = product(d_in, rows, d_out, Operand::transposed(&xs, d_in), Operand::rows(&gs, d_out));
         tensor(dw, vec![d_in, d_out])
     }
 
