@@ -536,15 +536,29 @@ impl<'a> Mind<'a> {
                 let brain: &HostBrain = brain;
                 let rows = m.len() / brain.hidden;
                 let parts = Exec::Infer { brain, threads: *threads }.parts(rows);
-                let observe = || brain.observe(obs, view_shape, rows, m, w); // [rows, hidden] each
-                // Observe runs on one thread while another builds who hears whom: its networks
-                // are small per row, and split over the crew too an 80-robot mission was slower
-                // (7.6–8.0 → 8.2–9.8 ms, interleaved); the fusion, every robot hearing up to δ,
-                // is the work.
+                let stride = obs.len() / rows.max(1);
+                let hidden = brain.hidden;
+                let observe = |part: Range<usize>| {
+                    let (o, n) = (&obs[part.start * stride..part.end * stride], part.len());
+                    brain.observe(
+                        o,
+                        view_shape,
+                        n,
+                        &m[part.start * hidden..part.end * hidden],
+                        &w[part.start * hidden..part.end * hidden],
+                    )
+                };
+                // Eqs. 2–4 are row by row: half the rows are observed here, the other half on a
+                // crew member, which then builds who hears whom (it needs the positions only).
+                // One 80-robot mission, nine interleaved pairs: median 8.5 ms against 8.7 with
+                // all of observe here; building the graph first, then splitting observe, was
+                // slower (8.2–9.8 against 7.6–8.0 ms).
                 let ((m_obs, w_obs), (hearings, stars)) = if parts.len() > 1 {
-                    crew.alongside(observe, || listen(&parts))
+                    let half = rows / 2;
+                    let ((m0, w0), ((m1, w1), heard)) = crew.alongside(|| observe(0..half), || (observe(half..rows), listen(&parts)));
+                    (([m0, m1].concat(), [w0, w1].concat()), heard)
                 } else {
-                    (observe(), listen(&parts))
+                    (observe(0..rows), listen(&parts))
                 };
                 let think = |(part, hearing): (Range<usize>, Hearing)| {
                     let m_hat = match hearing {
