@@ -183,9 +183,16 @@ impl Drop for Quit<'_> {
 }
 
 impl Crew {
-    /// Threads in all, the caller's included.
-    pub fn threads(&self) -> usize {
-        self.members.len() + 1
+    /// Hands `job` to `member`. The caller must have a [`Started`] over that member in scope,
+    /// dropped before anything the job borrows can go away.
+    fn hand<'j>(member: &Member, job: impl FnOnce() + Send + 'j) {
+        let job: Box<dyn FnOnce() + Send + 'j> = Box::new(job);
+        // SAFETY: the caller's `Started` waits, when dropped (also on a panic), until the job
+        // is done, and is dropped before what the job borrows; the lifetime is erased only to
+        // store the job where the member can take it.
+        let job: Job = unsafe { std::mem::transmute::<Box<dyn FnOnce() + Send + 'j>, Job>(job) };
+        *member.job.lock().expect("crew job") = Some(job);
+        member.set(Slot::Job);
     }
 
     /// `f` of each item — the first on this thread, the others on the crew's (as many as it
@@ -198,23 +205,15 @@ impl Crew {
         let first = items.next();
         let f = &f;
         let mut out = Vec::with_capacity(n);
-        {
-            let started = Started {
-                members: &self.members[..handed],
-            };
-            for ((m, item), slot) in self.members.iter().zip(items.by_ref().take(handed)).zip(&slots) {
-                let job: Box<dyn FnOnce() + Send + '_> = Box::new(move || *slot.lock().expect("crew slot") = Some(f(item)));
-                // SAFETY: the job borrows `f`, `item` and `slot`, all of which outlive
-                // `started`, whose drop (also on a panic) waits until every handed job is
-                // done; only then can they go away. The lifetime is erased only to store it.
-                let job: Job = unsafe { std::mem::transmute::<Box<dyn FnOnce() + Send + '_>, Job>(job) };
-                *m.job.lock().expect("crew job") = Some(job);
-                m.set(Slot::Job);
-            }
-            out.extend(first.map(f));
-            out.extend(items.map(f));
-            drop(started);
+        let started = Started {
+            members: &self.members[..handed],
+        };
+        for ((m, item), slot) in self.members.iter().zip(items.by_ref().take(handed)).zip(&slots) {
+            Self::hand(m, move || *slot.lock().expect("crew slot") = Some(f(item)));
         }
+        out.extend(first.map(f));
+        out.extend(items.map(f));
+        drop(started);
         let mut results: Vec<R> = slots
             .into_iter()
             .map(|s| s.into_inner().expect("crew slot").expect("ran"))
@@ -228,22 +227,17 @@ impl Crew {
 
     /// `a()` here and `b()` on a member (here too when the crew has none).
     pub fn alongside<A: Send, B: Send>(&self, a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
-        enum Either<A, B> {
-            A(A),
-            B(B),
-        }
-        let (a, b) = (Mutex::new(Some(a)), Mutex::new(Some(b)));
-        let mut out = self.each(vec![true, false], |first| {
-            if first {
-                Either::A(a.lock().expect("a").take().expect("once")())
-            } else {
-                Either::B(b.lock().expect("b").take().expect("once")())
-            }
-        });
-        match (out.remove(0), out.remove(0)) {
-            (Either::A(a), Either::B(b)) => (a, b),
-            _ => unreachable!("each keeps the order"),
-        }
+        let Some(member) = self.members.first() else {
+            return (a(), b());
+        };
+        let mut out_b = None;
+        let started = Started {
+            members: std::slice::from_ref(member),
+        };
+        Self::hand(member, || out_b = Some(b()));
+        let out_a = a();
+        drop(started);
+        (out_a, out_b.expect("ran"))
     }
 }
 
