@@ -12,7 +12,7 @@ use anyhow::Context;
 use burn::prelude::*;
 use serde::Serialize;
 
-use crate::brain::{HostLinear, LoadedModel, load_model};
+use crate::brain::{HostLinear, LoadedModel, Scratch, load_model};
 use crate::eval::{Parallelism, team_accuracy, team_accuracy_with};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch, run_one};
 use crate::train::{TrainOptions, TrainingConfig, TrainingDevice, train_step};
@@ -122,14 +122,16 @@ fn matmul_gflops(n: usize, k: usize, m: usize, device: &Device, backend: Trainin
 }
 
 /// `threads` products of `n × k × m` at once, one a core, each one gemm call into a fresh
-/// unzeroed buffer, as the evaluation makes them ([`HostLinear::forward`]); GFLOP/s of all
+/// unzeroed buffer ([`HostLinear::forward`]); GFLOP/s of all
 /// of them, best of 5.
 fn host_matmul_gflops(n: usize, k: usize, m: usize, threads: usize, device: &Device) -> f64 {
     let layer = HostLinear::new(&burn::nn::LinearConfig::new(k, m).with_bias(false).init(device));
     let x: Vec<f32> = (0..n * k).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
     let round = || {
         let started = Instant::now();
-        crate::on_threads((0..threads).collect(), |_| std::hint::black_box(layer.forward(&x, k, n)[0]));
+        crate::on_threads((0..threads).collect(), |_| {
+            std::hint::black_box(layer.forward(&x, k, n, &mut Scratch::default())[0])
+        });
         started.elapsed().as_secs_f64()
     };
     round(); // warm-up

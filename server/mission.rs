@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
 
-use crate::brain::{Brain, DegreeGroup, FusionKind, HostBrain, LoadedModel};
+use crate::brain::{Brain, DegreeGroup, FusionKind, HostBrain, LoadedModel, Scratch};
 use crate::crew::{Crew, with_crew};
 use crate::world::{
     CommGraph, CompleteHearing, MapImage, SensedMap, ViewSpec, complete_slots, complete_width, crop_into, move_toward, start_positions,
@@ -243,8 +243,9 @@ enum Hearing {
 }
 
 /// Who hears whom this step (Algorithm 1's capped graph and stars, or the Complete-⟨N⟩
-/// slots), for each part of the rows; also each robot's star and the degree tally.
-#[allow(clippy::type_complexity)]
+/// slots), for each part of the rows; also the degree tally, and each robot's star when
+/// `watched` (only an observer reads them; else they are left empty).
+#[allow(clippy::type_complexity, clippy::too_many_arguments)]
 fn listen(
     complete_fold: Option<usize>,
     s: &MissionSettings,
@@ -253,12 +254,16 @@ fn listen(
     rngs: &mut [ChaCha8Rng],
     hist: &mut [u64],
     parts: &[Range<usize>],
+    watched: bool,
 ) -> (Vec<Hearing>, Vec<Vec<Vec<usize>>>) {
     let (b, n) = (pos.len(), s.robots);
     let rows = b * n;
     let part_of = |row: usize| parts.iter().position(|p| p.contains(&row)).unwrap_or(0);
-    let mut star_lists: Vec<Vec<Vec<usize>>> = vec![vec![Vec::new(); n]; b];
-    let hearings: Vec<Hearing> = match s.comm {
+    let mut star_lists: Vec<Vec<Vec<usize>>> = if watched { vec![vec![Vec::new(); n]; b] } else { Vec::new() };
+    // a lone robot's star has no leaves and draws nothing from its random stream: it hears
+    // nobody, and no graph need be built
+    let comm = if n == 1 && s.comm == Comm::Star { Comm::Off } else { s.comm };
+    let hearings: Vec<Hearing> = match comm {
         Comm::Off => {
             hist[0] += active.iter().flatten().filter(|a| **a).count() as u64;
             parts.iter().map(|_| Hearing::Off).collect()
@@ -289,7 +294,9 @@ fn listen(
                         g.rows.push(row as i64);
                         g.neighbours.extend(star.leaves.iter().map(|&j| (bi * n + j) as i64));
                     }
-                    star_lists[bi][star.center] = star.leaves;
+                    if watched {
+                        star_lists[bi][star.center] = star.leaves;
+                    }
                 }
             }
             groups
@@ -307,8 +314,10 @@ fn listen(
             let mut slots = Vec::with_capacity(rows * per_row);
             for bi in 0..b {
                 for (i, list) in complete_slots(&active[bi], slots_a_fold, per_row, hearing).into_iter().enumerate() {
-                    star_lists[bi][i] = list.iter().flatten().copied().collect();
-                    hist[star_lists[bi][i].len().min(s.delta)] += 1;
+                    hist[list.iter().flatten().count().min(s.delta)] += 1;
+                    if watched {
+                        star_lists[bi][i] = list.iter().flatten().copied().collect();
+                    }
                     slots.extend(list.iter().map(|j| j.map(|j| (bi * n + j) as i64).unwrap_or(-1)));
                 }
             }
@@ -439,6 +448,8 @@ enum Mind<'a> {
         crew: &'a Crew,
         m: Vec<f32>,
         w: Vec<f32>,
+        /// The buffers of each part's steps (the part's thread takes and gives back).
+        scratch: Vec<Scratch>,
     },
 }
 
@@ -465,6 +476,9 @@ impl<'a> Mind<'a> {
                 crew,
                 m: vec![0.0; rows * brain.hidden],
                 w: vec![0.0; rows * brain.hidden],
+                scratch: (0..Exec::Infer { brain, threads }.parts(rows).len().max(2))
+                    .map(|_| Scratch::default())
+                    .collect(),
             },
         }
     }
@@ -532,21 +546,20 @@ impl<'a> Mind<'a> {
                 crew,
                 m,
                 w,
+                scratch,
             } => {
                 let brain: &HostBrain = brain;
                 let rows = m.len() / brain.hidden;
                 let parts = Exec::Infer { brain, threads: *threads }.parts(rows);
                 let stride = obs.len() / rows.max(1);
                 let hidden = brain.hidden;
-                let observe = |part: Range<usize>| {
+                let observe = |part: Range<usize>, scratch: &mut Scratch| {
                     let (o, n) = (&obs[part.start * stride..part.end * stride], part.len());
-                    brain.observe(
-                        o,
-                        view_shape,
-                        n,
+                    let (m, w) = (
                         &m[part.start * hidden..part.end * hidden],
                         &w[part.start * hidden..part.end * hidden],
-                    )
+                    );
+                    brain.observe(o, view_shape, n, m, w, scratch)
                 };
                 // Eqs. 2–4 are row by row: half the rows are observed here, the other half on a
                 // crew member, which then builds who hears whom (it needs the positions only).
@@ -555,37 +568,33 @@ impl<'a> Mind<'a> {
                 // slower (8.2–9.8 against 7.6–8.0 ms).
                 let ((m_obs, w_obs), (hearings, stars)) = if parts.len() > 1 {
                     let half = rows / 2;
-                    let ((m0, w0), ((m1, w1), heard)) = crew.alongside(|| observe(0..half), || (observe(half..rows), listen(&parts)));
-                    (([m0, m1].concat(), [w0, w1].concat()), heard)
-                } else {
-                    (observe(0..rows), listen(&parts))
-                };
-                let think = |(part, hearing): (Range<usize>, Hearing)| {
-                    let m_hat = match hearing {
-                        Hearing::Off => m_obs[part.start * brain.hidden..part.end * brain.hidden].to_vec(),
-                        Hearing::Star(groups) => brain.fuse_star_rows(&m_obs, &w_obs, &groups, part.clone()),
-                        Hearing::Complete(slots) => brain.fuse_complete_rows(&m_obs, &w_obs, &slots, part.clone()),
+                    let [first, second, ..] = &mut scratch[..] else {
+                        unreachable!("two scratches a split step")
                     };
-                    let q = want_beliefs.then(|| brain.beliefs(&m_hat, part.len()));
-                    let p = want_goals.then(|| brain.goal_probs(&m_hat, part.len()));
+                    let ((m0, w0), ((m1, w1), heard)) =
+                        crew.alongside(|| observe(0..half, first), || (observe(half..rows, second), listen(&parts)));
+                    let joined = (joined(first, &m0, &m1), joined(first, &w0, &w1));
+                    first.give_all([m0, w0]);
+                    second.give_all([m1, w1]);
+                    (joined, heard)
+                } else {
+                    (observe(0..rows, &mut scratch[0]), listen(&parts))
+                };
+                let think = |((part, hearing), scratch): ((Range<usize>, Hearing), &mut Scratch)| {
+                    let m_hat = match hearing {
+                        Hearing::Off => joined(scratch, &m_obs[part.start * hidden..part.end * hidden], &[]),
+                        Hearing::Star(groups) => brain.fuse_star_rows(&m_obs, &w_obs, &groups, part.clone(), scratch),
+                        Hearing::Complete(slots) => brain.fuse_complete_rows(&m_obs, &w_obs, &slots, part.clone(), scratch),
+                    };
+                    let q = want_beliefs.then(|| brain.beliefs(&m_hat, part.len(), scratch));
+                    let p = want_goals.then(|| brain.goal_probs(&m_hat, part.len(), scratch));
                     (m_hat, q, p)
                 };
-                let thought: Vec<_> = crew.each(parts.into_iter().zip(hearings).collect(), think);
-                let mut m_hat = Vec::with_capacity(rows * brain.hidden);
-                let (mut beliefs, mut probs) = (Some(Vec::new()), Some(Vec::new()));
-                for (m_part, q, p) in thought {
-                    m_hat.extend_from_slice(&m_part);
-                    beliefs = beliefs.zip(q).map(|(mut all, q)| {
-                        all.extend_from_slice(&q);
-                        all
-                    });
-                    probs = probs.zip(p).map(|(mut all, p)| {
-                        all.extend_from_slice(&p);
-                        all
-                    });
-                }
-                *m = m_hat;
-                *w = w_obs;
+                let items = parts.into_iter().zip(hearings).zip(scratch.iter_mut()).collect();
+                let thought: Vec<_> = crew.each(items, think);
+                let (m_hat, beliefs, probs) = gathered(thought, scratch, rows * hidden, want_beliefs, want_goals);
+                let main = &mut scratch[0];
+                main.give_all([std::mem::replace(m, m_hat), std::mem::replace(w, w_obs), m_obs]);
                 Thoughts { beliefs, probs, stars }
             }
         }
@@ -612,6 +621,54 @@ impl<'a> Mind<'a> {
             Mind::Inferring { .. } => None,
         }
     }
+
+    /// A step's thoughts are done with: their buffers serve the next step.
+    fn recycle(&mut self, thoughts: Thoughts) {
+        if let Mind::Inferring { scratch, .. } = self {
+            scratch[0].give_all(thoughts.beliefs.into_iter().chain(thoughts.probs));
+        }
+    }
+}
+
+/// `a` then `b` in one buffer taken from `scratch`.
+fn joined(scratch: &mut Scratch, a: &[f32], b: &[f32]) -> Vec<f32> {
+    let mut out = scratch.empty(a.len() + b.len());
+    out.extend_from_slice(a);
+    out.extend_from_slice(b);
+    out
+}
+
+/// The parts' (m̂, q, π) of a step, each concatenated in row order into a buffer of the first
+/// scratch; the parts' own buffers go back to the scratch of their part.
+#[allow(clippy::type_complexity)]
+fn gathered(
+    thought: Vec<(Vec<f32>, Option<Vec<f32>>, Option<Vec<f32>>)>,
+    scratch: &mut [Scratch],
+    len: usize,
+    want_beliefs: bool,
+    want_goals: bool,
+) -> (Vec<f32>, Option<Vec<f32>>, Option<Vec<f32>>) {
+    let total = |of: fn(&(Vec<f32>, Option<Vec<f32>>, Option<Vec<f32>>)) -> usize| thought.iter().map(of).sum::<usize>();
+    let (q_len, p_len) = (
+        total(|t| t.1.as_ref().map_or(0, Vec::len)),
+        total(|t| t.2.as_ref().map_or(0, Vec::len)),
+    );
+    let main = &mut scratch[0];
+    let (mut m_hat, mut beliefs, mut probs) = (
+        main.empty(len),
+        want_beliefs.then(|| main.empty(q_len)),
+        want_goals.then(|| main.empty(p_len)),
+    );
+    for ((m_part, q, p), part_scratch) in thought.into_iter().zip(scratch.iter_mut()) {
+        m_hat.extend_from_slice(&m_part);
+        for (all, part) in [(&mut beliefs, &q), (&mut probs, &p)] {
+            if let (Some(all), Some(part)) = (all.as_mut(), part) {
+                all.extend_from_slice(part);
+            }
+        }
+        part_scratch.give_all([m_part].into_iter().chain(q).chain(p));
+    }
+    (m_hat, beliefs, probs)
 }
 
 /// The views `[rows, channels, side, side]` and positions `[rows, 2]` of observation rows.
@@ -737,7 +794,8 @@ fn run_steps(
         let Team {
             pos, active, rngs, hist, ..
         } = &mut team;
-        let listen = |parts: &[Range<usize>]| listen(slots, s, pos, active, rngs, hist, parts);
+        let watched = observer.is_some();
+        let listen = |parts: &[Range<usize>]| listen(slots, s, pos, active, rngs, hist, parts, watched);
         let thoughts = mind.think(&obs, view_shape, listen, want_beliefs, move_on && policy != Policy::Random);
         let chosen = if move_on {
             choose_goals(thoughts.probs.as_deref(), policy, rows, n, cells, &mut team.rngs)
@@ -748,12 +806,11 @@ fn run_steps(
             mind.chose(&chosen);
         }
 
+        let goals: Vec<[f32; 2]> = (0..rows).map(|r| goal_of_cell(chosen[r], goal_grid, team.bounds[r / n])).collect();
         for bi in 0..b {
-            let goals: Vec<[f32; 2]> = (0..n)
-                .map(|i| goal_of_cell(chosen[bi * n + i], goal_grid, team.bounds[bi]))
-                .collect();
+            let goals = &goals[bi * n..(bi + 1) * n];
             if let Some(obs) = observer.as_mut()
-                && !obs(bi, &step_of(t, bi, &team, s, &thoughts, &goals, classes))
+                && !obs(bi, &step_of(t, bi, &team, s, &thoughts, goals, classes))
             {
                 steps_run = t + 1;
                 if let Some(q) = &thoughts.beliefs {
@@ -768,12 +825,13 @@ fn run_steps(
             }
             if move_on {
                 let bounds = team.bounds[bi];
-                for ((p, goal), _) in team.pos[bi].iter_mut().zip(&goals).zip(&team.active[bi]).filter(|(_, a)| **a) {
+                for ((p, goal), _) in team.pos[bi].iter_mut().zip(goals).zip(&team.active[bi]).filter(|(_, a)| **a) {
                     *p = move_toward(*p, *goal, s.speed, bounds);
                 }
             }
         }
         steps_run = t + 1;
+        mind.recycle(thoughts);
     }
     BatchOutcome {
         final_beliefs,

@@ -87,7 +87,7 @@ fn projecting_each_neighbour_once_equals_projecting_every_pair() {
     let host = HostBrain::new(&brain);
     let host_of = |t: &Tensor<2>| t.to_data().convert::<f32>().try_into_vec::<f32>().unwrap();
     let inference: Vec<u32> = host
-        .fuse_star_rows(&host_of(&m), &host_of(&w), &groups, 0..rows)
+        .fuse_star_rows(&host_of(&m), &host_of(&w), &groups, 0..rows, &mut Scratch::default())
         .iter()
         .map(|x| x.to_bits())
         .collect();
@@ -801,7 +801,11 @@ fn the_host_brain_computes_the_burn_modules_bits_for_every_shipped_team_model() 
             tensor2(&m0, hidden),
             tensor2(&w0, hidden),
         );
-        let (m, w) = host.observe(&obs, [cfg.channels, e, e], rows, &m0, &w0);
+        // buffers left full of NaN by an earlier user: a value the host steps read before
+        // writing it would show in the bits
+        let mut scratch = Scratch::default();
+        scratch.give_all((0..Scratch::KEPT).map(|k| vec![f32::NAN; 64 << (k % 12)]));
+        let (m, w) = host.observe(&obs, [cfg.channels, e, e], rows, &m0, &w0, &mut scratch);
         assert_eq!(host_bits(&m), host_bits(&host_of(m_t.clone())), "{name}: observe, m");
         assert_eq!(host_bits(&w), host_bits(&host_of(w_t.clone())), "{name}: observe, w");
 
@@ -814,7 +818,7 @@ fn the_host_brain_computes_the_burn_modules_bits_for_every_shipped_team_model() 
                 .collect();
             (
                 fusion.fuse_rows(m_t, w_t, &heard, part.clone()),
-                host.fuse_complete_rows(&m, &w, &heard, part.clone()),
+                host.fuse_complete_rows(&m, &w, &heard, part.clone(), &mut scratch),
             )
         } else {
             // every degree 1..=δ, centres inside the part, neighbours anywhere
@@ -838,16 +842,20 @@ fn the_host_brain_computes_the_burn_modules_bits_for_every_shipped_team_model() 
                 .collect();
             (
                 brain.stars.fuse_rows(m_t, w_t, &groups, part.clone()),
-                host.fuse_star_rows(&m, &w, &groups, part.clone()),
+                host.fuse_star_rows(&m, &w, &groups, part.clone(), &mut scratch),
             )
         };
         assert_eq!(host_bits(&host_hat), host_bits(&host_of(burn_hat.clone())), "{name}: fusion");
         let n = part.len();
         let q = host_of(burn::tensor::activation::softmax(brain.class_logits(burn_hat.clone()), 1));
-        assert_eq!(host_bits(&host.beliefs(&host_hat, n)), host_bits(&q), "{name}: beliefs");
+        assert_eq!(
+            host_bits(&host.beliefs(&host_hat, n, &mut scratch)),
+            host_bits(&q),
+            "{name}: beliefs"
+        );
         let p = host_of(burn::tensor::activation::log_softmax(brain.goal_logits(burn_hat), 1).exp());
         assert_eq!(
-            host_bits(&host.goal_probs(&host_hat, n)),
+            host_bits(&host.goal_probs(&host_hat, n, &mut scratch)),
             host_bits(&p),
             "{name}: goal distribution"
         );

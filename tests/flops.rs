@@ -41,7 +41,7 @@ fn counted_flops_are_every_product_that_runs_once_and_change_no_result() {
     let pixels: Vec<f32> = views.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
     let obs: Vec<f32> = pixels.chunks(16).flat_map(|v| v.iter().copied().chain([0.0, 0.0])).collect();
     let zeros = vec![0.0f32; rows * 32];
-    let (_, host_flops) = flops::counted(|| host.observe(&obs, [1, 4, 4], rows, &zeros, &zeros));
+    let (_, host_flops) = flops::counted(|| host.observe(&obs, [1, 4, 4], rows, &zeros, &zeros, &mut Scratch::default()));
     assert_eq!(host_flops, flops, "the host path counts what it multiplies");
     let (m_again, _) = brain.observe(views, positions, state(), state());
     assert_eq!(m.into_data(), m_again.into_data(), "counting changes no bit");

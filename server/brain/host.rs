@@ -19,7 +19,7 @@ use std::ops::Range;
 
 use super::fastmath::{activate_lstm_gates, exp_in_place, tanh_in_place};
 use super::fusion::{complete_folds, distinct_rows};
-use super::{Brain, DegreeGroup, LstmCell, Mlp, PatchEncoder, flops};
+use super::{Brain, DegreeGroup, LstmCell, Mlp, PatchEncoder, Scratch, flops};
 
 /// A linear layer's weight `[d_in, d_out]` (row-major) and bias, on the host.
 #[derive(Debug, Clone)]
@@ -119,10 +119,10 @@ impl HostLinear {
         }
     }
 
-    /// [`Self::forward_into`] a new `[rows, d_out]` buffer.
-    pub fn forward(&self, x: &[f32], x_stride: usize, rows: usize) -> Vec<f32> {
+    /// [`Self::forward_into`] a `[rows, d_out]` buffer taken from `scratch`.
+    pub fn forward(&self, x: &[f32], x_stride: usize, rows: usize, scratch: &mut Scratch) -> Vec<f32> {
         let len = rows * self.d_out;
-        let mut out = Vec::with_capacity(len);
+        let mut out = scratch.empty(len);
         // SAFETY: the buffer has room for `rows` rows of d_out; gemm writes all of them
         // before `set_len` makes them readable.
         unsafe {
@@ -164,10 +164,12 @@ impl HostMlp {
     }
 
     /// The MLP of columns `cols` of each `stride`-wide row of `x`: `[rows, d_out]`.
-    fn forward(&self, x: &[f32], stride: usize, cols: Range<usize>, rows: usize) -> Vec<f32> {
-        let mut hidden = self.fc1.forward(&x[cols.start..], stride, rows);
+    fn forward(&self, x: &[f32], stride: usize, cols: Range<usize>, rows: usize, scratch: &mut Scratch) -> Vec<f32> {
+        let mut hidden = self.fc1.forward(&x[cols.start..], stride, rows, scratch);
         relu(&mut hidden);
-        self.fc2.forward(&hidden, self.fc1.d_out, rows)
+        let out = self.fc2.forward(&hidden, self.fc1.d_out, rows, scratch);
+        scratch.give(hidden);
+        out
     }
 }
 
@@ -206,17 +208,19 @@ impl HostEncoder {
         out: &mut [f32],
         out_stride: usize,
         out_start: usize,
+        scratch: &mut Scratch,
     ) {
         let mut hidden = if self.convs.is_empty() {
-            self.fc1.forward(obs, obs_stride, rows)
+            self.fc1.forward(obs, obs_stride, rows, scratch)
         } else {
             let input = self.conv_features(obs, obs_stride, view_shape, rows);
-            self.fc1.forward(&input, self.fc1.d_in, rows)
+            self.fc1.forward(&input, self.fc1.d_in, rows, scratch)
         };
         relu(&mut hidden);
         let out = &mut out[out_start..];
         self.fc2.forward_into(&hidden, self.fc1.d_out, rows, out, out_stride);
         relu_columns(out, out_stride, self.fc2.d_out);
+        scratch.give(hidden);
     }
 
     /// `[flatten(conv(view)); extra]` a row, the convolutions through burn as
@@ -272,10 +276,13 @@ impl HostLstm {
     /// `proj[slot[r·k + j]] + h[r] · W_rec` — burn's `x_proj + rec` (the recurrent product
     /// broadcast over the k inputs) — gathered a tile at a time and updated while in cache
     /// ([`cell_tiles`]).
-    fn shared_cell(&self, proj: &[f32], slot: &[usize], h: &[f32], c: &[f32], rows: usize, k: usize) -> Vec<f32> {
-        let rec = self.recurrent.forward(h, self.hidden(), rows);
+    #[allow(clippy::too_many_arguments)]
+    fn shared_cell(&self, proj: &[f32], slot: &[usize], h: &[f32], c: &[f32], rows: usize, k: usize, scratch: &mut Scratch) -> Vec<f32> {
+        let rec = self.recurrent.forward(h, self.hidden(), rows, scratch);
         let gates = Gates::Gathered { proj, slot, rec: &rec };
-        cell_tiles(rows * k, gates, c, k, self.hidden(), false).0
+        let (h_new, _) = cell_tiles(rows * k, gates, c, k, self.hidden(), false, scratch);
+        scratch.give(rec);
+        h_new
     }
 }
 
@@ -311,8 +318,8 @@ pub struct HostBrain {
 }
 
 /// Rows `rows` of the `width`-wide rows of `src`, in that order.
-fn gather(src: &[f32], width: usize, rows: impl Iterator<Item = usize>) -> Vec<f32> {
-    let mut out = Vec::new();
+fn gather(src: &[f32], width: usize, rows: impl ExactSizeIterator<Item = usize>, scratch: &mut Scratch) -> Vec<f32> {
+    let mut out = scratch.empty(rows.len() * width);
     for r in rows {
         out.extend_from_slice(&src[r * width..(r + 1) * width]);
     }
@@ -354,26 +361,42 @@ impl HostBrain {
 
     /// Eqs. 2–4 ([`Brain::observe`]): `obs` holds `rows` rows of `[view pixels; position]`
     /// (the view `[channels, side, side]`), `m` and `w` `[rows, hidden]`; returns `(m, w)`.
-    pub fn observe(&self, obs: &[f32], view_shape: [usize; 3], rows: usize, m: &[f32], w: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    /// Every buffer this and the other steps below return is taken from `scratch`: give it
+    /// back when done.
+    pub fn observe(
+        &self,
+        obs: &[f32],
+        view_shape: [usize; 3],
+        rows: usize,
+        m: &[f32],
+        w: &[f32],
+        scratch: &mut Scratch,
+    ) -> (Vec<f32>, Vec<f32>) {
         let stride = view_shape.iter().product::<usize>() + 2;
         let (a, b) = (self.v.fc2.d_out, self.g1.fc2.d_out);
-        let mut x = vec![0.0f32; rows * (a + b)]; // [v; u] a row
-        self.v.forward_into(obs, stride, view_shape, rows, &mut x, a + b, 0);
-        self.g1.forward_into(obs, stride, view_shape, rows, &mut x, a + b, a);
-        let mut gates = self.memory.input.forward(&x, a + b, rows);
+        let mut x = scratch.to_overwrite(rows * (a + b)); // [v; u] a row, both encoders write all of it
+        self.v.forward_into(obs, stride, view_shape, rows, &mut x, a + b, 0, scratch);
+        self.g1.forward_into(obs, stride, view_shape, rows, &mut x, a + b, a, scratch);
+        let mut gates = self.memory.input.forward(&x, a + b, rows, scratch);
         let four = 4 * self.hidden;
         self.memory.recurrent.add_product_into(m, self.hidden, rows, &mut gates, four);
-        cell_tiles(rows, Gates::InPlace(&mut gates), w, 1, self.hidden, true)
+        let state = cell_tiles(rows, Gates::InPlace(&mut gates), w, 1, self.hidden, true, scratch);
+        scratch.give_all([x, gates]);
+        state
     }
 
     /// m̂ of the rows `part` by the star library ([`super::StarLibrary::fuse_rows`]): `m`
     /// and `w` hold every row of the step, the groups the centres inside `part`.
-    pub fn fuse_star_rows(&self, m: &[f32], w: &[f32], groups: &[DegreeGroup], part: Range<usize>) -> Vec<f32> {
+    pub fn fuse_star_rows(&self, m: &[f32], w: &[f32], groups: &[DegreeGroup], part: Range<usize>, scratch: &mut Scratch) -> Vec<f32> {
         let hidden = self.hidden;
-        let mut m_hat = m[part.start * hidden..part.end * hidden].to_vec();
+        let mut m_hat = scratch.empty(part.len() * hidden);
+        m_hat.extend_from_slice(&m[part.start * hidden..part.end * hidden]);
+        if groups.is_empty() {
+            return m_hat; // as burn's `fuse_rows`: the rows as they are
+        }
         // burn adds a zero-filled delta to m: `m + (0 + d)`, the same as `m + d` except for a
         // d of -0 (kept here as burn computes it)
-        let mut delta = vec![0.0f32; part.len() * hidden];
+        let mut delta = scratch.zeros(part.len() * hidden);
         for g in groups {
             let (k, n) = (g.degree, g.rows.len());
             let star = &self.stars[k - 1];
@@ -381,26 +404,27 @@ impl HostBrain {
             let neighbours: Vec<usize> = g.neighbours.iter().map(|&r| r as usize).collect();
             // H_k's input projection depends on the neighbour only: once per distinct row
             let (distinct, slot) = distinct_rows(&neighbours);
-            let proj = star
-                .cell
-                .input
-                .forward(&gather(m, hidden, distinct.iter().copied()), hidden, distinct.len());
-            let (own_m, own_w) = (gather(m, hidden, rows.clone()), gather(w, hidden, rows.clone()));
-            let h = star.cell.shared_cell(&proj, &slot, &own_m, &own_w, n, k); // [n·k, hidden]
-            let mean = mean_of_groups(&h, n, k, hidden);
-            let fused = star.fuse.forward(&mean, hidden, n);
+            let neighbour_m = gather(m, hidden, distinct.iter().copied(), scratch);
+            let proj = star.cell.input.forward(&neighbour_m, hidden, distinct.len(), scratch);
+            let own_m = gather(m, hidden, rows.clone(), scratch);
+            let own_w = gather(w, hidden, rows.clone(), scratch);
+            let h = star.cell.shared_cell(&proj, &slot, &own_m, &own_w, n, k, scratch); // [n·k, hidden]
+            let mean = mean_of_groups(&h, n, k, hidden, scratch);
+            let fused = star.fuse.forward(&mean, hidden, n, scratch);
             for (r, d) in rows.zip(fused.chunks_exact(hidden)) {
                 let out = &mut delta[(r - part.start) * hidden..(r - part.start + 1) * hidden];
                 out.iter_mut().zip(d).for_each(|(o, d)| *o += *d);
             }
+            scratch.give_all([neighbour_m, proj, own_m, own_w, h, mean, fused]);
         }
         m_hat.iter_mut().zip(&delta).for_each(|(m, d)| *m += *d);
+        scratch.give(delta);
         m_hat
     }
 
     /// m̂ of the rows `part` by Complete-⟨N⟩ ([`super::CompleteFusion::fuse_rows`]): `heard`
     /// lists `folds · slots` neighbour rows a row of `part` (`-1` = nobody).
-    pub fn fuse_complete_rows(&self, m: &[f32], w: &[f32], heard: &[i64], part: Range<usize>) -> Vec<f32> {
+    pub fn fuse_complete_rows(&self, m: &[f32], w: &[f32], heard: &[i64], part: Range<usize>, scratch: &mut Scratch) -> Vec<f32> {
         let fusion = self.complete.as_ref().expect("a Complete-⟨N⟩ model");
         let hidden = self.hidden;
         let (rows, s) = (part.len(), fusion.slots);
@@ -408,28 +432,31 @@ impl HostBrain {
         let per_row = folds * s;
         let nb: Vec<usize> = heard.iter().map(|&j| j.max(0) as usize).collect();
         let (distinct, slot) = distinct_rows(&nb);
-        let proj = fusion
-            .cell
-            .input
-            .forward(&gather(m, hidden, distinct.iter().copied()), hidden, distinct.len());
+        let neighbour_m = gather(m, hidden, distinct.iter().copied(), scratch);
+        let proj = fusion.cell.input.forward(&neighbour_m, hidden, distinct.len(), scratch);
         let own = &m[part.start * hidden..part.end * hidden];
         let own_w = &w[part.start * hidden..part.end * hidden];
-        let mut h = fusion.cell.shared_cell(&proj, &slot, own, own_w, rows, per_row); // [rows·F·s, hidden]
+        let mut h = fusion.cell.shared_cell(&proj, &slot, own, own_w, rows, per_row, scratch); // [rows·F·s, hidden]
+        scratch.give_all([neighbour_m, proj]);
         for (h_row, &j) in h.chunks_exact_mut(hidden).zip(heard) {
             let mask = if j >= 0 { 1.0f32 } else { 0.0 };
             h_row.iter_mut().for_each(|x| *x *= mask);
         }
         let width = s * hidden;
-        let h = if folds == 1 { h } else { sum_of_folds(&h, rows, folds, width) };
-        let mut m_hat = fusion.fuse.forward(&h, width, rows);
+        if folds > 1 {
+            let summed = sum_of_folds(&h, rows, folds, width, scratch);
+            scratch.give(std::mem::replace(&mut h, summed));
+        }
+        let mut m_hat = fusion.fuse.forward(&h, width, rows, scratch);
         m_hat.iter_mut().zip(own).for_each(|(x, o)| *x += *o); // own + W·h (addition commutes)
+        scratch.give(h);
         m_hat
     }
 
     /// q = softmax(C(v̂)) of `rows` fused states `[rows, hidden]`, as burn-flex's softmax.
-    pub fn beliefs(&self, m_hat: &[f32], rows: usize) -> Vec<f32> {
+    pub fn beliefs(&self, m_hat: &[f32], rows: usize, scratch: &mut Scratch) -> Vec<f32> {
         let split = self.hidden - self.goal_hidden;
-        let mut logits = self.classifier.forward(m_hat, self.hidden, 0..split, rows);
+        let mut logits = self.classifier.forward(m_hat, self.hidden, 0..split, rows, scratch);
         for row in logits.chunks_exact_mut(self.classifier.width()) {
             softmax_row(row);
         }
@@ -437,9 +464,9 @@ impl HostBrain {
     }
 
     /// π = exp(log_softmax(G2(û))) of `rows` fused states, as burn's log-softmax on flex.
-    pub fn goal_probs(&self, m_hat: &[f32], rows: usize) -> Vec<f32> {
+    pub fn goal_probs(&self, m_hat: &[f32], rows: usize, scratch: &mut Scratch) -> Vec<f32> {
         let split = self.hidden - self.goal_hidden;
-        let mut logits = self.g2.forward(m_hat, self.hidden, split..self.hidden, rows);
+        let mut logits = self.g2.forward(m_hat, self.hidden, split..self.hidden, rows, scratch);
         let cells = self.g2.width();
         // burn: shifted = x − max; logp = shifted − ln(Σ exp(shifted)), the sum burn-flex's
         // SIMD row sum; then exp(logp)
@@ -447,15 +474,17 @@ impl HostBrain {
             let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| if x > m { x } else { m });
             row.iter_mut().for_each(|x| *x -= max);
         }
-        let mut exps = logits.clone();
+        let mut exps = scratch.empty(logits.len());
+        exps.extend_from_slice(&logits);
         exp_in_place(&mut exps);
-        let mut sums = vec![0.0f32; rows];
+        let mut sums = scratch.zeros(rows);
         burn_flex::simd::kernels::sum_rows_f32(&exps, &mut sums, rows, cells);
         for (row, sum) in logits.chunks_exact_mut(cells).zip(&sums) {
             let lse = sum.ln();
             row.iter_mut().for_each(|x| *x -= lse);
         }
         exp_in_place(&mut logits);
+        scratch.give_all([exps, sums]);
         logits
     }
 }
@@ -475,8 +504,8 @@ fn softmax_row(row: &mut [f32]) {
 }
 
 /// burn-flex's `mean_dim(1)` of `[n, k, hidden]`: `(0 + h_1 + … + h_k) / k`.
-fn mean_of_groups(h: &[f32], n: usize, k: usize, hidden: usize) -> Vec<f32> {
-    let mut mean = vec![0.0f32; n * hidden];
+fn mean_of_groups(h: &[f32], n: usize, k: usize, hidden: usize, scratch: &mut Scratch) -> Vec<f32> {
+    let mut mean = scratch.zeros(n * hidden);
     for (r, out) in mean.chunks_exact_mut(hidden).enumerate() {
         for j in 0..k {
             let row = &h[(r * k + j) * hidden..(r * k + j + 1) * hidden];
@@ -488,8 +517,8 @@ fn mean_of_groups(h: &[f32], n: usize, k: usize, hidden: usize) -> Vec<f32> {
 }
 
 /// burn-flex's `sum_dim(1)` of `[rows, folds, width]`, in order from 0.
-fn sum_of_folds(h: &[f32], rows: usize, folds: usize, width: usize) -> Vec<f32> {
-    let mut out = vec![0.0f32; rows * width];
+fn sum_of_folds(h: &[f32], rows: usize, folds: usize, width: usize, scratch: &mut Scratch) -> Vec<f32> {
+    let mut out = scratch.zeros(rows * width);
     for (r, acc) in out.chunks_exact_mut(width).enumerate() {
         for f in 0..folds {
             let row = &h[(r * folds + f) * width..(r * folds + f + 1) * width];
@@ -520,11 +549,14 @@ enum Gates<'a> {
 /// cell state `c[j / k]`: `c' = σ(f)·c + σ(i)·tanh(g)`, `h' = σ(o)·tanh(c')`, a tile of
 /// [`TILE_ROWS`] rows at a time, activated in place (each element's arithmetic is the same
 /// in any order). Returns (h', c') as `[n, hidden]` (c' empty unless `keep_c`).
-fn cell_tiles(n: usize, mut gates: Gates, c: &[f32], k: usize, hidden: usize, keep_c: bool) -> (Vec<f32>, Vec<f32>) {
+fn cell_tiles(n: usize, mut gates: Gates, c: &[f32], k: usize, hidden: usize, keep_c: bool, scratch: &mut Scratch) -> (Vec<f32>, Vec<f32>) {
     let four = 4 * hidden;
-    let mut h = Vec::with_capacity(n * hidden);
-    let mut c_new = Vec::with_capacity(if keep_c { n * hidden } else { 0 });
-    let mut buffer = Vec::new();
+    let mut h = scratch.empty(n * hidden);
+    let mut c_new = if keep_c { scratch.empty(n * hidden) } else { Vec::new() };
+    let mut buffer = match gates {
+        Gates::Gathered { .. } => scratch.empty(TILE_ROWS.min(n) * four),
+        Gates::InPlace(_) => Vec::new(),
+    };
     for first in (0..n).step_by(TILE_ROWS) {
         let end = (first + TILE_ROWS).min(n);
         let tile: &mut [f32] = match &mut gates {
@@ -558,5 +590,6 @@ fn cell_tiles(n: usize, mut gates: Gates, c: &[f32], k: usize, hidden: usize, ke
             }
         }
     }
+    scratch.give(buffer);
     (h, c_new)
 }

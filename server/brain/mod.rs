@@ -16,6 +16,7 @@ mod fusion;
 mod host;
 mod lstm;
 mod model_dir;
+mod scratch;
 mod training_config;
 
 pub use central::{CentralCnn, CentralCnnConfig, central_input, central_pixels, central_predict, central_scale};
@@ -26,6 +27,7 @@ pub use lstm::{LstmCell, LstmCellConfig, gate_ops, shared_gate_ops};
 pub use model_dir::{
     LoadedModel, ModelCard, ModelError, ModelKind, Net, TeamSettings, TrainingRecord, load_model, read_card, save_card, save_model,
 };
+pub use scratch::Scratch;
 pub use training_config::{AdvantageScaling, TrainingConfig};
 
 use burn::nn::{Linear, LinearConfig};

@@ -98,6 +98,18 @@ pub fn crop_into(map: &SensedMap, center: [f32; 2], view: ViewSpec, out: &mut [f
     area_resize(&map.image, x0, y0, side, side, view.encoder_size, view.encoder_size, out);
 }
 
+/// `b as f32 / 255.0` for every byte `b`: the same division, done once (a copy of the
+/// window is a lookup a pixel; the one-robot evaluation spent 4 % of its time dividing).
+const UNIT_OF_BYTE: [f32; 256] = {
+    let mut table = [0.0f32; 256];
+    let mut b = 0;
+    while b < 256 {
+        table[b] = b as f32 / 255.0;
+        b += 1;
+    }
+    table
+};
+
 /// Area-average of the `w × h` window at (x0, y0) into `ow × oh` (CHW floats).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn area_resize(map: &MapImage, x0: usize, y0: usize, w: usize, h: usize, ow: usize, oh: usize, out: &mut [f32]) {
@@ -106,9 +118,11 @@ pub(crate) fn area_resize(map: &MapImage, x0: usize, y0: usize, w: usize, h: usi
     if ow == w && oh == h {
         for y in 0..h {
             let row = ((y0 + y) * map.width + x0) * c;
-            for x in 0..w {
-                for ch in 0..c {
-                    out[(ch * oh + y) * ow + x] = map.pixels[row + x * c + ch] as f32 / 255.0;
+            let pixels = &map.pixels[row..row + w * c];
+            for ch in 0..c {
+                let out_row = &mut out[(ch * oh + y) * ow..][..w];
+                for (o, p) in out_row.iter_mut().zip(pixels[ch..].iter().step_by(c)) {
+                    *o = UNIT_OF_BYTE[*p as usize];
                 }
             }
         }
@@ -131,6 +145,19 @@ pub(crate) fn area_resize(map: &MapImage, x0: usize, y0: usize, w: usize, h: usi
                 }
                 out[(ch * oh + oy) * ow + ox] = sum as f32 / n;
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::UNIT_OF_BYTE;
+
+    #[test]
+    fn the_byte_table_holds_the_division_the_pixels_had() {
+        for b in 0..=255u8 {
+            let divided = std::hint::black_box(b) as f32 / std::hint::black_box(255.0f32);
+            assert_eq!(UNIT_OF_BYTE[b as usize].to_bits(), divided.to_bits(), "byte {b}");
         }
     }
 }
