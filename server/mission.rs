@@ -639,15 +639,19 @@ fn joined(scratch: &mut Scratch, a: &[f32], b: &[f32]) -> Vec<f32> {
 }
 
 /// The parts' (m̂, q, π) of a step, each concatenated in row order into a buffer of the first
-/// scratch; the parts' own buffers go back to the scratch of their part.
+/// scratch (one part's are the step's as they are); the parts' own buffers go back to the
+/// scratch of their part.
 #[allow(clippy::type_complexity)]
 fn gathered(
-    thought: Vec<(Vec<f32>, Option<Vec<f32>>, Option<Vec<f32>>)>,
+    mut thought: Vec<(Vec<f32>, Option<Vec<f32>>, Option<Vec<f32>>)>,
     scratch: &mut [Scratch],
     len: usize,
     want_beliefs: bool,
     want_goals: bool,
 ) -> (Vec<f32>, Option<Vec<f32>>, Option<Vec<f32>>) {
+    if thought.len() == 1 {
+        return thought.pop().expect("one part");
+    }
     let total = |of: fn(&(Vec<f32>, Option<Vec<f32>>, Option<Vec<f32>>)) -> usize| thought.iter().map(of).sum::<usize>();
     let (q_len, p_len) = (
         total(|t| t.1.as_ref().map_or(0, Vec::len)),

@@ -323,6 +323,16 @@ impl Default for Parallelism {
     }
 }
 
+/// Maps a chunk of [`run_team`]: at most `par.rows_per_batch` robot rows, and the chunks as
+/// even as they can be, a whole number of them a thread, so that no core is left waiting
+/// at the end for another's last chunk (20 chunks of 512 rows and a last one of 272 left
+/// one core idle for half a chunk of a 0.2 s evaluation).
+fn chunk_maps(maps: usize, robots: usize, par: Parallelism) -> usize {
+    let most = (par.rows_per_batch / robots.max(1)).max(1);
+    let chunks = maps.div_ceil(most).next_multiple_of(par.threads.max(1)).min(maps);
+    maps.div_ceil(chunks.max(1)).max(1)
+}
+
 /// Runs every chunk of maps through the mission loop, on all cores: chunks are independent
 /// (each map has its own random stream), so the tallies do not depend on the order.
 #[allow(clippy::too_many_arguments)]
@@ -337,7 +347,7 @@ fn run_team(
     tick: &(dyn Fn() + Sync),
     par: Parallelism,
 ) -> anyhow::Result<Tally> {
-    let chunk = (par.rows_per_batch / s.robots.max(1)).max(1);
+    let chunk = chunk_maps(src.count, s.robots, par);
     let chunks = src.count.div_ceil(chunk);
     let next = std::sync::atomic::AtomicUsize::new(0);
     let threads = par.threads.min(chunks).max(1);
@@ -750,4 +760,26 @@ fn central_correct(model: &LoadedModel, src: &MapSource, device: &Device) -> any
         start += 256;
     }
     Ok(correct)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Parallelism, chunk_maps};
+
+    #[test]
+    fn chunks_are_even_within_the_batch_size_and_a_whole_number_a_thread() {
+        let par = |threads| Parallelism {
+            rows_per_batch: 512,
+            threads,
+        };
+        for (maps, robots, threads) in [(10_000, 1, 2), (5_000, 10, 2), (625, 80, 2), (10_000, 10, 16), (7, 5, 4), (1, 1, 2)] {
+            let chunk = chunk_maps(maps, robots, par(threads));
+            assert!(chunk * robots <= 512 || chunk == 1, "{maps} maps: {chunk} maps of {robots} robots");
+        }
+        // the bench's one-robot and ten-robot evaluations: 20 chunks of 500 maps, 100 of 50
+        assert_eq!(chunk_maps(10_000, 1, par(2)), 500);
+        assert_eq!(chunk_maps(5_000, 10, par(2)), 50);
+        assert_eq!(chunk_maps(10_000, 10, par(16)), 10_000usize.div_ceil(208));
+        assert_eq!(chunk_maps(0, 10, par(2)), 1);
+    }
 }
