@@ -28,7 +28,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_e
 use burn::prelude::*;
 use burn::tensor::Slice;
 
-use super::fastmath::{activate_lstm_gates, tanh_in_place};
+use super::fastmath::{activate_lstm_gates, lstm_state_rows, lstm_state_rows_backward};
 
 #[backend_extension(
     Flex,
@@ -199,67 +199,31 @@ impl LstmActivations for Flex {
 
     fn lstm_state_update(act: FlexTensor, c: FlexTensor, with_c: bool) -> FlexTensor {
         let (rows, hidden) = (act.shape()[0], act.shape()[1] / 4);
-        let (a, cs) = (elements(&act), elements(&c));
         let k = rows / c.shape()[0].max(1);
-        // c' = σf·c + σi·g̃ (burn: `f * c + i * g`), then h' = σo·tanh(c') (`o * tanh(c')`)
-        let mut c_new = Vec::with_capacity(rows * hidden);
-        for (r, row) in a.chunks_exact(4 * hidden).enumerate() {
-            let c_row = &cs[(r / k) * hidden..][..hidden];
-            let (si, sf, tg, _) = gate_quarters(row, hidden);
-            c_new.extend((0..hidden).map(|q| sf[q] * c_row[q] + si[q] * tg[q]));
-        }
-        let mut out = Vec::with_capacity(if with_c { 2 } else { 1 } * rows * hidden);
-        out.extend_from_slice(&c_new);
-        tanh_in_place(&mut out);
-        for (h, row) in out.chunks_exact_mut(hidden).zip(a.chunks_exact(4 * hidden)) {
-            h.iter_mut().zip(&row[3 * hidden..]).for_each(|(h, o)| *h *= *o);
-        }
-        if with_c {
-            out.extend_from_slice(&c_new);
-        }
         let stacked = if with_c { 2 * rows } else { rows };
+        // c' = σf·c + σi·g̃ (burn: `f * c + i * g`), then h' = σo·tanh(c') (`o * tanh(c')`)
+        let mut out = vec![0.0f32; stacked * hidden];
+        let (h, c_new) = out.split_at_mut(rows * hidden);
+        lstm_state_rows(&elements(&act), &elements(&c), k, 0, hidden, h, c_new);
         FlexTensor::from_data(TensorData::new(out, [stacked, hidden]))
     }
 
     fn lstm_state_update_backward(act: FlexTensor, c: FlexTensor, grad: FlexTensor, with_c: bool) -> (FlexTensor, FlexTensor) {
         let (rows, hidden) = (act.shape()[0], act.shape()[1] / 4);
         let states = c.shape()[0];
-        let (a, cs, g) = (elements(&act), elements(&c), elements(&grad));
         let k = rows / states.max(1);
-        let mut d_act = Vec::with_capacity(rows * 4 * hidden);
+        let mut d_act = vec![0.0f32; rows * 4 * hidden];
         let mut dc = vec![0.0f32; states * hidden];
-        let (mut t, mut dc_new) = (vec![0.0f32; hidden], vec![0.0f32; hidden]);
         // the gradient of h' (rows 0..rows) and, when `with_c`, of c' (rows rows..2·rows)
+        let g = elements(&grad);
         let (g_h, g_c) = g.split_at(rows * hidden);
-        for (r, (row, dh)) in a.chunks_exact(4 * hidden).zip(g_h.chunks_exact(hidden)).enumerate() {
-            let c_row = &cs[(r / k) * hidden..][..hidden];
-            let (si, sf, tg, so) = gate_quarters(row, hidden);
-            t.iter_mut().enumerate().for_each(|(q, t)| *t = sf[q] * c_row[q] + si[q] * tg[q]);
-            tanh_in_place(&mut t);
-            for q in 0..hidden {
-                let from_c = if with_c { g_c[r * hidden + q] } else { 0.0 };
-                dc_new[q] = dh[q] * so[q] * (-(t[q] * t[q]) + 1.0) + from_c;
-            }
-            d_act.extend((0..hidden).map(|q| dc_new[q] * tg[q]));
-            d_act.extend((0..hidden).map(|q| dc_new[q] * c_row[q]));
-            d_act.extend((0..hidden).map(|q| dc_new[q] * si[q]));
-            d_act.extend((0..hidden).map(|q| dh[q] * t[q]));
-            let dc_row = &mut dc[(r / k) * hidden..][..hidden];
-            dc_row.iter_mut().enumerate().for_each(|(q, d)| *d += dc_new[q] * sf[q]);
-        }
+        let g_c = if with_c { g_c } else { &[][..] };
+        lstm_state_rows_backward(&elements(&act), &elements(&c), k, hidden, g_h, g_c, &mut d_act, &mut dc);
         (
             FlexTensor::from_data(TensorData::new(d_act, [rows, 4 * hidden])),
             FlexTensor::from_data(TensorData::new(dc, [states, hidden])),
         )
     }
-}
-
-/// A gate row's `(σi, σf, g̃, σo)`.
-fn gate_quarters(row: &[f32], hidden: usize) -> (&[f32], &[f32], &[f32], &[f32]) {
-    let (si, rest) = row.split_at(hidden);
-    let (sf, rest) = rest.split_at(hidden);
-    let (tg, so) = rest.split_at(hidden);
-    (si, sf, tg, so)
 }
 
 /// `g ← g·s·(1−s)`: burn-flex's `sigmoid_backward`, same order.

@@ -21,14 +21,17 @@
 macro_rules! simd_dispatch {
     ($(#[$doc:meta])* pub fn $name:ident($($arg:ident: $ty:ty),*) => $chunks:ident, else $fallback:ident) => {
         $(#[$doc])*
+        #[allow(clippy::too_many_arguments)]
         pub fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,fma")]
+                #[allow(clippy::too_many_arguments)]
                 unsafe fn avx512($($arg: $ty),*) {
                     $chunks($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
                 unsafe fn avx2($($arg: $ty),*) {
                     $chunks($($arg),*)
                 }
@@ -270,4 +273,116 @@ fn lstm_gates_chunks(gates: &mut [f32], hidden: usize) {
 
 fn lstm_gates_portable(gates: &mut [f32], hidden: usize) {
     each_gate_row::<false>(gates, hidden)
+}
+
+/// A gate row's `(σi, σf, g̃, σo)`, each `hidden` wide.
+#[inline(always)]
+fn quarters(row: &[f32], hidden: usize) -> (&[f32], &[f32], &[f32], &[f32]) {
+    let (si, rest) = row.split_at(hidden);
+    let (sf, rest) = rest.split_at(hidden);
+    let (tg, so) = rest.split_at(hidden);
+    (si, sf, tg, so)
+}
+
+simd_dispatch! {
+    /// The LSTM's state update of activated gate rows `act` (`[i, f, g, o]`, `4·hidden`
+    /// each) that are rows `first..` of a step, row j sharing state row `c[j / k]`:
+    /// `c' = σf·c + σi·g̃` (burn's `f * c + i * g`, no fused multiply-add), `h' = tanh(c')·σo`,
+    /// row by row while the row is in cache. Writes h' into `h` and, unless `c_out` is
+    /// empty, c' into `c_out` (both a row of `hidden` for each row of `act`).
+    pub fn lstm_state_rows(act: &[f32], c: &[f32], k: usize, first: usize, hidden: usize, h: &mut [f32], c_out: &mut [f32]) => state_rows_body, else state_rows_body
+}
+
+#[inline(always)]
+fn state_rows_body(act: &[f32], c: &[f32], k: usize, first: usize, hidden: usize, h: &mut [f32], c_out: &mut [f32]) {
+    let keep_c = !c_out.is_empty();
+    for (r, (row, h_row)) in act.chunks_exact(4 * hidden).zip(h.chunks_exact_mut(hidden)).enumerate() {
+        let c_row = &c[((first + r) / k) * hidden..][..hidden];
+        let (si, sf, tg, so) = quarters(row, hidden);
+        for (q, out) in h_row.iter_mut().enumerate() {
+            *out = sf[q] * c_row[q] + si[q] * tg[q];
+        }
+        if keep_c {
+            c_out[r * hidden..][..hidden].copy_from_slice(h_row);
+        }
+        for (out, o) in h_row.iter_mut().zip(so) {
+            *out = tanh_lane(*out) * *o;
+        }
+    }
+}
+
+simd_dispatch! {
+    /// Gate rows `first..first + rows` of a step whose row j is `proj[slot[j]] + rec[j / k]`
+    /// (a neighbour's input projection plus its listener's recurrent product, both `4·hidden`
+    /// wide), summed into `out` and activated there as [`activate_lstm_gates`] does, a row
+    /// at a time (the sum is still in cache when it is activated).
+    pub fn activate_lstm_gates_of_sums(out: &mut [f32], proj: &[f32], slot: &[usize], rec: &[f32], k: usize, first: usize, hidden: usize) => gates_of_sums_simd, else gates_of_sums_portable
+}
+
+#[inline(always)]
+fn gates_of_sums<const SIMD: bool>(out: &mut [f32], proj: &[f32], slot: &[usize], rec: &[f32], k: usize, first: usize, hidden: usize) {
+    let four = 4 * hidden;
+    for (jt, row) in out.chunks_exact_mut(four).enumerate() {
+        let j = first + jt;
+        let (p, r) = (&proj[slot[j] * four..][..four], &rec[(j / k) * four..][..four]);
+        for ((o, p), r) in row.iter_mut().zip(p).zip(r) {
+            *o = p + r;
+        }
+        each_gate_row::<SIMD>(row, hidden);
+    }
+}
+
+#[inline(always)]
+fn gates_of_sums_simd(out: &mut [f32], proj: &[f32], slot: &[usize], rec: &[f32], k: usize, first: usize, hidden: usize) {
+    gates_of_sums::<true>(out, proj, slot, rec, k, first, hidden)
+}
+
+fn gates_of_sums_portable(out: &mut [f32], proj: &[f32], slot: &[usize], rec: &[f32], k: usize, first: usize, hidden: usize) {
+    gates_of_sums::<false>(out, proj, slot, rec, k, first, hidden)
+}
+
+simd_dispatch! {
+    /// The backward of [`lstm_state_rows`] (rows from 0): from the gradients of h' (`g_h`)
+    /// and of c' (`g_c`, empty when c' was not an output), the gradients of the activated
+    /// gates into `d_act` (`[rows, 4·hidden]`) and, summed over the rows that share a state,
+    /// of the state into `dc` (zeros on entry). tanh(c') is recomputed; with
+    /// `δc' = δh·σo·(1 − t²) + δc'_out`: `δi = δc'·g̃`, `δf = δc'·c`, `δg̃ = δc'·σi`, `δo = δh·t`,
+    /// `δc += δc'·σf` — burn's ops' products, in their order.
+    pub fn lstm_state_rows_backward(act: &[f32], c: &[f32], k: usize, hidden: usize, g_h: &[f32], g_c: &[f32], d_act: &mut [f32], dc: &mut [f32]) => state_backward_body, else state_backward_body
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn state_backward_body(act: &[f32], c: &[f32], k: usize, hidden: usize, g_h: &[f32], g_c: &[f32], d_act: &mut [f32], dc: &mut [f32]) {
+    // without a gradient of c', burn adds a zero one
+    let no_gradient = vec![0.0f32; if g_c.is_empty() { hidden } else { 0 }];
+    for (r, ((row, dh), d_row)) in act
+        .chunks_exact(4 * hidden)
+        .zip(g_h.chunks_exact(hidden))
+        .zip(d_act.chunks_exact_mut(4 * hidden))
+        .enumerate()
+    {
+        let state = (r / k) * hidden;
+        let c_row = &c[state..][..hidden];
+        let dc_row = &mut dc[state..][..hidden];
+        let g_c_row = if g_c.is_empty() {
+            &no_gradient[..]
+        } else {
+            &g_c[r * hidden..][..hidden]
+        };
+        let (si, sf, tg, so) = quarters(row, hidden);
+        let (d_i, rest) = d_row.split_at_mut(hidden);
+        let (d_f, rest) = rest.split_at_mut(hidden);
+        let (d_g, d_o) = rest.split_at_mut(hidden);
+        let (dh, so, d_o) = (&dh[..hidden], &so[..hidden], &mut d_o[..hidden]);
+        for q in 0..hidden {
+            let t = tanh_lane(sf[q] * c_row[q] + si[q] * tg[q]);
+            let dc_new = dh[q] * so[q] * (-(t * t) + 1.0) + g_c_row[q];
+            d_i[q] = dc_new * tg[q];
+            d_f[q] = dc_new * c_row[q];
+            d_g[q] = dc_new * si[q];
+            d_o[q] = dh[q] * t;
+            dc_row[q] += dc_new * sf[q];
+        }
+    }
 }

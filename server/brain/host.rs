@@ -17,7 +17,7 @@ use burn::prelude::*;
 use burn::tensor::activation::relu as relu_tensor;
 use std::ops::Range;
 
-use super::fastmath::{activate_lstm_gates, exp_in_place, tanh_in_place};
+use super::fastmath::{activate_lstm_gates, activate_lstm_gates_of_sums, exp_in_place, lstm_state_rows};
 use super::fusion::{complete_folds, distinct_rows};
 use super::{Brain, DegreeGroup, LstmCell, Mlp, PatchEncoder, Scratch, flops};
 
@@ -551,44 +551,32 @@ enum Gates<'a> {
 /// in any order). Returns (h', c') as `[n, hidden]` (c' empty unless `keep_c`).
 fn cell_tiles(n: usize, mut gates: Gates, c: &[f32], k: usize, hidden: usize, keep_c: bool, scratch: &mut Scratch) -> (Vec<f32>, Vec<f32>) {
     let four = 4 * hidden;
-    let mut h = scratch.empty(n * hidden);
-    let mut c_new = if keep_c { scratch.empty(n * hidden) } else { Vec::new() };
+    let mut h = scratch.to_overwrite(n * hidden);
+    let mut c_new = if keep_c { scratch.to_overwrite(n * hidden) } else { Vec::new() };
     let mut buffer = match gates {
-        Gates::Gathered { .. } => scratch.empty(TILE_ROWS.min(n) * four),
+        Gates::Gathered { .. } => scratch.to_overwrite(TILE_ROWS.min(n) * four),
         Gates::InPlace(_) => Vec::new(),
     };
     for first in (0..n).step_by(TILE_ROWS) {
         let end = (first + TILE_ROWS).min(n);
         let tile: &mut [f32] = match &mut gates {
-            Gates::InPlace(g) => &mut g[first * four..end * four],
+            Gates::InPlace(g) => {
+                let tile = &mut g[first * four..end * four];
+                activate_lstm_gates(tile, hidden);
+                tile
+            }
             Gates::Gathered { proj, slot, rec } => {
-                buffer.clear();
-                for j in first..end {
-                    let (p, r) = (&proj[slot[j] * four..][..four], &rec[(j / k) * four..][..four]);
-                    buffer.extend(p.iter().zip(r).map(|(p, r)| p + r));
-                }
-                &mut buffer
+                let tile = &mut buffer[..(end - first) * four];
+                activate_lstm_gates_of_sums(tile, proj, slot, rec, k, first, hidden);
+                tile
             }
         };
-        activate_lstm_gates(tile, hidden);
-        // c' row by row into h's buffer (kept aside when asked for), then h' = tanh(c')·σ(o)
-        let start = h.len();
-        for (jt, row) in tile.chunks_exact(four).enumerate() {
-            let c_row = &c[((first + jt) / k) * hidden..][..hidden];
-            let (si, rest) = row.split_at(hidden);
-            let (sf, rest) = rest.split_at(hidden);
-            let tg = &rest[..hidden];
-            h.extend((0..hidden).map(|q| sf[q] * c_row[q] + si[q] * tg[q]));
-        }
-        if keep_c {
-            c_new.extend_from_slice(&h[start..]);
-        }
-        tanh_in_place(&mut h[start..]);
-        for (row, hv) in tile.chunks_exact(four).zip(h[start..].chunks_exact_mut(hidden)) {
-            for (h, o) in hv.iter_mut().zip(&row[3 * hidden..]) {
-                *h *= *o; // o·h = h·o exactly
-            }
-        }
+        let c_out = if keep_c {
+            &mut c_new[first * hidden..end * hidden]
+        } else {
+            &mut [][..]
+        };
+        lstm_state_rows(tile, c, k, first, hidden, &mut h[first * hidden..end * hidden], c_out);
     }
     scratch.give(buffer);
     (h, c_new)
