@@ -561,18 +561,20 @@ impl<'a> Mind<'a> {
                     );
                     brain.observe(o, view_shape, n, m, w, scratch)
                 };
-                // Eqs. 2–4 are row by row: half the rows are observed here, the other half on a
-                // crew member, which then builds who hears whom (it needs the positions only).
+                // Eqs. 2–4 are row by row: some rows are observed here, the rest on a crew
+                // member, which then builds who hears whom (it needs the positions only).
                 // One 80-robot mission, nine interleaved pairs: median 8.5 ms against 8.7 with
                 // all of observe here; building the graph first, then splitting observe, was
                 // slower (8.2–9.8 against 7.6–8.0 ms).
                 let ((m_obs, w_obs), (hearings, stars)) = if parts.len() > 1 {
-                    let half = rows / 2;
+                    // two thirds here: the member's third and who-hears-whom end together (an
+                    // 80-robot mission, three interleaved runs: 6.7–6.8 ms against 7.2 at a half)
+                    let here = rows * 2 / 3;
                     let [first, second, ..] = &mut scratch[..] else {
                         unreachable!("two scratches a split step")
                     };
                     let ((m0, w0), ((m1, w1), heard)) =
-                        crew.alongside(|| observe(0..half, first), || (observe(half..rows, second), listen(&parts)));
+                        crew.alongside(|| observe(0..here, first), || (observe(here..rows, second), listen(&parts)));
                     let joined = (joined(first, &m0, &m1), joined(first, &w0, &w1));
                     first.give_all([m0, w0]);
                     second.give_all([m1, w1]);
