@@ -14,8 +14,10 @@ pub struct Scratch {
 }
 
 impl Scratch {
-    /// Buffers kept for reuse: more than one step of the largest model takes at once.
-    pub const KEPT: usize = 48;
+    /// Buffers kept for reuse: about as many as a step of the star library has free at
+    /// once (it uses some fifteen); more would only hold memory (a Complete-⟨N⟩ step's
+    /// neighbour rows can be tens of megabytes).
+    pub const KEPT: usize = 16;
 
     /// The free buffer that fits `len` most tightly, if any does.
     fn best_fit(&mut self, len: usize) -> Option<Vec<f32>> {
