@@ -441,16 +441,20 @@ enum Mind<'a> {
         logp: Option<Tensor<2>>,
         tensors: TrainTensors,
     },
-    Inferring {
-        brain: &'a HostBrain,
-        threads: usize,
-        /// The threads a step's parts of rows run on.
-        crew: &'a Crew,
-        m: Vec<f32>,
-        w: Vec<f32>,
-        /// The buffers of each part's steps (the part's thread takes and gives back).
-        scratch: Vec<Scratch>,
-    },
+    Inferring(HostMind<'a>),
+}
+
+/// [`Mind::Inferring`]: the host networks, (m, w) after the last step, and where a step's
+/// parts of rows run.
+struct HostMind<'a> {
+    brain: &'a HostBrain,
+    threads: usize,
+    /// The threads a step's parts of rows run on.
+    crew: &'a Crew,
+    m: Vec<f32>,
+    w: Vec<f32>,
+    /// The buffers of each part's steps (the part's thread takes and gives back).
+    scratch: Vec<Scratch>,
 }
 
 impl<'a> Mind<'a> {
@@ -470,7 +474,7 @@ impl<'a> Mind<'a> {
                     entropies: Vec::new(),
                 },
             },
-            Exec::Infer { brain, threads } => Mind::Inferring {
+            Exec::Infer { brain, threads } => Mind::Inferring(HostMind {
                 brain,
                 threads,
                 crew,
@@ -479,7 +483,7 @@ impl<'a> Mind<'a> {
                 scratch: (0..Exec::Infer { brain, threads }.parts(rows).len().max(2))
                     .map(|_| Scratch::default())
                     .collect(),
-            },
+            }),
         }
     }
 
@@ -490,14 +494,14 @@ impl<'a> Mind<'a> {
     fn classes(&self) -> usize {
         match self {
             Mind::Learning { brain, .. } => brain.classifier.fc2.weight.dims()[1],
-            Mind::Inferring { brain, .. } => brain.classes,
+            Mind::Inferring(host) => host.brain.classes,
         }
     }
 
     fn complete_slots(&self) -> Option<usize> {
         match self {
             Mind::Learning { brain, .. } => brain.complete.as_ref().map(|c| c.slots),
-            Mind::Inferring { brain, .. } => brain.complete.as_ref().map(|c| c.slots),
+            Mind::Inferring(host) => host.brain.complete.as_ref().map(|c| c.slots),
         }
     }
 
@@ -540,65 +544,7 @@ impl<'a> Mind<'a> {
                 *memory = Some((m_hat, w_obs));
                 Thoughts { beliefs, probs, stars }
             }
-            Mind::Inferring {
-                brain,
-                threads,
-                crew,
-                m,
-                w,
-                scratch,
-            } => {
-                let brain: &HostBrain = brain;
-                let rows = m.len() / brain.hidden;
-                let parts = Exec::Infer { brain, threads: *threads }.parts(rows);
-                let stride = obs.len() / rows.max(1);
-                let hidden = brain.hidden;
-                let observe = |part: Range<usize>, scratch: &mut Scratch| {
-                    let (o, n) = (&obs[part.start * stride..part.end * stride], part.len());
-                    let (m, w) = (
-                        &m[part.start * hidden..part.end * hidden],
-                        &w[part.start * hidden..part.end * hidden],
-                    );
-                    brain.observe(o, view_shape, n, m, w, scratch)
-                };
-                // Eqs. 2–4 are row by row: some rows are observed here, the rest on a crew
-                // member, which then builds who hears whom (it needs the positions only).
-                // One 80-robot mission, nine interleaved pairs: median 8.5 ms against 8.7 with
-                // all of observe here; building the graph first, then splitting observe, was
-                // slower (8.2–9.8 against 7.6–8.0 ms).
-                let ((m_obs, w_obs), (hearings, stars)) = if parts.len() > 1 {
-                    // two thirds here: the member's third and who-hears-whom end together (an
-                    // 80-robot mission, three interleaved runs: 6.7–6.8 ms against 7.2 at a half)
-                    let here = rows * 2 / 3;
-                    let [first, second, ..] = &mut scratch[..] else {
-                        unreachable!("two scratches a split step")
-                    };
-                    let ((m0, w0), ((m1, w1), heard)) =
-                        crew.alongside(|| observe(0..here, first), || (observe(here..rows, second), listen(&parts)));
-                    let joined = (joined(first, &m0, &m1), joined(first, &w0, &w1));
-                    first.give_all([m0, w0]);
-                    second.give_all([m1, w1]);
-                    (joined, heard)
-                } else {
-                    (observe(0..rows, &mut scratch[0]), listen(&parts))
-                };
-                let think = |((part, hearing), scratch): ((Range<usize>, Hearing), &mut Scratch)| {
-                    let m_hat = match hearing {
-                        Hearing::Off => joined(scratch, &m_obs[part.start * hidden..part.end * hidden], &[]),
-                        Hearing::Star(groups) => brain.fuse_star_rows(&m_obs, &w_obs, &groups, part.clone(), scratch),
-                        Hearing::Complete(slots) => brain.fuse_complete_rows(&m_obs, &w_obs, &slots, part.clone(), scratch),
-                    };
-                    let q = want_beliefs.then(|| brain.beliefs(&m_hat, part.len(), scratch));
-                    let p = want_goals.then(|| brain.goal_probs(&m_hat, part.len(), scratch));
-                    (m_hat, q, p)
-                };
-                let items = parts.into_iter().zip(hearings).zip(scratch.iter_mut()).collect();
-                let thought: Vec<_> = crew.each(items, think);
-                let (m_hat, beliefs, probs) = gathered(thought, scratch, rows * hidden, want_beliefs, want_goals);
-                let main = &mut scratch[0];
-                main.give_all([std::mem::replace(m, m_hat), std::mem::replace(w, w_obs), m_obs]);
-                Thoughts { beliefs, probs, stars }
-            }
+            Mind::Inferring(host) => host.think(obs, view_shape, listen, want_beliefs, want_goals),
         }
     }
 
@@ -620,15 +566,85 @@ impl<'a> Mind<'a> {
     fn into_train(self) -> Option<TrainTensors> {
         match self {
             Mind::Learning { tensors, .. } => Some(tensors),
-            Mind::Inferring { .. } => None,
+            Mind::Inferring(_) => None,
         }
     }
 
     /// A step's thoughts are done with: their buffers serve the next step.
     fn recycle(&mut self, thoughts: Thoughts) {
-        if let Mind::Inferring { scratch, .. } = self {
-            scratch[0].give_all(thoughts.beliefs.into_iter().chain(thoughts.probs));
+        if let Mind::Inferring(host) = self {
+            host.scratch[0].give_all(thoughts.beliefs.into_iter().chain(thoughts.probs));
         }
+    }
+}
+
+impl HostMind<'_> {
+    /// [`Mind::think`] on host buffers: observe on the parts' threads (and who hears whom
+    /// beside it), then each part's fusion and heads on its thread.
+    fn think(
+        &mut self,
+        obs: &[f32],
+        view_shape: [usize; 3],
+        listen: impl FnOnce(&[Range<usize>]) -> (Vec<Hearing>, Vec<Vec<Vec<usize>>>) + Send,
+        want_beliefs: bool,
+        want_goals: bool,
+    ) -> Thoughts {
+        let HostMind {
+            brain,
+            threads,
+            crew,
+            m,
+            w,
+            scratch,
+        } = self;
+        let brain: &HostBrain = brain;
+        let rows = m.len() / brain.hidden;
+        let parts = Exec::Infer { brain, threads: *threads }.parts(rows);
+        let stride = obs.len() / rows.max(1);
+        let hidden = brain.hidden;
+        let observe = |part: Range<usize>, scratch: &mut Scratch| {
+            let (o, n) = (&obs[part.start * stride..part.end * stride], part.len());
+            let (m, w) = (
+                &m[part.start * hidden..part.end * hidden],
+                &w[part.start * hidden..part.end * hidden],
+            );
+            brain.observe(o, view_shape, n, m, w, scratch)
+        };
+        // Eqs. 2–4 are row by row: two thirds of the rows are observed here, the rest on a
+        // crew member, which then builds who hears whom (it needs the positions only), so
+        // that both end together (an 80-robot mission, three interleaved runs: 6.7–6.8 ms
+        // against 7.2 with half here; building the graph first and then splitting observe
+        // was slower still)
+        let ((m_obs, w_obs), (hearings, stars)) = if parts.len() > 1 {
+            let here = rows * 2 / 3;
+            let [first, second, ..] = &mut scratch[..] else {
+                unreachable!("two scratches a split step")
+            };
+            let ((m0, w0), ((m1, w1), heard)) =
+                crew.alongside(|| observe(0..here, first), || (observe(here..rows, second), listen(&parts)));
+            let joined = (joined(first, &m0, &m1), joined(first, &w0, &w1));
+            first.give_all([m0, w0]);
+            second.give_all([m1, w1]);
+            (joined, heard)
+        } else {
+            (observe(0..rows, &mut scratch[0]), listen(&parts))
+        };
+        let think = |((part, hearing), scratch): ((Range<usize>, Hearing), &mut Scratch)| {
+            let m_hat = match hearing {
+                Hearing::Off => joined(scratch, &m_obs[part.start * hidden..part.end * hidden], &[]),
+                Hearing::Star(groups) => brain.fuse_star_rows(&m_obs, &w_obs, &groups, part.clone(), scratch),
+                Hearing::Complete(slots) => brain.fuse_complete_rows(&m_obs, &w_obs, &slots, part.clone(), scratch),
+            };
+            let q = want_beliefs.then(|| brain.beliefs(&m_hat, part.len(), scratch));
+            let p = want_goals.then(|| brain.goal_probs(&m_hat, part.len(), scratch));
+            (m_hat, q, p)
+        };
+        let items = parts.into_iter().zip(hearings).zip(scratch.iter_mut()).collect();
+        let thought: Vec<_> = crew.each(items, think);
+        let (m_hat, beliefs, probs) = gathered(thought, scratch, rows * hidden, want_beliefs, want_goals);
+        let main = &mut scratch[0];
+        main.give_all([std::mem::replace(m, m_hat), std::mem::replace(w, w_obs), m_obs]);
+        Thoughts { beliefs, probs, stars }
     }
 }
 
