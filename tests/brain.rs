@@ -609,6 +609,41 @@ fn the_gate_activations_cost_what_the_separate_sigmoid_and_tanh_kernels_cost() {
     assert!(together <= 2 * separate, "gate kernel {together:?}, its parts {separate:?}");
 }
 
+/// The state update runs a tile of 32 gate rows at a time, and with degree 3 a tile can
+/// start inside a group of rows sharing a state (rows 30, 31 and 32 share state 10): each
+/// row must still read its own state, whatever tile it is in.
+#[test]
+fn a_tile_that_starts_inside_a_shared_state_reads_that_state() {
+    use mapswarm::brain::fastmath::{lstm_state_rows, tanh_lane};
+    let (hidden, k, rows): (usize, usize, usize) = (16, 3, 66);
+    let act: Vec<f32> = (0..rows * 4 * hidden).map(|i| ((i * 7919) % 1999) as f32 / 1999.0).collect();
+    let c: Vec<f32> = (0..rows.div_ceil(k) * hidden)
+        .map(|i| ((i * 104_729) % 997) as f32 / 250.0 - 2.0)
+        .collect();
+    // the reference, written out plainly: row j from its quarters and state row j / k
+    let (mut want_h, mut want_c) = (vec![0.0f32; rows * hidden], vec![0.0f32; rows * hidden]);
+    for j in 0..rows {
+        let a = &act[j * 4 * hidden..];
+        for q in 0..hidden {
+            let (si, sf, tg, so) = (a[q], a[hidden + q], a[2 * hidden + q], a[3 * hidden + q]);
+            let c_new = sf * c[(j / k) * hidden + q] + si * tg;
+            want_c[j * hidden + q] = c_new;
+            want_h[j * hidden + q] = tanh_lane(c_new) * so;
+        }
+    }
+    let (mut h, mut c_new) = (vec![f32::NAN; rows * hidden], vec![f32::NAN; rows * hidden]);
+    for first in (0..rows).step_by(32) {
+        let end = (first + 32).min(rows);
+        let (h, c_new) = (&mut h[first * hidden..end * hidden], &mut c_new[first * hidden..end * hidden]);
+        lstm_state_rows(&act[first * 4 * hidden..end * 4 * hidden], &c, k, first, hidden, h, c_new);
+    }
+    assert_eq!(bits_of(&h), bits_of(&want_h), "h'");
+    assert_eq!(bits_of(&c_new), bits_of(&want_c), "c'");
+    let mut h_only = vec![f32::NAN; rows * hidden];
+    lstm_state_rows(&act, &c, k, 0, hidden, &mut h_only, &mut []);
+    assert_eq!(bits_of(&h_only), bits_of(&want_h), "h' without c'");
+}
+
 /// `train --shards 2` computes a batch's gradient in two halves on two threads: the same
 /// gradient as one shard up to float rounding (the loss is the same function of the batch),
 /// and exactly the same on every run.
