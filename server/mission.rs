@@ -448,7 +448,8 @@ enum Mind<'a> {
 /// parts of rows run.
 struct HostMind<'a> {
     brain: &'a HostBrain,
-    threads: usize,
+    /// Each step's parts of rows, one a thread ([`Exec::parts`]).
+    parts: Vec<Range<usize>>,
     /// The threads a step's parts of rows run on.
     crew: &'a Crew,
     m: Vec<f32>,
@@ -474,16 +475,17 @@ impl<'a> Mind<'a> {
                     entropies: Vec::new(),
                 },
             },
-            Exec::Infer { brain, threads } => Mind::Inferring(HostMind {
-                brain,
-                threads,
-                crew,
-                m: vec![0.0; rows * brain.hidden],
-                w: vec![0.0; rows * brain.hidden],
-                scratch: (0..Exec::Infer { brain, threads }.parts(rows).len().max(2))
-                    .map(|_| Scratch::default())
-                    .collect(),
-            }),
+            Exec::Infer { brain, .. } => {
+                let parts = exec.parts(rows);
+                Mind::Inferring(HostMind {
+                    brain,
+                    scratch: (0..parts.len().max(2)).map(|_| Scratch::default()).collect(),
+                    parts,
+                    crew,
+                    m: vec![0.0; rows * brain.hidden],
+                    w: vec![0.0; rows * brain.hidden],
+                })
+            }
         }
     }
 
@@ -591,7 +593,7 @@ impl HostMind<'_> {
     ) -> Thoughts {
         let HostMind {
             brain,
-            threads,
+            parts,
             crew,
             m,
             w,
@@ -599,7 +601,6 @@ impl HostMind<'_> {
         } = self;
         let brain: &HostBrain = brain;
         let rows = m.len() / brain.hidden;
-        let parts = Exec::Infer { brain, threads: *threads }.parts(rows);
         let stride = obs.len() / rows.max(1);
         let hidden = brain.hidden;
         let observe = |part: Range<usize>, scratch: &mut Scratch| {
@@ -620,14 +621,13 @@ impl HostMind<'_> {
             let [first, second, ..] = &mut scratch[..] else {
                 unreachable!("two scratches a split step")
             };
-            let ((m0, w0), ((m1, w1), heard)) =
-                crew.alongside(|| observe(0..here, first), || (observe(here..rows, second), listen(&parts)));
+            let ((m0, w0), ((m1, w1), heard)) = crew.alongside(|| observe(0..here, first), || (observe(here..rows, second), listen(parts)));
             let joined = (joined(first, &m0, &m1), joined(first, &w0, &w1));
             first.give_all([m0, w0]);
             second.give_all([m1, w1]);
             (joined, heard)
         } else {
-            (observe(0..rows, &mut scratch[0]), listen(&parts))
+            (observe(0..rows, &mut scratch[0]), listen(parts))
         };
         let think = |((part, hearing), scratch): ((Range<usize>, Hearing), &mut Scratch)| {
             let m_hat = match hearing {
@@ -639,7 +639,7 @@ impl HostMind<'_> {
             let p = want_goals.then(|| brain.goal_probs(&m_hat, part.len(), scratch));
             (m_hat, q, p)
         };
-        let items = parts.into_iter().zip(hearings).zip(scratch.iter_mut()).collect();
+        let items = parts.iter().cloned().zip(hearings).zip(scratch.iter_mut()).collect();
         let thought: Vec<_> = crew.each(items, think);
         let (m_hat, beliefs, probs) = gathered(thought, scratch, rows * hidden, want_beliefs, want_goals);
         let main = &mut scratch[0];

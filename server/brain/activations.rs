@@ -56,15 +56,11 @@ pub trait LstmActivations: Backend {
             vec![
                 Self::sigmoid_backward(i.0, i.1),
                 Self::sigmoid_backward(f.0, f.1),
-                Self::cell_tanh_backward(g.0, g.1),
+                tanh_from_output_backward::<Self>(g.0, g.1),
                 Self::sigmoid_backward(o.0, o.1),
             ],
             last,
         )
-    }
-
-    fn cell_tanh(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::float_tanh(x)
     }
 
     /// The cell's state update from activated gate rows `[σi, σf, g̃, σo]` (`[rows,
@@ -78,7 +74,7 @@ pub trait LstmActivations: Backend {
         let [i, f, g, o] = state_quarters::<Self>(act, &c);
         let c3 = Self::float_reshape(c, [states, 1, hidden].into());
         let c_new = Self::float_add(Self::float_mul(f, c3), Self::float_mul(i, g));
-        let h = Self::float_mul(o, Self::cell_tanh(c_new.clone()));
+        let h = Self::float_mul(o, Self::float_tanh(c_new.clone()));
         let h = Self::float_reshape(h, [rows, hidden].into());
         if with_c {
             Self::float_cat(vec![h, Self::float_reshape(c_new, [rows, hidden].into())], 0)
@@ -99,7 +95,7 @@ pub trait LstmActivations: Backend {
         let [i, f, g, o] = state_quarters::<Self>(act, &c);
         let c3 = Self::float_reshape(c, [states, 1, hidden].into());
         let c_new = Self::float_add(Self::float_mul(f.clone(), c3.clone()), Self::float_mul(i.clone(), g.clone()));
-        let t = Self::cell_tanh(c_new);
+        let t = Self::float_tanh(c_new);
         let k = rows / states.max(1);
         let half = |a: usize| {
             let rows_a_to_b = [Slice::new(a as isize, Some((a + rows) as isize), 1), Slice::new(0, None, 1)];
@@ -126,12 +122,12 @@ pub trait LstmActivations: Backend {
             Self::float_reshape(dc, [states, hidden].into()),
         )
     }
+}
 
-    /// `grad·(−t²+1)`, burn's tanh backward, from the output `t`.
-    fn cell_tanh_backward(output: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        let t2 = Self::float_mul(output.clone(), output);
-        Self::float_mul(grad, Self::float_add_scalar(Self::float_neg(t2), 1f32.into()))
-    }
+/// `grad·(−t²+1)`, burn's tanh backward, from the output `t`.
+fn tanh_from_output_backward<B: Backend>(output: FloatTensor<B>, grad: FloatTensor<B>) -> FloatTensor<B> {
+    let t2 = B::float_mul(output.clone(), output);
+    B::float_mul(grad, B::float_add_scalar(B::float_neg(t2), 1f32.into()))
 }
 
 /// Slices of the four gates `[i, f, g, o]` along the last axis.
