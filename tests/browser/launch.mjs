@@ -16,5 +16,8 @@ export async function launch(args) {
            '--disable-component-update', '--disable-sync', ...args],
   });
   const page = context.pages()[0] || await context.newPage();
+  // SwiftShader renders WebGL on the CPU: on a slow 2-core machine one screenshot of the
+  // Rerun viewer took over playwright's default 30 s
+  page.setDefaultTimeout(180_000);
   return { context, page };
 }

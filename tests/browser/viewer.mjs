@@ -37,7 +37,7 @@ const count = async (png) => page.evaluate(async ([b64, colours]) => {
 
 const start = Date.now();
 let shot, pixels = 0;
-while (Date.now() - start < 150_000) {
+while (Date.now() - start < 300_000) {
   await page.waitForTimeout(5_000);
   shot = await page.screenshot();
   pixels = await count(shot);
