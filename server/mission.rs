@@ -452,8 +452,9 @@ struct HostMind<'a> {
     parts: Vec<Range<usize>>,
     /// The threads a step's parts of rows run on.
     crew: &'a Crew,
-    m: Vec<f32>,
-    w: Vec<f32>,
+    rows: usize,
+    /// (m, w) after the last step, `None` before the first (the zero memory).
+    memory: Option<(Vec<f32>, Vec<f32>)>,
     /// The buffers of each part's steps (the part's thread takes and gives back).
     scratch: Vec<Scratch>,
 }
@@ -464,10 +465,7 @@ impl<'a> Mind<'a> {
             Exec::Train(brain) => Mind::Learning {
                 brain,
                 device,
-                memory: Some((
-                    Tensor::zeros([rows, brain.hidden], device),
-                    Tensor::zeros([rows, brain.hidden], device),
-                )),
+                memory: None,
                 logp: None,
                 tensors: TrainTensors {
                     class_logits: Vec::new(),
@@ -482,8 +480,8 @@ impl<'a> Mind<'a> {
                     scratch: (0..parts.len().max(2)).map(|_| Scratch::default()).collect(),
                     parts,
                     crew,
-                    m: vec![0.0; rows * brain.hidden],
-                    w: vec![0.0; rows * brain.hidden],
+                    rows,
+                    memory: None,
                 })
             }
         }
@@ -525,10 +523,9 @@ impl<'a> Mind<'a> {
                 logp,
                 tensors,
             } => {
-                let (m, w) = memory.take().expect("memory");
-                let rows = m.dims()[0];
+                let rows = obs.len() / (view_shape.iter().product::<usize>() + 2);
                 let (view_t, loc_t) = observation_tensors(obs, view_shape, rows, device);
-                let (m_obs, w_obs) = brain.observe(view_t, loc_t, m, w);
+                let (m_obs, w_obs) = brain.observe(view_t, loc_t, memory.take());
                 let (mut hearings, stars) = listen(std::slice::from_ref(&(0..rows)));
                 let m_hat = match hearings.pop().expect("one part") {
                     Hearing::Off => m_obs,
@@ -595,21 +592,18 @@ impl HostMind<'_> {
             brain,
             parts,
             crew,
-            m,
-            w,
+            rows,
+            memory,
             scratch,
         } = self;
-        let brain: &HostBrain = brain;
-        let rows = m.len() / brain.hidden;
+        let (brain, rows): (&HostBrain, usize) = (brain, *rows);
         let stride = obs.len() / rows.max(1);
         let hidden = brain.hidden;
         let observe = |part: Range<usize>, scratch: &mut Scratch| {
             let (o, n) = (&obs[part.start * stride..part.end * stride], part.len());
-            let (m, w) = (
-                &m[part.start * hidden..part.end * hidden],
-                &w[part.start * hidden..part.end * hidden],
-            );
-            brain.observe(o, view_shape, n, m, w, scratch)
+            let state = part.start * hidden..part.end * hidden;
+            let memory = memory.as_ref().map(|(m, w)| (&m[state.clone()], &w[state]));
+            brain.observe(o, view_shape, n, memory, scratch)
         };
         // Eqs. 2–4 are row by row: two thirds of the rows are observed here, the rest on a
         // crew member, which then builds who hears whom (it needs the positions only), so
@@ -643,7 +637,10 @@ impl HostMind<'_> {
         let thought: Vec<_> = crew.each(items, think);
         let (m_hat, beliefs, probs) = gathered(thought, scratch, rows * hidden, want_beliefs, want_goals);
         let main = &mut scratch[0];
-        main.give_all([std::mem::replace(m, m_hat), std::mem::replace(w, w_obs), m_obs]);
+        if let Some((m, w)) = memory.replace((m_hat, w_obs)) {
+            main.give_all([m, w]);
+        }
+        main.give(m_obs);
         Thoughts { beliefs, probs, stars }
     }
 }

@@ -21,7 +21,7 @@ fn counted_flops_are_every_product_that_runs_once_and_change_no_result() {
     let views = Tensor::<4>::random([rows, 1, 4, 4], burn::tensor::Distribution::Uniform(0.0, 1.0), &device);
     let positions = Tensor::<2>::zeros([rows, 2], &device);
     let state = || Tensor::<2>::zeros([rows, 32], &device);
-    let ((m, _), flops) = flops::counted(|| brain.observe(views.clone(), positions.clone(), state(), state()));
+    let ((m, _), flops) = flops::counted(|| brain.observe(views.clone(), positions.clone(), Some((state(), state()))));
     let product = |l: &Linear| {
         let [d_in, d_out] = l.weight.dims();
         2 * rows * d_in * d_out
@@ -41,9 +41,18 @@ fn counted_flops_are_every_product_that_runs_once_and_change_no_result() {
     let pixels: Vec<f32> = views.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
     let obs: Vec<f32> = pixels.chunks(16).flat_map(|v| v.iter().copied().chain([0.0, 0.0])).collect();
     let zeros = vec![0.0f32; rows * 32];
-    let (_, host_flops) = flops::counted(|| host.observe(&obs, [1, 4, 4], rows, &zeros, &zeros, &mut Scratch::default()));
+    let (_, host_flops) = flops::counted(|| host.observe(&obs, [1, 4, 4], rows, Some((&zeros, &zeros)), &mut Scratch::default()));
     assert_eq!(host_flops, flops, "the host path counts what it multiplies");
-    let (m_again, _) = brain.observe(views, positions, state(), state());
+    // A first step (the zero memory) skips the recurrent product, and counts without it.
+    let (_, first) = flops::counted(|| brain.observe(views.clone(), positions.clone(), None));
+    let (_, host_first) = flops::counted(|| host.observe(&obs, [1, 4, 4], rows, None, &mut Scratch::default()));
+    let recurrent = product(&brain.memory.recurrent) as u64;
+    assert_eq!(
+        (first, host_first),
+        (flops - recurrent, flops - recurrent),
+        "no recurrent product from the zero memory"
+    );
+    let (m_again, _) = brain.observe(views, positions, Some((state(), state())));
     assert_eq!(m.into_data(), m_again.into_data(), "counting changes no bit");
     let (_, idle) = flops::counted(|| ());
     assert_eq!(idle, 0, "nothing counted outside");

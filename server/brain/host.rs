@@ -277,10 +277,20 @@ impl HostLstm {
     /// broadcast over the k inputs) — gathered a tile at a time and updated while in cache
     /// ([`cell_tiles`]).
     #[allow(clippy::too_many_arguments)]
-    fn shared_cell(&self, proj: &[f32], slot: &[usize], h: &[f32], c: &[f32], rows: usize, k: usize, scratch: &mut Scratch) -> Vec<f32> {
+    fn shared_cell(
+        &self,
+        proj: &[f32],
+        slot: &[usize],
+        h: &[f32],
+        c: &[f32],
+        rows: usize,
+        k: usize,
+        out: CellOut,
+        scratch: &mut Scratch,
+    ) -> Vec<f32> {
         let rec = self.recurrent.forward(h, self.hidden(), rows, scratch);
         let gates = Gates::Gathered { proj, slot, rec: &rec };
-        let (h_new, _) = cell_tiles(rows * k, gates, c, k, self.hidden(), false, scratch);
+        let (h_new, _) = cell_tiles(rows * k, gates, c, k, self.hidden(), out, scratch);
         scratch.give(rec);
         h_new
     }
@@ -360,16 +370,16 @@ impl HostBrain {
     }
 
     /// Eqs. 2–4 ([`Brain::observe`]): `obs` holds `rows` rows of `[view pixels; position]`
-    /// (the view `[channels, side, side]`), `m` and `w` `[rows, hidden]`; returns `(m, w)`.
-    /// Every buffer this and the other steps below return is taken from `scratch`: give it
-    /// back when done.
+    /// (the view `[channels, side, side]`), `memory` is `(m, w)`, each `[rows, hidden]`, or
+    /// `None` for the zero memory of a mission's first step (no recurrent product, as
+    /// [`super::LstmCell::step_from_zero`]); returns `(m, w)`. Every buffer this and the
+    /// other steps below return is taken from `scratch`: give it back when done.
     pub fn observe(
         &self,
         obs: &[f32],
         view_shape: [usize; 3],
         rows: usize,
-        m: &[f32],
-        w: &[f32],
+        memory: Option<(&[f32], &[f32])>,
         scratch: &mut Scratch,
     ) -> (Vec<f32>, Vec<f32>) {
         let stride = view_shape.iter().product::<usize>() + 2;
@@ -378,10 +388,21 @@ impl HostBrain {
         self.v.forward_into(obs, stride, view_shape, rows, &mut x, a + b, 0, scratch);
         self.g1.forward_into(obs, stride, view_shape, rows, &mut x, a + b, a, scratch);
         let mut gates = self.memory.input.forward(&x, a + b, rows, scratch);
-        let four = 4 * self.hidden;
-        self.memory.recurrent.add_product_into(m, self.hidden, rows, &mut gates, four);
-        let state = cell_tiles(rows, Gates::InPlace(&mut gates), w, 1, self.hidden, true, scratch);
-        scratch.give_all([x, gates]);
+        let hidden = self.hidden;
+        let zero_w = if memory.is_none() {
+            scratch.zeros(rows * hidden)
+        } else {
+            Vec::new()
+        };
+        let w = match memory {
+            Some((m, w)) => {
+                self.memory.recurrent.add_product_into(m, hidden, rows, &mut gates, 4 * hidden);
+                w
+            }
+            None => &zero_w[..],
+        };
+        let state = cell_tiles(rows, Gates::InPlace(&mut gates), w, 1, hidden, CellOut::States, scratch);
+        scratch.give_all([x, gates, zero_w]);
         state
     }
 
@@ -408,14 +429,15 @@ impl HostBrain {
             let proj = star.cell.input.forward(&neighbour_m, hidden, distinct.len(), scratch);
             let own_m = gather(m, hidden, rows.clone(), scratch);
             let own_w = gather(w, hidden, rows.clone(), scratch);
-            let h = star.cell.shared_cell(&proj, &slot, &own_m, &own_w, n, k, scratch); // [n·k, hidden]
-            let mean = mean_of_groups(&h, n, k, hidden, scratch);
+            let mean = star
+                .cell
+                .shared_cell(&proj, &slot, &own_m, &own_w, n, k, CellOut::MeanOfGroups, scratch); // [n, hidden]
             let fused = star.fuse.forward(&mean, hidden, n, scratch);
             for (r, d) in rows.zip(fused.chunks_exact(hidden)) {
                 let out = &mut delta[(r - part.start) * hidden..(r - part.start + 1) * hidden];
                 out.iter_mut().zip(d).for_each(|(o, d)| *o += *d);
             }
-            scratch.give_all([neighbour_m, proj, own_m, own_w, h, mean, fused]);
+            scratch.give_all([neighbour_m, proj, own_m, own_w, mean, fused]);
         }
         m_hat.iter_mut().zip(&delta).for_each(|(m, d)| *m += *d);
         scratch.give(delta);
@@ -436,7 +458,9 @@ impl HostBrain {
         let proj = fusion.cell.input.forward(&neighbour_m, hidden, distinct.len(), scratch);
         let own = &m[part.start * hidden..part.end * hidden];
         let own_w = &w[part.start * hidden..part.end * hidden];
-        let mut h = fusion.cell.shared_cell(&proj, &slot, own, own_w, rows, per_row, scratch); // [rows·F·s, hidden]
+        let mut h = fusion
+            .cell
+            .shared_cell(&proj, &slot, own, own_w, rows, per_row, CellOut::Hidden, scratch); // [rows·F·s, hidden]
         scratch.give_all([neighbour_m, proj]);
         for (h_row, &j) in h.chunks_exact_mut(hidden).zip(heard) {
             let mask = if j >= 0 { 1.0f32 } else { 0.0 };
@@ -503,19 +527,6 @@ fn softmax_row(row: &mut [f32]) {
     row.iter_mut().for_each(|x| *x *= inv);
 }
 
-/// burn-flex's `mean_dim(1)` of `[n, k, hidden]`: `(0 + h_1 + … + h_k) / k`.
-fn mean_of_groups(h: &[f32], n: usize, k: usize, hidden: usize, scratch: &mut Scratch) -> Vec<f32> {
-    let mut mean = scratch.zeros(n * hidden);
-    for (r, out) in mean.chunks_exact_mut(hidden).enumerate() {
-        for j in 0..k {
-            let row = &h[(r * k + j) * hidden..(r * k + j + 1) * hidden];
-            out.iter_mut().zip(row).for_each(|(o, x)| *o += *x);
-        }
-        out.iter_mut().for_each(|o| *o /= k as f32);
-    }
-    mean
-}
-
 /// burn-flex's `sum_dim(1)` of `[rows, folds, width]`, in order from 0.
 fn sum_of_folds(h: &[f32], rows: usize, folds: usize, width: usize, scratch: &mut Scratch) -> Vec<f32> {
     let mut out = scratch.zeros(rows * width);
@@ -545,14 +556,38 @@ enum Gates<'a> {
     },
 }
 
+/// What [`cell_tiles`] returns of the updated cells.
+#[derive(Clone, Copy, PartialEq)]
+enum CellOut {
+    /// h' and c' of every gate row.
+    States,
+    /// h' of every gate row (c' empty).
+    Hidden,
+    /// The mean of h' over each group of `k` consecutive gate rows (the rows sharing a
+    /// state), `[n / k, hidden]`, in burn-flex's `mean_dim(1)` order `(0 + h_1 + … + h_k) / k`,
+    /// summed while a tile's h' is in cache (c' empty).
+    MeanOfGroups,
+}
+
 /// The cell update of `n` gate rows `[i, f, g, o]` (each `4·hidden`), gate row j sharing
 /// cell state `c[j / k]`: `c' = σ(f)·c + σ(i)·tanh(g)`, `h' = σ(o)·tanh(c')`, a tile of
 /// [`TILE_ROWS`] rows at a time, activated in place (each element's arithmetic is the same
-/// in any order). Returns (h', c') as `[n, hidden]` (c' empty unless `keep_c`).
-fn cell_tiles(n: usize, mut gates: Gates, c: &[f32], k: usize, hidden: usize, keep_c: bool, scratch: &mut Scratch) -> (Vec<f32>, Vec<f32>) {
+/// in any order). Returns (h', c') as [`CellOut`] asks.
+fn cell_tiles(n: usize, mut gates: Gates, c: &[f32], k: usize, hidden: usize, out: CellOut, scratch: &mut Scratch) -> (Vec<f32>, Vec<f32>) {
     let four = 4 * hidden;
-    let mut h = scratch.to_overwrite(n * hidden);
-    let mut c_new = if keep_c { scratch.to_overwrite(n * hidden) } else { Vec::new() };
+    let mean = out == CellOut::MeanOfGroups;
+    // a mean's h' lives a tile at a time in `h_tile`; its groups' means in `h`
+    let mut h = scratch.to_overwrite(if mean { n / k } else { n } * hidden);
+    let mut h_tile = if mean {
+        scratch.to_overwrite(TILE_ROWS.min(n) * hidden)
+    } else {
+        Vec::new()
+    };
+    let mut c_new = if out == CellOut::States {
+        scratch.to_overwrite(n * hidden)
+    } else {
+        Vec::new()
+    };
     let mut buffer = match gates {
         Gates::Gathered { .. } => scratch.to_overwrite(TILE_ROWS.min(n) * four),
         Gates::InPlace(_) => Vec::new(),
@@ -571,13 +606,39 @@ fn cell_tiles(n: usize, mut gates: Gates, c: &[f32], k: usize, hidden: usize, ke
                 tile
             }
         };
-        let c_out = if keep_c {
+        let c_out = if out == CellOut::States {
             &mut c_new[first * hidden..end * hidden]
         } else {
             &mut [][..]
         };
-        lstm_state_rows(tile, c, k, first, hidden, &mut h[first * hidden..end * hidden], c_out);
+        let h_out = if mean {
+            &mut h_tile[..(end - first) * hidden]
+        } else {
+            &mut h[first * hidden..end * hidden]
+        };
+        lstm_state_rows(tile, c, k, first, hidden, h_out, c_out);
+        if mean {
+            add_to_means(&h_tile[..(end - first) * hidden], first, k, hidden, &mut h);
+        }
     }
-    scratch.give(buffer);
+    scratch.give_all([buffer, h_tile]);
     (h, c_new)
+}
+
+/// Adds h' of gate rows `first..` to their groups' means (`means[j / k]`), as burn-flex's
+/// `mean_dim(1)`: a group's first row starts its sum at `0 + h` (written `h + 0.0`, the same
+/// sum, so no mean needs zeroing first), and its last divides it by k.
+fn add_to_means(h: &[f32], first: usize, k: usize, hidden: usize, means: &mut [f32]) {
+    for (jt, row) in h.chunks_exact(hidden).enumerate() {
+        let j = first + jt;
+        let mean = &mut means[(j / k) * hidden..][..hidden];
+        if j.is_multiple_of(k) {
+            mean.iter_mut().zip(row).for_each(|(m, x)| *m = *x + 0.0);
+        } else {
+            mean.iter_mut().zip(row).for_each(|(m, x)| *m += *x);
+        }
+        if j % k == k - 1 {
+            mean.iter_mut().for_each(|m| *m /= k as f32);
+        }
+    }
 }

@@ -46,6 +46,22 @@ impl LstmCell {
         gate_ops(gates, c)
     }
 
+    /// [`Self::step`] from the zero state (h = c = 0, a mission's first step) without the
+    /// recurrent product: `0·W_h` is +0, and adding +0 changes no gate's value (a −0 gate
+    /// pre-activation would become +0, which σ, tanh and `c' = σf·0 + σi·g̃` map to the
+    /// same bits), so the step is [`Self::step`]'s to the bit, and its W_h gradient, a
+    /// product of zeros, is not computed.
+    ///
+    /// # Shapes
+    /// - x: `[rows, d_input]`; returns `(h', c')`, each `[rows, d_hidden]`
+    pub fn step_from_zero(&self, x: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let rows = x.dims()[0];
+        let hidden = self.recurrent.weight.dims()[0];
+        let gates = linear(&self.input, x); // [rows, 4·hidden]
+        let c = Tensor::zeros([rows, hidden], &gates.device());
+        gate_ops(gates, c)
+    }
+
     /// One step of `k` inputs that share one state (a star's neighbours), from the inputs'
     /// projections `input(x)` (with its bias): the fusions project each distinct neighbour
     /// once and gather, and the recurrent projection of the state is computed once per row

@@ -143,11 +143,17 @@ impl Brain {
     ///
     /// # Shapes
     /// - views: `[rows, channels, view, view]`, positions: `[rows, 2]` in [-1, 1]
-    /// - m, w: `[rows, hidden]`; returns `(m, w)`
-    pub fn observe(&self, views: Tensor<4>, positions: Tensor<2>, m: Tensor<2>, w: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+    /// - memory: `(m, w)`, each `[rows, hidden]`, or `None` for the zero memory of a
+    ///   mission's first step ([`LstmCell::step_from_zero`]: the same bits, one product less)
+    /// - returns `(m, w)`
+    pub fn observe(&self, views: Tensor<4>, positions: Tensor<2>, memory: Option<(Tensor<2>, Tensor<2>)>) -> (Tensor<2>, Tensor<2>) {
         let v = self.v.forward(views.clone(), None); // [rows, a]
         let u = self.g1.forward(views, Some(positions)); // [rows, b]
-        self.memory.step(Tensor::cat(vec![v, u], 1), m, w)
+        let x = Tensor::cat(vec![v, u], 1);
+        match memory {
+            Some((m, w)) => self.memory.step(x, m, w),
+            None => self.memory.step_from_zero(x),
+        }
     }
 
     /// C(v̂): class logits from the head of the fused state.
