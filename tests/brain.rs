@@ -800,6 +800,39 @@ fn host_of<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
 }
 
+/// `rows` random observations for a model: its views and positions as tensors, and the
+/// same as the host rows `[view pixels; position]` the mission loop writes. Seeds `seed`
+/// (views) and `seed + 1` (positions).
+struct Observations {
+    views: Tensor<4>,
+    positions: Tensor<2>,
+    host_rows: Vec<f32>,
+    shape: [usize; 3],
+}
+
+fn observations(model: &LoadedModel, rows: usize, seed: u64, device: &Device) -> Observations {
+    let cfg = model.card.brain.as_ref().unwrap();
+    let e = model.card.team.view.encoder_size;
+    let patch = cfg.channels * e * e;
+    let views = uniform(rows * patch, 0.0, 1.0, seed);
+    let locs = uniform(rows * 2, -1.0, 1.0, seed + 1);
+    let host_rows = (0..rows)
+        .flat_map(|r| {
+            views[r * patch..(r + 1) * patch]
+                .iter()
+                .chain(&locs[r * 2..r * 2 + 2])
+                .copied()
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    Observations {
+        views: Tensor::from_data(TensorData::new(views, [rows, cfg.channels, e, e]), device),
+        positions: Tensor::from_data(TensorData::new(locs, [rows, 2]), device),
+        host_rows,
+        shape: [cfg.channels, e, e],
+    }
+}
+
 /// A mission's first step starts from the zero memory and skips the recurrent product
 /// (`0·W_h`); that must change no bit of (m, w) against multiplying the zeros out, on the
 /// burn modules (training) and the host path (inference), for every shipped team model.
@@ -811,39 +844,20 @@ fn a_first_step_without_the_recurrent_product_gives_the_zero_states_bits() {
     for name in ["mnist-star4", "mnist-complete5", "campus-star4", "campus-complete5"] {
         let model = load_model(&dir.join(name), &device).unwrap();
         let (brain, host) = (model.brain().unwrap(), model.host().unwrap());
-        let cfg = model.card.brain.as_ref().unwrap();
-        let e = model.card.team.view.encoder_size;
-        let patch = cfg.channels * e * e;
         let hidden = brain.hidden;
-        let views = uniform(rows * patch, 0.0, 1.0, 5);
-        let locs = uniform(rows * 2, -1.0, 1.0, 6);
-        let obs: Vec<f32> = (0..rows)
-            .flat_map(|r| {
-                views[r * patch..(r + 1) * patch]
-                    .iter()
-                    .chain(&locs[r * 2..r * 2 + 2])
-                    .copied()
-                    .collect::<Vec<_>>()
-            })
-            .collect();
-        let view_t = || Tensor::<4>::from_data(TensorData::new(views.clone(), [rows, cfg.channels, e, e]), &device);
-        let loc_t = || Tensor::<2>::from_data(TensorData::new(locs.clone(), [rows, 2]), &device);
+        let o = observations(&model, rows, 5, &device);
         let zeros = vec![0.0f32; rows * hidden];
         let zero_t = || Tensor::<2>::zeros([rows, hidden], &device);
-        let (m_zero, w_zero) = brain.observe(view_t(), loc_t(), Some((zero_t(), zero_t())));
-        let (m_first, w_first) = brain.observe(view_t(), loc_t(), None);
-        assert_eq!(
-            host_bits(&host_of(m_first.clone())),
-            host_bits(&host_of(m_zero.clone())),
-            "{name}: burn, m"
-        );
-        assert_eq!(host_bits(&host_of(w_first)), host_bits(&host_of(w_zero)), "{name}: burn, w");
-        let shape = [cfg.channels, e, e];
-        let (m_host_zero, w_host_zero) = host.observe(&obs, shape, rows, Some((&zeros, &zeros)), &mut Scratch::default());
-        let (m_host, w_host) = host.observe(&obs, shape, rows, None, &mut Scratch::default());
+        let (m_zero, w_zero) = brain.observe(o.views.clone(), o.positions.clone(), Some((zero_t(), zero_t())));
+        let (m_first, w_first) = brain.observe(o.views, o.positions, None);
+        let bits = |t: &Tensor<2>| host_bits(&host_of(t.clone()));
+        assert_eq!(bits(&m_first), bits(&m_zero), "{name}: burn, m");
+        assert_eq!(bits(&w_first), bits(&w_zero), "{name}: burn, w");
+        let (m_host_zero, w_host_zero) = host.observe(&o.host_rows, o.shape, rows, Some((&zeros, &zeros)), &mut Scratch::default());
+        let (m_host, w_host) = host.observe(&o.host_rows, o.shape, rows, None, &mut Scratch::default());
         assert_eq!(host_bits(&m_host), host_bits(&m_host_zero), "{name}: host, m");
         assert_eq!(host_bits(&w_host), host_bits(&w_host_zero), "{name}: host, w");
-        assert_eq!(host_bits(&m_host), host_bits(&host_of(m_first)), "{name}: host against burn, m");
+        assert_eq!(host_bits(&m_host), bits(&m_first), "{name}: host against burn, m");
     }
 }
 
@@ -859,34 +873,16 @@ fn the_host_brain_computes_the_burn_modules_bits_for_every_shipped_team_model() 
     for name in ["mnist-star4", "mnist-complete5", "campus-star4", "campus-complete5"] {
         let model = load_model(&dir.join(name), &device).unwrap();
         let (brain, host) = (model.brain().unwrap(), model.host().unwrap());
-        let cfg = model.card.brain.as_ref().unwrap();
-        let e = model.card.team.view.encoder_size;
-        let patch = cfg.channels * e * e;
         let hidden = brain.hidden;
-        // observation rows [view; position], as the mission loop writes them
-        let views = uniform(rows * patch, 0.0, 1.0, 1);
-        let locs = uniform(rows * 2, -1.0, 1.0, 2);
-        let obs: Vec<f32> = (0..rows)
-            .flat_map(|r| {
-                views[r * patch..(r + 1) * patch]
-                    .iter()
-                    .chain(&locs[r * 2..r * 2 + 2])
-                    .copied()
-                    .collect::<Vec<_>>()
-            })
-            .collect();
+        let o = observations(&model, rows, 1, &device);
         let (m0, w0) = (uniform(rows * hidden, -1.0, 1.0, 3), uniform(rows * hidden, -1.0, 1.0, 4));
         let tensor2 = |v: &[f32], width: usize| Tensor::<2>::from_data(TensorData::new(v.to_vec(), [rows, width]), &device);
-        let (m_t, w_t) = brain.observe(
-            Tensor::<4>::from_data(TensorData::new(views.clone(), [rows, cfg.channels, e, e]), &device),
-            tensor2(&locs, 2),
-            Some((tensor2(&m0, hidden), tensor2(&w0, hidden))),
-        );
+        let (m_t, w_t) = brain.observe(o.views, o.positions, Some((tensor2(&m0, hidden), tensor2(&w0, hidden))));
         // buffers left full of NaN by an earlier user: a value the host steps read before
         // writing it would show in the bits
         let mut scratch = Scratch::default();
         scratch.give_all((0..Scratch::KEPT).map(|k| vec![f32::NAN; 64 << (k % 12)]));
-        let (m, w) = host.observe(&obs, [cfg.channels, e, e], rows, Some((&m0, &w0)), &mut scratch);
+        let (m, w) = host.observe(&o.host_rows, o.shape, rows, Some((&m0, &w0)), &mut scratch);
         assert_eq!(host_bits(&m), host_bits(&host_of(m_t.clone())), "{name}: observe, m");
         assert_eq!(host_bits(&w), host_bits(&host_of(w_t.clone())), "{name}: observe, w");
 
