@@ -64,6 +64,11 @@ pub struct BenchReport {
     pub eval_full_test_n10_t12_accuracy: f64,
     pub mission_n80_t15_ms: f64,
     pub train_steps_per_s: f64,
+    /// FLOPs one training step executes: every product of its forward and backward passes
+    /// (`brain::flops`, dense layers; a convolution's backward is not counted).
+    pub train_executed_flops_per_step: f64,
+    /// Executed FLOPs per second of training at the default shards, GFLOP/s.
+    pub train_executed_gflops: f64,
     pub matmul_gflops: f64,
     pub matmul_gflops_model_shape: f64,
     /// The 1024³ product on one core (how the binary runs every product, see
@@ -352,7 +357,15 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
                 train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad);
             }
             let rate = n_steps as f64 / started.elapsed().as_secs_f64();
-            eprintln!("training (N=5, B=64, T=12), {shards} shard(s): {rate:.2} steps/s");
+            // The work of one more step, counted (not timed).
+            let (_, flops) = crate::brain::flops::counted(|| train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad));
+            r.train_executed_flops_per_step = flops as f64;
+            r.train_executed_gflops = flops as f64 * rate / 1e9;
+            eprintln!(
+                "training (N=5, B=64, T=12), {shards} shard(s): {rate:.2} steps/s, {:.3} GFLOP executed a step, {:.1} GFLOP/s",
+                flops as f64 / 1e9,
+                r.train_executed_gflops
+            );
             r.train_steps_per_s_by_shards.insert(shards.to_string(), rate);
             r.train_steps_per_s = rate;
         }

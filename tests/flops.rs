@@ -1,8 +1,15 @@
 //! The FLOP counter of `mapswarm bench` (`brain::flops`), alone in its binary: the counter
-//! is process-wide, so no other test's products may run while it counts.
+//! is process-wide, so no other test's products may run while it counts, and the tests
+//! here take turns ([`one_at_a_time`]).
 
 use burn::prelude::*;
 use mapswarm::brain::*;
+
+/// Held by each test while it counts: the counter is one for the process.
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static COUNTER: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    COUNTER.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
 
 fn tiny_brain(device: &Device, fusion: FusionKind) -> Brain {
     device.seed(7);
@@ -15,6 +22,7 @@ fn tiny_brain(device: &Device, fusion: FusionKind) -> Brain {
 #[test]
 fn counted_flops_are_every_product_that_runs_once_and_change_no_result() {
     use burn::nn::Linear;
+    let _turn = one_at_a_time();
     let device = Device::flex();
     let brain = tiny_brain(&device, FusionKind::Star);
     let rows = 3;
@@ -56,4 +64,28 @@ fn counted_flops_are_every_product_that_runs_once_and_change_no_result() {
     assert_eq!(m.into_data(), m_again.into_data(), "counting changes no bit");
     let (_, idle) = flops::counted(|| ());
     assert_eq!(idle, 0, "nothing counted outside");
+}
+
+/// A training step's backward counts the products it runs: `xᵀ·dy` for every layer's
+/// weight and `dy·Wᵀ` only where the layer's input needs a gradient (not the views and
+/// positions, not a state that is data).
+#[test]
+fn a_backward_counts_each_weights_product_and_an_inputs_only_where_it_is_tracked() {
+    use burn::nn::Linear;
+    let _turn = one_at_a_time();
+    let device = Device::flex().autodiff();
+    let brain = tiny_brain(&device, FusionKind::Star);
+    let rows = 3;
+    let views = Tensor::<4>::random([rows, 1, 4, 4], burn::tensor::Distribution::Uniform(0.0, 1.0), &device);
+    let positions = Tensor::<2>::zeros([rows, 2], &device);
+    let state = || Tensor::<2>::zeros([rows, 32], &device);
+    let ((m, _), forward) = flops::counted(|| brain.observe(views.clone(), positions.clone(), Some((state(), state()))));
+    let (_, backward) = flops::counted(|| m.sum().backward());
+    let product = |l: &Linear| {
+        let [d_in, d_out] = l.weight.dims();
+        (2 * rows * d_in * d_out) as u64
+    };
+    // The first layers of V and G1 read the views (and positions), F's recurrent layer the given state.
+    let untracked_inputs = [&brain.v.fc1, &brain.g1.fc1, &brain.memory.recurrent];
+    assert_eq!(backward, 2 * forward - untracked_inputs.iter().map(|l| product(l)).sum::<u64>());
 }

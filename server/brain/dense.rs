@@ -131,14 +131,13 @@ fn tensor(values: Vec<f32>, dims: Vec<usize>) -> FlexTensor {
 }
 
 /// `(rows, last)`: every leading axis folded into the rows.
-fn rows_and_width(t: &FlexTensor) -> (usize, usize) {
-    let dims = t.shape().to_vec();
+fn rows_and_width(dims: &[usize]) -> (usize, usize) {
     let last = *dims.last().expect("at least one axis");
     (dims[..dims.len() - 1].iter().product(), last)
 }
 
 fn flex_dense(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) -> FlexTensor {
-    let (rows, d_in) = rows_and_width(x);
+    let (rows, d_in) = rows_and_width(&x.shape());
     let (w_in, d_out) = (weight.shape()[0], weight.shape()[1]);
     assert_eq!(d_in, w_in, "dense: input width {d_in} for a weight of {w_in} rows");
     let (xs, ws) = (elements(x), elements(weight));
@@ -164,7 +163,7 @@ impl Dense for Flex {
     }
 
     fn dense_x_backward(weight: FlexTensor, grad: FlexTensor) -> FlexTensor {
-        let (rows, d_out) = rows_and_width(&grad);
+        let (rows, d_out) = rows_and_width(&grad.shape());
         let d_in = weight.shape()[0];
         let (gs, ws) = (elements(&grad), elements(&weight));
         let dx = product(rows, d_out, d_in, Operand::rows(&gs, d_out), Operand::transposed(&ws, d_out));
@@ -174,15 +173,15 @@ impl Dense for Flex {
     }
 
     fn dense_weight_backward(x: FlexTensor, grad: FlexTensor) -> FlexTensor {
-        let (rows, d_in) = rows_and_width(&x);
-        let (_, d_out) = rows_and_width(&grad);
+        let (rows, d_in) = rows_and_width(&x.shape());
+        let (_, d_out) = rows_and_width(&grad.shape());
         let (xs, gs) = (elements(&x), elements(&grad));
         let dw = product(d_in, rows, d_out, Operand::transposed(&xs, d_in), Operand::rows(&gs, d_out));
         tensor(dw, vec![d_in, d_out])
     }
 
     fn dense_bias_backward(grad: FlexTensor) -> FlexTensor {
-        let (_, d_out) = rows_and_width(&grad);
+        let (_, d_out) = rows_and_width(&grad.shape());
         let gs = elements(&grad);
         let mut db = vec![0.0f32; d_out];
         for row in gs.chunks_exact(d_out) {
@@ -208,10 +207,16 @@ fn register_grads<B: Backend + Dense, const N: usize>(ops: Ops<Kept<B>, N>, grad
     let grad = grads.consume::<B>(&ops.node);
     let (x, weight) = ops.state;
     let [node_x, node_w, node_b] = std::array::from_fn(|i| ops.parents.get(i).cloned().flatten());
+    // dy is [rows, d_out], W [d_in, d_out]: the products below, counted as they run.
+    let (rows, d_out) = rows_and_width(&grad.shape());
     if let Some(node) = node_x {
+        let d_in = weight.as_ref().map_or(0, |w| w.shape()[0]);
+        super::flops::add_product(rows, d_out, d_in);
         grads.register::<B>(node.id, B::dense_x_backward(weight.expect("kept for x"), grad.clone()));
     }
     if let Some(node) = node_w {
+        let d_in = x.as_ref().map_or(0, |x| rows_and_width(&x.shape()).1);
+        super::flops::add_product(d_in, rows, d_out);
         grads.register::<B>(node.id, B::dense_weight_backward(x.expect("kept for W"), grad.clone()));
     }
     if let Some(node) = node_b {

@@ -2,8 +2,10 @@
 //! convolution of the networks goes through [`linear`] or [`conv`], which add the
 //! product's multiply-adds ×2 — from the shapes of the tensors it is given, so the count
 //! follows the layers and the batch as they are — to a process-wide counter while
-//! [`counted`] runs. Element-wise work (activations, the state update, means) is not
-//! counted. Only `mapswarm bench` turns counting on; otherwise each call is one relaxed
+//! [`counted`] runs. A training backward counts its products too, where [`super::dense`]
+//! registers them (`xᵀ·dy` for each weight, `dy·Wᵀ` for each input that needs a
+//! gradient; a convolution's backward is not counted). Element-wise work (activations,
+//! the state update, means) is not counted. Only `mapswarm bench` turns counting on; otherwise each call is one relaxed
 //! load.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
