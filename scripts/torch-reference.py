@@ -123,6 +123,9 @@ class Net:
     """The brain's step functions, eager or each `torch.compile`d (dynamic shapes)."""
 
     def __init__(self, brain, compiled):
+        # The star step specialises on its degree k (1..δ) and the warm-ups meet every shape
+        # class; dynamo's default of 8 compilations a function fell back to eager in timing.
+        torch._dynamo.config.recompile_limit = 64
         wrap = (lambda f: torch.compile(f, dynamic=True)) if compiled else (lambda f: f)
         self.brain = brain
         self.observe = wrap(brain.observe)
