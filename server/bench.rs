@@ -357,18 +357,19 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
                 train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad);
             }
             let rate = n_steps as f64 / started.elapsed().as_secs_f64();
-            // The work of one more step, counted (not timed).
-            let (_, flops) = crate::brain::flops::counted(|| train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad));
-            r.train_executed_flops_per_step = flops as f64;
-            r.train_executed_gflops = flops as f64 * rate / 1e9;
-            eprintln!(
-                "training (N=5, B=64, T=12), {shards} shard(s): {rate:.2} steps/s, {:.3} GFLOP executed a step, {:.1} GFLOP/s",
-                flops as f64 / 1e9,
-                r.train_executed_gflops
-            );
+            eprintln!("training (N=5, B=64, T=12), {shards} shard(s): {rate:.2} steps/s");
             r.train_steps_per_s_by_shards.insert(shards.to_string(), rate);
             r.train_steps_per_s = rate;
         }
+        // The work of one more step (the same for any shard count), counted, not timed.
+        let (_, flops) = crate::brain::flops::counted(|| train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad));
+        r.train_executed_flops_per_step = flops as f64;
+        r.train_executed_gflops = flops as f64 * r.train_steps_per_s / 1e9;
+        eprintln!(
+            "training: {:.3} GFLOP executed a step, {:.1} GFLOP/s",
+            flops as f64 / 1e9,
+            r.train_executed_gflops
+        );
         r.peak_rss_mb.insert("train".into(), peak_rss_mb());
     }
 

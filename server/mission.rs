@@ -452,7 +452,6 @@ struct HostMind<'a> {
     parts: Vec<Range<usize>>,
     /// The threads a step's parts of rows run on.
     crew: &'a Crew,
-    rows: usize,
     /// (m, w) after the last step, `None` before the first (the zero memory).
     memory: Option<(Vec<f32>, Vec<f32>)>,
     /// The buffers of each part's steps (the part's thread takes and gives back).
@@ -480,7 +479,6 @@ impl<'a> Mind<'a> {
                     scratch: (0..parts.len().max(2)).map(|_| Scratch::default()).collect(),
                     parts,
                     crew,
-                    rows,
                     memory: None,
                 })
             }
@@ -592,11 +590,11 @@ impl HostMind<'_> {
             brain,
             parts,
             crew,
-            rows,
             memory,
             scratch,
         } = self;
-        let (brain, rows): (&HostBrain, usize) = (brain, *rows);
+        let brain: &HostBrain = brain;
+        let rows = parts.last().map_or(0, |part| part.end); // the parts cover 0..rows
         let stride = obs.len() / rows.max(1);
         let hidden = brain.hidden;
         let observe = |part: Range<usize>, scratch: &mut Scratch| {

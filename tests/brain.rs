@@ -800,6 +800,9 @@ fn host_of<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
 }
 
+/// Every team model `assets/models` ships (MLP and conv encoders, star and Complete-⟨N⟩).
+const SHIPPED_TEAM_MODELS: [&str; 4] = ["mnist-star4", "mnist-complete5", "campus-star4", "campus-complete5"];
+
 /// `rows` random observations for a model: its views and positions as tensors, and the
 /// same as the host rows `[view pixels; position]` the mission loop writes. Seeds `seed`
 /// (views) and `seed + 1` (positions).
@@ -839,10 +842,9 @@ fn observations(model: &LoadedModel, rows: usize, seed: u64, device: &Device) ->
 #[test]
 fn a_first_step_without_the_recurrent_product_gives_the_zero_states_bits() {
     let device = Device::flex();
-    let dir = mapswarm::assets::models_dir();
     let rows = 23;
-    for name in ["mnist-star4", "mnist-complete5", "campus-star4", "campus-complete5"] {
-        let model = load_model(&dir.join(name), &device).unwrap();
+    for name in SHIPPED_TEAM_MODELS {
+        let model = load_model(&mapswarm::assets::models_dir().join(name), &device).unwrap();
         let (brain, host) = (model.brain().unwrap(), model.host().unwrap());
         let hidden = brain.hidden;
         let o = observations(&model, rows, 5, &device);
@@ -868,10 +870,9 @@ fn a_first_step_without_the_recurrent_product_gives_the_zero_states_bits() {
 #[test]
 fn the_host_brain_computes_the_burn_modules_bits_for_every_shipped_team_model() {
     let device = Device::flex();
-    let dir = mapswarm::assets::models_dir();
     let rows = 37;
-    for name in ["mnist-star4", "mnist-complete5", "campus-star4", "campus-complete5"] {
-        let model = load_model(&dir.join(name), &device).unwrap();
+    for name in SHIPPED_TEAM_MODELS {
+        let model = load_model(&mapswarm::assets::models_dir().join(name), &device).unwrap();
         let (brain, host) = (model.brain().unwrap(), model.host().unwrap());
         let hidden = brain.hidden;
         let o = observations(&model, rows, 1, &device);

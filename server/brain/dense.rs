@@ -210,14 +210,14 @@ fn register_grads<B: Backend + Dense, const N: usize>(ops: Ops<Kept<B>, N>, grad
     // dy is [rows, d_out], W [d_in, d_out]: the products below, counted as they run.
     let (rows, d_out) = rows_and_width(&grad.shape());
     if let Some(node) = node_x {
-        let d_in = weight.as_ref().map_or(0, |w| w.shape()[0]);
-        super::flops::add_product(rows, d_out, d_in);
-        grads.register::<B>(node.id, B::dense_x_backward(weight.expect("kept for x"), grad.clone()));
+        let weight = weight.expect("kept for x");
+        super::flops::add_product(rows, d_out, weight.shape()[0]);
+        grads.register::<B>(node.id, B::dense_x_backward(weight, grad.clone()));
     }
     if let Some(node) = node_w {
-        let d_in = x.as_ref().map_or(0, |x| rows_and_width(&x.shape()).1);
-        super::flops::add_product(d_in, rows, d_out);
-        grads.register::<B>(node.id, B::dense_weight_backward(x.expect("kept for W"), grad.clone()));
+        let x = x.expect("kept for W");
+        super::flops::add_product(rows_and_width(&x.shape()).1, rows, d_out);
+        grads.register::<B>(node.id, B::dense_weight_backward(x, grad.clone()));
     }
     if let Some(node) = node_b {
         grads.register::<B>(node.id, B::dense_bias_backward(grad));

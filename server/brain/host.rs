@@ -389,17 +389,16 @@ impl HostBrain {
         self.g1.forward_into(obs, stride, view_shape, rows, &mut x, a + b, a, scratch);
         let mut gates = self.memory.input.forward(&x, a + b, rows, scratch);
         let hidden = self.hidden;
-        let zero_w = if memory.is_none() {
-            scratch.zeros(rows * hidden)
-        } else {
-            Vec::new()
-        };
+        let mut zero_w = Vec::new();
         let w = match memory {
             Some((m, w)) => {
                 self.memory.recurrent.add_product_into(m, hidden, rows, &mut gates, 4 * hidden);
                 w
             }
-            None => &zero_w[..],
+            None => {
+                zero_w = scratch.zeros(rows * hidden);
+                &zero_w[..]
+            }
         };
         let state = cell_tiles(rows, Gates::InPlace(&mut gates), w, 1, hidden, CellOut::States, scratch);
         scratch.give_all([x, gates, zero_w]);
