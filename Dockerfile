@@ -30,6 +30,6 @@ ENV MAPSWARM_ASSETS=/opt/mapswarm/assets
 USER mapswarm
 WORKDIR /home/mapswarm
 VOLUME ["/data"]
-EXPOSE 8080 9876
+EXPOSE 8080
 HEALTHCHECK --interval=30s --timeout=5s --start-period=20s CMD curl -fsS http://127.0.0.1:8080/api/health || exit 1
 CMD ["mapswarm", "serve", "--bind", "0.0.0.0:8080", "--data", "/data"]

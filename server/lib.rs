@@ -29,6 +29,12 @@ pub fn keep_freed_memory() {
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
+        // One heap arena a core, not glibc's eight: a server's many short-lived threads
+        // (the blocking pool, job workers) each took an arena of their own, and the free
+        // pages scattered over them stayed resident after the jobs ended (30 missions at
+        // a time: 125 → 139 MiB from 30 to 120 finished; with a core's arena, 81 → 83).
+        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        libc::mallopt(libc::M_ARENA_MAX, cores.clamp(1, 64) as i32);
     }
 }
 

@@ -54,6 +54,10 @@ struct ClusterArgs {
     /// Maps per evaluation shard (with a shared store).
     #[arg(long, default_value_t = 1000)]
     shard_maps: usize,
+    /// KiB a recording is stored in a shared store in, a row each (so no recording is ever
+    /// one message or one buffer).
+    #[arg(long, default_value_t = 8192, value_parser = clap::value_parser!(u32).range(1..=262_144))]
+    store_chunk_kb: u32,
 }
 
 #[derive(Args)]
@@ -144,8 +148,9 @@ struct ServeArgs {
     /// (repeat it, or MAPSWARM_ALLOWED_HOSTS=a,b); `*` for any. Guards against DNS rebinding.
     #[arg(long = "allowed-host", env = "MAPSWARM_ALLOWED_HOSTS", value_delimiter = ',')]
     allowed_hosts: Vec<String>,
-    /// Port of the live Rerun gRPC proxy every running mission streams into (bound on the
-    /// --bind address): `rerun --connect rerun+http://HOST:PORT/proxy`.
+    /// Loopback port the running missions write their live Rerun stream into (0: any free
+    /// one). Viewers read it on the API's own address, behind its token and Host check:
+    /// `rerun --connect rerun+http://HOST:PORT/proxy` with --bind's HOST:PORT.
     #[arg(long, default_value_t = 9876)]
     rerun_port: u16,
     /// No live proxy (the .rrd recordings stay).
@@ -157,6 +162,17 @@ struct ServeArgs {
     /// A browser origin (`https://lab.example`) allowed to call the API (CORS; repeat it).
     #[arg(long = "cors-origin")]
     cors_origins: Vec<String>,
+    /// Seconds a connection may take to send a request's header, counted from its first
+    /// byte or the end of its last response (so an idle keep-alive connection is closed too).
+    #[arg(long, default_value_t = 10)]
+    header_read_timeout_s: u64,
+    /// Connections held at once; at the cap new ones wait in the backlog. Lowered to the
+    /// descriptor limit (RLIMIT_NOFILE, raised to its hard limit) less 96.
+    #[arg(long, default_value_t = 1024)]
+    max_connections: usize,
+    /// Seconds between HTTP/2 pings; a connection whose ping goes unanswered as long is dropped.
+    #[arg(long, default_value_t = 20)]
+    keep_alive_s: u64,
 }
 
 impl ServeArgs {
@@ -169,15 +185,15 @@ impl ServeArgs {
         state.database = self.database;
         state.lease_s = self.cluster.lease_s;
         state.shard_maps = self.cluster.shard_maps;
+        state.store_chunk_bytes = self.cluster.store_chunk_kb as usize * 1024;
         state.security = mapswarm::api::Security {
             token: self.token.filter(|t| !t.is_empty()),
             allowed_hosts: self.allowed_hosts,
             cors_origins: self.cors_origins,
         };
         state.live = (!self.no_rerun_live).then(|| mapswarm::api::LiveOptions {
-            bind: std::net::SocketAddr::from(([127, 0, 0, 1], self.rerun_port)),
+            write_port: self.rerun_port,
             memory_limit: self.rerun_memory_mb.saturating_mul(1 << 20),
-            cors_origins: state.security.cors_origins.clone(),
         });
         state.workers = if shared { self.workers } else { self.workers.max(1) };
         state.eval_workers = self.eval_workers.max(1);
@@ -190,7 +206,16 @@ impl ServeArgs {
             queue: self.queue.max(1),
             dataset_upload: Default::default(),
         };
-        Ok(mapswarm::api::ServeOptions { bind: self.bind, state })
+        let connections = mapswarm::api::ConnectionLimits {
+            header_read_timeout: std::time::Duration::from_secs(self.header_read_timeout_s.clamp(1, 3600)),
+            keep_alive_interval: std::time::Duration::from_secs(self.keep_alive_s.clamp(1, 3600)),
+            max_connections: self.max_connections.max(1),
+        };
+        Ok(mapswarm::api::ServeOptions {
+            bind: self.bind,
+            connections,
+            state,
+        })
     }
 }
 
@@ -512,6 +537,7 @@ fn run_worker(a: WorkerArgs) -> anyhow::Result<()> {
     state.limits.disk_quota_bytes = a.disk_quota_mb.saturating_mul(1 << 20);
     state.lease_s = a.cluster.lease_s;
     state.shard_maps = a.cluster.shard_maps;
+    state.store_chunk_bytes = a.cluster.store_chunk_kb as usize * 1024;
     let rt = tokio::runtime::Runtime::new()?;
     let worked = rt.block_on(mapswarm::api::work(state));
     rt.shutdown_timeout(std::time::Duration::from_secs(1));

@@ -114,7 +114,10 @@ fn a_running_missions_steps_are_read_from_the_live_proxy_before_it_ends() {
     let server = ServeProcess::start(data.path(), &["--workers", "1", "--rerun-port", &rerun_port]);
     let health = get_url(&server.url("/api/health"));
     let proxy = health["rerun_proxy"].as_str().unwrap().to_string();
-    assert_eq!(proxy, format!("rerun+http://127.0.0.1:{rerun_port}/proxy"));
+    // Read on the API's own port (gRPC over HTTP/2), behind its door; the missions write
+    // into the loopback port.
+    let api = server.base.trim_start_matches("http://");
+    assert_eq!(proxy, format!("rerun+http://{api}/proxy"));
     let (code, v) = post_url(&server.url("/api/missions"), &json!({"robots": 300, "horizon": 1000, "index": 5}));
     assert_eq!(code, 202, "{v}");
     let id = v["id"].as_str().unwrap().to_string();
@@ -167,18 +170,45 @@ fn the_web_viewer_draws_a_missions_robots_over_its_map_in_chromium() {
     }
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let data = tempfile::tempdir().unwrap();
-    let s = Server::start(data.path(), 1, 4, None);
-    let (code, acc) = post_json(&s, "/api/missions", &json!({"robots": 10, "horizon": 12, "index": 3, "seed": 1}));
-    assert_eq!(code, 202);
-    let id = acc["id"].as_str().unwrap();
-    assert_eq!(
-        wait_job(&s, &format!("/api/missions/{id}"), Duration::from_secs(60))["status"],
-        "done"
+    // With a token: the viewer reads the recording through its signed URL.
+    let token = "viewer-token";
+    let s = Server::start(data.path(), 1, 4, Some(token));
+    let bearer = format!("Bearer {token}");
+    let (code, text) = call(
+        agent().post(&s.url("/api/missions")).set("authorization", &bearer),
+        Some(&json!({"robots": 10, "horizon": 12, "index": 3, "seed": 1}).to_string()),
     );
+    assert_eq!(code, 202, "{text}");
+    let id = serde_json::from_str::<serde_json::Value>(&text).unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let started = Instant::now();
+    let job = loop {
+        let (_, job) = call(
+            agent().get(&s.url(&format!("/api/missions/{id}"))).set("authorization", &bearer),
+            None,
+        );
+        let job: serde_json::Value = serde_json::from_str(&job).unwrap();
+        if job["status"] == "done" {
+            break job;
+        }
+        assert!(started.elapsed() < Duration::from_secs(60), "{job}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let (code, _) = call(agent().get(&s.url(&format!("/api/missions/{id}/recording.rrd"))), None);
+    assert_eq!(code, 401, "the recording needs the token");
+    // What a token holder is given is signed: the viewer opens it without the token.
+    let signed = job["recording_url"].as_str().unwrap();
+    assert!(signed.contains("?ticket="), "{signed}");
+    let flipped = if signed.ends_with('0') { '1' } else { '0' };
+    let forged = format!("{}{flipped}", &signed[..signed.len() - 1]);
+    assert_eq!(call(agent().get(&s.url(&forged)), None).0, 401, "a forged ticket");
     let out_dir = root.join("target/screenshots");
     let shot = out_dir.join("rerun-viewer.png");
     let _ = std::fs::remove_file(&shot);
-    let url = s.url(&format!("/viewer/?url={}", s.url(&format!("/api/missions/{id}/recording.rrd"))));
+    let recording = s.url(signed).replace('?', "%3F").replace('&', "%26").replace('=', "%3D");
+    let url = s.url(&format!("/viewer/?url={recording}"));
     let out = Command::new("node")
         .arg(root.join("tests/browser/viewer.mjs"))
         .arg(&url)

@@ -401,10 +401,72 @@ fn the_shared_stores_disk_quota_drops_the_oldest_missions_recordings() {
     let mut db = postgres::Client::connect(&url, postgres::NoTls).unwrap();
     let bytes: i64 = db
         .query_one(
-            "SELECT (SELECT coalesce(sum(octet_length(rrd)), 0) FROM recordings) + (SELECT coalesce(sum(octet_length(line)), 0) FROM steps)",
+            "SELECT (SELECT coalesce(sum(octet_length(bytes)), 0) FROM recording_chunks) + (SELECT coalesce(sum(octet_length(line)), 0) FROM steps)",
             &[],
         )
         .unwrap()
         .get(0);
     assert!(bytes <= 1 << 20, "{bytes} bytes kept");
+}
+
+#[test]
+fn a_recording_of_many_store_chunks_is_stored_in_chunks_and_served_whole() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let pg = Postgres::start();
+    let url = pg.database("chunks");
+    let (api_data, worker_data) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let api = api_node(api_data.path(), &url, "100");
+    // 16 KiB chunks: a recording of a few hundred KiB spans many rows, as a 1.44 GB one
+    // spans many 8 MiB rows without the test writing gigabytes.
+    let _w = Worker::start_with(worker_data.path(), &url, "100", &["--store-chunk-kb", "16"]);
+    let (code, m) = post_url(&api.url("/api/missions"), &json!({"robots": 40, "horizon": 30, "index": 2}));
+    assert_eq!(code, 202, "{m}");
+    let id = m["id"].as_str().unwrap().to_string();
+    wait_until(&api.url(&format!("/api/missions/{id}")), Duration::from_secs(90), |v| {
+        v["status"] == "done"
+    });
+    let mut db = postgres::Client::connect(&url, postgres::NoTls).unwrap();
+    let row = db
+        .query_one(
+            "SELECT count(*), coalesce(sum(octet_length(bytes)), 0)::bigint, coalesce(max(octet_length(bytes)), 0) FROM recording_chunks WHERE job=$1",
+            &[&id],
+        )
+        .unwrap();
+    let (chunks, stored, largest): (i64, i64, i32) = (row.get(0), row.get(1), row.get(2));
+    assert!(chunks > 4, "{chunks} chunks");
+    assert!(largest <= 16 << 10, "a chunk of {largest} bytes");
+    let resp = agent().get(&api.url(&format!("/api/missions/{id}/recording.rrd"))).call().unwrap();
+    let mut served = Vec::new();
+    std::io::Read::read_to_end(&mut resp.into_reader(), &mut served).unwrap();
+    assert_eq!(served.len() as i64, stored, "served whole");
+    let file = api_data.path().join("served.rrd");
+    std::fs::write(&file, &served).unwrap();
+    let summary = mapswarm::record::read_rrd(&file).unwrap();
+    assert!(summary.steps.len() >= 30, "Rerun's reader reads every step: {:?}", summary.steps);
+    assert!(
+        !worker_data.path().join(format!("recordings/{id}.rrd")).exists(),
+        "the local copy went once stored"
+    );
+}
+
+#[test]
+fn health_answers_503_while_postgresql_is_stopped_and_200_when_it_is_back() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let mut pg = Postgres::start();
+    let url = pg.database("health");
+    let api_data = tempfile::tempdir().unwrap();
+    let api = api_node(api_data.path(), &url, "100");
+    let health = || call(agent().get(&api.url("/api/health")), None);
+    assert_eq!(health().0, 200);
+    pg.stop();
+    let (code, body) = health();
+    assert_eq!(code, 503, "{body}");
+    let body: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(body["error"]["code"], "store_unavailable", "{body}");
+    pg.run();
+    let start = Instant::now();
+    while health().0 != 200 {
+        assert!(start.elapsed() < Duration::from_secs(30), "health did not recover");
+        std::thread::sleep(Duration::from_millis(200));
+    }
 }

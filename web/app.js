@@ -3,6 +3,23 @@
 
 const $ = (sel, root = document) => root.querySelector(sel);
 const $$ = (sel, root = document) => [...root.querySelectorAll(sel)];
+
+// Every server string reaches the page through here, as text: h('td', {}, name) makes a
+// text node of name, whatever it holds. Props set DOM properties (`className`, `href`),
+// `dataset` entries and listeners (`onclick`); children are nodes, strings or arrays.
+function h(tag, props = {}, ...children) {
+  const el = document.createElement(tag);
+  for (const [k, v] of Object.entries(props)) {
+    if (v === undefined || v === null || v === false) continue;
+    if (k === 'dataset') Object.assign(el.dataset, v);
+    else if (k.startsWith('on')) el.addEventListener(k.slice(2), v);
+    else el[k] = v;
+  }
+  el.append(...children.flat(Infinity).filter(c => c !== null && c !== undefined && c !== false).map(c => c instanceof Node ? c : String(c)));
+  return el;
+}
+const fill = (el, ...children) => { el.replaceChildren(...children.flat(Infinity)); return el; };
+const options = names => names.map(n => h('option', { value: n }, n));
 const state = { models: [], datasets: [], mission: null, steps: [], current: -1, playing: true, follow: true,
                 selected: null, mapImg: null, source: null, classNames: [], timer: null };
 
@@ -82,6 +99,17 @@ document.addEventListener('click', async ev => {
   document.body.appendChild(link); link.click(); link.remove();
 });
 
+// The hosted Rerun viewer cannot send the token: with one, a viewer session (a cookie the
+// server sets for an hour) is opened before the viewer is.
+document.addEventListener('click', async ev => {
+  const a = ev.target.closest('a[data-viewer]');
+  if (!a || !sessionStorage.getItem(TOKEN_KEY)) return;
+  ev.preventDefault();
+  const opened = window.open('about:blank', '_blank');
+  try { await api('/api/viewer-session', { method: 'POST' }); } catch (_) { /* the viewer says what it cannot read */ }
+  if (opened) { opened.opener = null; opened.location = a.href; } else location.href = a.href;
+});
+
 function colour(i) {
   const h = (i * 137.508) % 360;
   return `hsl(${h}, 75%, 60%)`;
@@ -103,8 +131,13 @@ async function init() {
   try {
     const h = await api('/api/health');
     $('#health').textContent = `${h.status} · ${h.models} models · ${h.workers} workers`;
+    state.liveProxy = h.rerun_proxy || null;
   } catch (e) { $('#health').textContent = 'server unreachable'; }
   await refreshCatalogue();
+  // Asked for the token just now: health names the live proxy to a token holder only.
+  if (!state.liveProxy && sessionStorage.getItem(TOKEN_KEY)) {
+    try { state.liveProxy = (await api('/api/health')).rerun_proxy || null; } catch (_) { /* shown above */ }
+  }
   $('#mission-form [name=model]').addEventListener('change', applyModelDefaults);
   applyModelDefaults();
   const id = new URLSearchParams(location.search).get('mission');
@@ -118,14 +151,14 @@ async function refreshCatalogue(select) {
   const teams = state.models.filter(m => m.kind === 'team');
   for (const sel of [$('#mission-form [name=model]'), $('#eval-form [name=model]')]) {
     const keep = select || sel.value;
-    sel.innerHTML = teams.map(m => `<option value="${m.name}">${m.name}</option>`).join('');
+    fill(sel, options(teams.map(m => m.name)));
     if (teams.some(m => m.name === keep)) sel.value = keep;
     else if (teams.some(m => m.name === 'mnist-star4')) sel.value = 'mnist-star4';
   }
-  const options = state.datasets.map(d => `<option value="${d.name}">${d.name}</option>`).join('');
-  $('#mission-form [name=dataset]').innerHTML = options;
+  const names = state.datasets.map(d => d.name);
+  fill($('#mission-form [name=dataset]'), options(names));
   const train = $('#train-form [name=dataset]'), keep = train.value;
-  train.innerHTML = options;
+  fill(train, options(names));
   if (state.datasets.some(d => d.name === keep)) train.value = keep;
 }
 
@@ -233,6 +266,10 @@ function viewerUrl(m) { return `/viewer/?url=${encodeURIComponent(location.origi
 
 function showMissionLinks(m) {
   const done = m.status !== 'queued' && m.status !== 'running';
+  // The live proxy (its URL is given only to a caller who may read it; with a token, the
+  // page asks for health again once it has the token).
+  $('#mission-live').hidden = done || !state.liveProxy;
+  if (state.liveProxy) $('#mission-live-rerun').href = `/viewer/?url=${encodeURIComponent(state.liveProxy)}`;
   $('#mission-links').hidden = !done;
   if (!done) return;
   const rrd = $('#mission-rrd');
@@ -345,12 +382,14 @@ function draw() {
 
 function bars(el, q) {
   const top = q.indexOf(Math.max(...q));
-  el.innerHTML = q.map((v, k) =>
-    `<div class="bar${k === top ? ' top' : ''}"><span class="label">${state.classNames[k] ?? k}</span>` +
-    `<span class="track"><span class="fill" data-width="${(100 * v).toFixed(1)}"></span></span>` +
-    `<span>${(100 * v).toFixed(0)}%</span></div>`).join('');
-  // Widths through the CSSOM: the page's CSP allows no inline style attributes.
-  $$('.fill', el).forEach(f => { f.style.width = `${f.dataset.width}%`; });
+  fill(el, q.map((v, k) => {
+    const bar = h('span', { className: 'fill', dataset: { width: (100 * v).toFixed(1) } });
+    // Widths through the CSSOM: the page's CSP allows no inline style attributes.
+    bar.style.width = `${bar.dataset.width}%`;
+    return h('div', { className: k === top ? 'bar top' : 'bar' },
+      h('span', { className: 'label' }, state.classNames[k] ?? k), h('span', { className: 'track' }, bar),
+      h('span', {}, `${(100 * v).toFixed(0)}%`));
+  }));
 }
 
 function drawBeliefs(step) {
@@ -374,24 +413,26 @@ function drawBeliefs(step) {
     $('#robot-star').textContent = `star S${step.stars[i].length}: hears ${step.stars[i].length ? step.stars[i].map(j => 'r' + j).join(', ') : 'nobody'}`;
     bars($('#robot-bars'), step.beliefs[i]);
   } else {
-    $('#robot-title').textContent = 'Robot –'; $('#robot-star').textContent = 'click a robot'; $('#robot-bars').innerHTML = '';
+    $('#robot-title').textContent = 'Robot –'; $('#robot-star').textContent = 'click a robot'; fill($('#robot-bars'));
   }
 }
 
 // ------------------------------------------------------------------ missions list
 async function loadMissions() {
   const list = await api('/api/missions?limit=50');
-  $('#missions-table tbody').innerHTML = list.map(m => {
+  fill($('#missions-table tbody'), list.map(m => {
     const r = m.result;
     const res = r ? `${r.prediction_name}${r.truth_name !== null && r.truth_name !== undefined ? ` / ${r.truth_name} ${r.correct ? '✓' : '✗'}` : ''}` : '';
     const url = `${location.origin}${m.recording_url}`;
     const map = m.spec.map_id ? 'upload' : `${m.spec.dataset} #${m.spec.index}`;
-    const rec = m.status === 'done' || m.status === 'cancelled' ? `<a href="${m.recording_url}" data-download="${m.recording_url}" data-filename="${m.id}.rrd">.rrd</a> ` +
-      `<a href="${viewerUrl(m)}" target="_blank" rel="noopener">Open in Rerun</a> <code>rerun ${url}</code>` : '';
-    return `<tr><td>${m.id}</td><td>${m.spec.model}</td><td>${map}</td><td>${m.spec.settings.robots}</td><td>${m.status}</td><td>${res}</td><td>${rec}</td>` +
-      `<td><button data-open="${m.id}">open</button></td></tr>`;
-  }).join('');
-  $$('#missions-table [data-open]').forEach(b => b.addEventListener('click', () => openMission(b.dataset.open)));
+    const rec = m.status === 'done' || m.status === 'cancelled' ? [
+      h('a', { href: m.recording_url, dataset: { download: m.recording_url, filename: `${m.id}.rrd` } }, '.rrd'), ' ',
+      h('a', { href: viewerUrl(m), target: '_blank', rel: 'noopener', dataset: { viewer: '' } }, 'Open in Rerun'), ' ',
+      h('code', {}, `rerun ${url}`)] : [];
+    return h('tr', {}, h('td', {}, m.id), h('td', {}, m.spec.model), h('td', {}, map), h('td', {}, m.spec.settings.robots),
+      h('td', {}, m.status), h('td', {}, res), h('td', {}, rec),
+      h('td', {}, h('button', { onclick: () => openMission(m.id) }, 'open')));
+  }));
 }
 
 // ------------------------------------------------------------------ evaluations
@@ -417,12 +458,19 @@ $('#eval-form').addEventListener('submit', async ev => {
 
 async function loadEvaluations() {
   const list = await api('/api/evaluations?limit=30');
-  $('#evals-table tbody').innerHTML = list.map(e =>
-    `<tr data-id="${e.id}"><td>${e.id}</td><td>${e.spec.request.experiment}</td><td>${e.spec.model}</td>` +
-    `<td><progress max="1" value="${e.progress}"></progress></td><td>${e.status}${e.error ? ': ' + e.error : ''}</td>` +
-    `<td><button data-open="${e.id}">open</button></td></tr>`).join('');
-  $$('#evals-table [data-open]').forEach(b => b.addEventListener('click', () => watchEvaluation(b.dataset.open)));
+  fill($('#evals-table tbody'), list.map(e => jobRow(e, [e.spec.request.experiment, e.spec.model], () => watchEvaluation(e.id))));
   loadTrainingTime();
+}
+
+// A row of a job table: id, what it is, progress, status (and error), an open button.
+function jobRow(job, what, open) {
+  return h('tr', { dataset: { id: job.id } }, h('td', {}, job.id), what.map(v => h('td', {}, v)),
+    h('td', {}, h('progress', { max: 1, value: job.progress })), h('td', {}, job.status + (job.error ? `: ${job.error}` : '')),
+    h('td', {}, h('button', { onclick: open }, 'open')));
+}
+
+function table(columns, rows) {
+  return h('table', {}, h('thead', {}, h('tr', {}, columns.map(c => h('th', {}, c)))), h('tbody', {}, rows));
 }
 
 // Table III: each Complete-⟨N⟩ run's validation accuracy against its training minutes, and
@@ -436,10 +484,13 @@ async function loadTrainingTime() {
   const lowest = Math.min(...r.rows.map(x => x.target));
   plot($('#training-time-plot'), series, ['training minutes', 'validation accuracy % at N'], { label: `Star-⟨5⟩ target ≥ ${lowest.toFixed(2)}%`, y: lowest }, {});
   const min = s => (s / 60).toFixed(1);
-  $('#training-time-table').innerHTML = '<table><thead><tr><th>robots N</th><th>Star-⟨5⟩ target</th><th>best reached</th><th>training time to target</th></tr></thead><tbody>' +
-    r.rows.map(x => `<tr data-robots="${x.robots}"><td>${x.robots}</td><td>${x.target.toFixed(2)}%</td><td>${x.best_validation.toFixed(2)}%</td>` +
-      `<td>${x.seconds_to_target !== null && x.seconds_to_target !== undefined ? min(x.seconds_to_target) + ' min' : '> ' + min(x.cap_seconds || x.seconds_trained) + ' min (cap)'}</td></tr>`).join('') +
-    `</tbody></table><p class="muted">${r.validation} · ${r.star_model} itself trained ${min(r.star_training_seconds)} min</p>`;
+  const time = x => x.seconds_to_target !== null && x.seconds_to_target !== undefined
+    ? `${min(x.seconds_to_target)} min` : `> ${min(x.cap_seconds || x.seconds_trained)} min (cap)`;
+  fill($('#training-time-table'),
+    table(['robots N', 'Star-⟨5⟩ target', 'best reached', 'training time to target'],
+      r.rows.map(x => h('tr', { dataset: { robots: x.robots } }, h('td', {}, x.robots), h('td', {}, `${x.target.toFixed(2)}%`),
+        h('td', {}, `${x.best_validation.toFixed(2)}%`), h('td', {}, time(x))))),
+    h('p', { className: 'muted' }, `${r.validation} · ${r.star_model} itself trained ${min(r.star_training_seconds)} min`));
 }
 
 async function watchEvaluation(id) {
@@ -474,10 +525,12 @@ function renderReport(e) {
   plot($('#plot'), series, labels, r.centralized ? { label: `${r.centralized.model} (full image)`, y: r.centralized.accuracy } : null, extra);
   const cols = ['model', 'hearing', 'robots', 'horizon', 'removed', 'accuracy', 'std', 'team_accuracy', 'horizon_needed', 'robot_steps_needed'];
   const fmt = v => typeof v === 'number' && !Number.isInteger(v) ? v.toFixed(2) : (v ?? '');
-  $('#report-table').innerHTML = `<table><thead><tr>${cols.map(c => `<th>${c}</th>`).join('')}</tr></thead><tbody>` +
-    r.rows.map(row => `<tr>${cols.map(c => `<td>${fmt(row[c])}</td>`).join('')}</tr>`).join('') +
-    (r.centralized ? `<tr><td>${r.centralized.model}</td><td></td><td>full image</td><td></td><td></td><td>${r.centralized.accuracy.toFixed(2)}</td></tr>` : '') +
-    `</tbody></table><p class="muted">${r.samples} ${r.dataset} ${r.split} maps · seeds ${r.seeds.join(', ')} · view ${r.observation_percent.toFixed(2)}% of the map · δ=${r.delta} · ${Math.round(r.robot_steps_per_s)} robot-steps/s</p>`;
+  const rows = r.rows.map(row => h('tr', {}, cols.map(c => h('td', {}, fmt(row[c])))));
+  if (r.centralized) {
+    rows.push(h('tr', {}, [r.centralized.model, '', 'full image', '', '', r.centralized.accuracy.toFixed(2)].map(v => h('td', {}, v))));
+  }
+  fill($('#report-table'), table(cols, rows),
+    h('p', { className: 'muted' }, `${r.samples} ${r.dataset} ${r.split} maps · seeds ${r.seeds.join(', ')} · view ${r.observation_percent.toFixed(2)}% of the map · δ=${r.delta} · ${Math.round(r.robot_steps_per_s)} robot-steps/s`));
   const a = $('#report-csv'); a.href = e.csv_url; a.dataset.download = e.csv_url; a.dataset.filename = `${e.id}.csv`; a.hidden = false;
 }
 
@@ -534,12 +587,12 @@ function plot(canvas, series, [xl, yl], hline, extra) {
 
 // ------------------------------------------------------------------ models
 function renderModels() {
-  $('#models-table tbody').innerHTML = state.models.map(m => {
+  fill($('#models-table tbody'), state.models.map(m => {
     const test = m.test_accuracy && m.test_accuracy.rows ? m.test_accuracy.rows.map(r => `N=${r.robots}: ${r.accuracy.toFixed(2)}%`).join(', ') : '';
-    return `<tr><td>${m.name}</td><td>${m.fusion}</td><td>${m.dataset}</td><td>${m.delta}</td><td>${m.robots}</td><td>${m.horizon}</td>` +
-      `<td>${m.obs}px (${m.observation_percent.toFixed(2)}%)</td><td>${m.range}</td><td>${m.speed}</td>` +
-      `<td>${m.validation_accuracy !== null ? m.validation_accuracy.toFixed(2) + '%' : ''}</td><td>${test}</td></tr>`;
-  }).join('');
+    return h('tr', {}, [m.name, m.fusion, m.dataset, m.delta, m.robots, m.horizon,
+      `${m.obs}px (${m.observation_percent.toFixed(2)}%)`, m.range, m.speed,
+      m.validation_accuracy !== null ? `${m.validation_accuracy.toFixed(2)}%` : '', test].map(v => h('td', {}, v)));
+  }));
 }
 
 // ------------------------------------------------------------------ training
@@ -549,7 +602,7 @@ function chooseDataset(file) {
   training.file = file;
   const zone = $('#drop-zone');
   zone.classList.toggle('chosen', !!file);
-  zone.innerHTML = file ? `<strong>${file.name}</strong> · ${(file.size / 1024).toFixed(0)} KiB` : zone.innerHTML;
+  if (file) fill(zone, h('strong', {}, file.name), ` · ${(file.size / 1024).toFixed(0)} KiB`);
   const name = $('#dataset-name');
   if (file && !name.value) name.value = file.name.replace(/\.zip$/i, '').toLowerCase().replace(/[^a-z0-9-]+/g, '-').replace(/^-+/, '').slice(0, 48);
 }
@@ -582,15 +635,19 @@ $('#upload-dataset').addEventListener('click', async () => {
 });
 
 function renderDatasets() {
-  const rows = state.datasets.map(d => `<tr data-name="${d.name}"><td><img alt="" data-preview="${d.preview_url}"></td><td>${d.name}` +
-    `${d.origin === 'uploaded' ? ' <span class="badge">uploaded</span>' : ''}</td><td>${d.classes.length}: ${d.classes.slice(0, 6).join(', ')}${d.classes.length > 6 ? ', …' : ''}</td>` +
-    `<td>${d.train} / ${d.test}</td><td>${d.map_size[0]}×${d.map_size[1]}</td>` +
-    `<td>${d.origin === 'uploaded' ? `<button data-delete="${d.name}">delete</button>` : ''}</td></tr>`);
-  $('#datasets-table tbody').innerHTML = rows.join('');
-  $$('#datasets-table img[data-preview]').forEach(img => blobUrl(img.dataset.preview).then(u => { img.src = u; }).catch(() => {}));
-  $$('#datasets-table [data-delete]').forEach(b => b.addEventListener('click', async () => {
-    try { await api(`/api/datasets/${b.dataset.delete}`, { method: 'DELETE' }); } catch (e) { $('#dataset-error').textContent = e.message; }
+  const remove = async d => {
+    try { await api(`/api/datasets/${encodeURIComponent(d.name)}`, { method: 'DELETE' }); } catch (e) { $('#dataset-error').textContent = e.message; }
     await refreshCatalogue(); renderDatasets();
+  };
+  fill($('#datasets-table tbody'), state.datasets.map(d => {
+    const img = h('img', { alt: '' });
+    blobUrl(d.preview_url).then(u => { img.src = u; }).catch(() => {});
+    const uploaded = d.origin === 'uploaded';
+    return h('tr', { dataset: { name: d.name } }, h('td', {}, img),
+      h('td', {}, d.name, uploaded ? [' ', h('span', { className: 'badge' }, 'uploaded')] : []),
+      h('td', {}, `${d.classes.length}: ${d.classes.slice(0, 6).join(', ')}${d.classes.length > 6 ? ', …' : ''}`),
+      h('td', {}, `${d.train} / ${d.test}`), h('td', {}, `${d.map_size[0]}×${d.map_size[1]}`),
+      h('td', {}, uploaded ? h('button', { onclick: () => remove(d) }, 'delete') : []));
   }));
 }
 
@@ -618,11 +675,7 @@ async function loadTrainingPage() {
 
 async function loadTrainings() {
   const list = await api('/api/trainings?limit=30');
-  $('#trainings-table tbody').innerHTML = list.map(t =>
-    `<tr data-id="${t.id}"><td>${t.id}</td><td>${t.spec.name}</td><td>${t.spec.dataset}</td>` +
-    `<td><progress max="1" value="${t.progress}"></progress></td><td>${t.status}${t.error ? ': ' + t.error : ''}</td>` +
-    `<td><button data-open="${t.id}">open</button></td></tr>`).join('');
-  $$('#trainings-table [data-open]').forEach(b => b.addEventListener('click', () => openTraining(b.dataset.open)));
+  fill($('#trainings-table tbody'), list.map(t => jobRow(t, [t.spec.name, t.spec.dataset], () => openTraining(t.id))));
 }
 
 function drawTrainingCurves() {

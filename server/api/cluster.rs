@@ -201,7 +201,8 @@ fn run_claimed_mission(state: &AppState, pg: &PgBackend, owner: &str, claimed: C
         let value = with_heartbeat(state.lease_s, &lost, renew, || {
             fly_mission(state, id, &spec, &model, &live, state.live_url.as_deref(), &mut to_rows)
         });
-        store_recording(state, pg, id);
+        // A mission whose recording cannot be kept has not delivered: it fails, saying why.
+        store_recording(state, pg, id)?;
         value
     })();
     if lost.load(Ordering::SeqCst) {
@@ -227,21 +228,23 @@ fn run_claimed_mission(state: &AppState, pg: &PgBackend, owner: &str, claimed: C
     crate::release_freed_memory();
 }
 
-/// Moves a finished recording from this machine's disk into the shared store.
-fn store_recording(state: &AppState, pg: &PgBackend, id: &str) {
+/// Moves a finished recording from this machine's disk into the shared store, in chunks;
+/// the local copy goes only once the store has it all.
+fn store_recording(state: &AppState, pg: &PgBackend, id: &str) -> anyhow::Result<()> {
     let path = state.store.recording_path(id);
-    match std::fs::read(&path) {
-        Ok(bytes) => {
-            if let Err(e) = pg.put_recording(id, &bytes) {
-                tracing::error!(mission = id, "could not store the recording: {e}");
-            }
-        }
-        Err(e) => tracing::warn!(mission = id, "no recording to store: {e}"),
+    if !path.exists() {
+        tracing::warn!(mission = id, "no recording to store");
+        return Ok(());
     }
+    let stored = pg
+        .put_recording_file(id, &path, state.store_chunk_bytes)
+        .with_context(|| format!("the recording could not be stored (its local copy stays at {})", path.display()))?;
+    tracing::debug!(mission = id, bytes = stored, "recording stored");
     let _ = std::fs::remove_file(&path);
     if let Err(e) = keep_quota(state, pg, id) {
         tracing::warn!("disk quota: {e}");
     }
+    Ok(())
 }
 
 /// The database's recordings and step logs under `--disk-quota-mb`: past it, the oldest

@@ -280,3 +280,27 @@ pub fn png(bytes: Vec<u8>) -> Response {
     )
         .into_response()
 }
+
+fn colour_name(channels: usize) -> &'static str {
+    if channels == 1 { "grey" } else { "RGB" }
+}
+
+/// Whether `model` can fly over `dataset`'s maps: the same size and channels; a 422 on
+/// `field` naming both when not.
+pub fn check_maps_fit(model: &LoadedModel, dataset: &str, ds: &dyn crate::world::Dataset, field: &str) -> ApiResult<()> {
+    let (w, h) = ds.map_size();
+    let [mw, mh] = model.card.team.map_size;
+    let channels = model.card.brain.as_ref().map(|b| b.channels).unwrap_or(ds.channels());
+    if [w, h] == [mw, mh] && ds.channels() == channels {
+        return Ok(());
+    }
+    Err(ApiError::field(
+        field,
+        format!(
+            "model '{}' flies over {mw}×{mh} {} maps; {dataset} has {w}×{h} {} maps",
+            model.name,
+            colour_name(channels),
+            colour_name(ds.channels())
+        ),
+    ))
+}

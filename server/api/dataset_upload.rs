@@ -106,6 +106,13 @@ fn is_clutter(parts: &[String]) -> bool {
 }
 
 /// A path's parts, or `None` if it could leave the root.
+/// What a class (folder) name may be: what a portable file name needs, and nothing that
+/// could read as markup, a URL or a path wherever it is shown.
+pub fn is_file_name_like(class: &str) -> bool {
+    let allowed = |c: char| c.is_alphanumeric() || matches!(c, '_' | '-' | '.' | ' ' | '+');
+    (1..=64).contains(&class.chars().count()) && !class.starts_with(['.', ' ']) && class.chars().all(allowed)
+}
+
 fn safe_parts(name: &str) -> Option<Vec<String>> {
     if name.contains('\\') || name.contains('\0') {
         return None;
@@ -166,8 +173,11 @@ fn list_entries(zip: &mut zip::ZipArchive<Cursor<&[u8]>>, limits: &UploadLimits)
                 ));
             }
         };
-        if class.chars().count() > 64 || class.chars().any(char::is_control) {
-            return Err(UploadError::Layout(name, "class names are at most 64 printable characters".into()));
+        if !is_file_name_like(&class) {
+            return Err(UploadError::Layout(
+                name,
+                "a class name is 1–64 letters, digits, spaces and `_ - . +`, not starting with `.` or a space".into(),
+            ));
         }
         out.push(Entry {
             index,
@@ -245,8 +255,9 @@ fn inflate(zip: &mut zip::ZipArchive<Cursor<&[u8]>>, e: &Entry, cap: u64) -> Res
     Ok(bytes)
 }
 
-/// Checks the header's size, then decodes the whole image; returns (width, height).
-fn check_image(e: &Entry, bytes: &[u8], limits: &UploadLimits) -> Result<(u32, u32), UploadError> {
+/// Checks the header's size, then decodes the whole image; returns (width, height) and
+/// whether it has colour.
+fn check_image(e: &Entry, bytes: &[u8], limits: &UploadLimits) -> Result<(u32, u32, bool), UploadError> {
     let bad = |err: image::ImageError| UploadError::NotAnImage(e.name.clone(), err.to_string());
     let reader = image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
@@ -260,8 +271,8 @@ fn check_image(e: &Entry, bytes: &[u8], limits: &UploadLimits) -> Result<(u32, u
             limit: limits.max_image_side,
         });
     }
-    image::load_from_memory(bytes).map_err(bad)?;
-    Ok((width, height))
+    let img = image::load_from_memory(bytes).map_err(bad)?;
+    Ok((width, height, img.color().has_color()))
 }
 
 /// Checks `zip` and unpacks it as `dest` (which must not exist); on any error nothing is left.
@@ -310,13 +321,15 @@ fn write_images(
     std::fs::create_dir_all(root)?;
     let mut total = 0u64;
     let mut first: Option<[usize; 2]> = None;
+    let mut coloured = false;
     for (n, e) in entries.iter().enumerate() {
         let bytes = inflate(zip, e, limits.max_file_bytes)?;
         total += bytes.len() as u64;
         if total > limits.max_total_bytes {
             return Err(UploadError::TotalTooLarge(limits.max_total_bytes));
         }
-        let (w, h) = check_image(e, &bytes, limits)?;
+        let (w, h, colour) = check_image(e, &bytes, limits)?;
+        coloured |= colour;
         first.get_or_insert([w as usize, h as usize]);
         let k = classes.iter().position(|c| *c == e.class).unwrap_or(0);
         let mut dir = PathBuf::from(root);
@@ -328,6 +341,8 @@ fn write_images(
         std::fs::write(dir.join(format!("{n:06}.{}", e.ext)), &bytes)?;
     }
     std::fs::write(root.join("classes.json"), serde_json::to_vec(classes).unwrap_or_default())?;
+    let channels: usize = if coloured { 3 } else { 1 };
+    std::fs::write(root.join(crate::world::folder::CHANNELS_FILE), channels.to_string())?;
     Ok((first.unwrap_or([0, 0]), total))
 }
 

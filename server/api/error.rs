@@ -44,6 +44,9 @@ pub enum ApiError {
     Busy(String),
     #[error("the server is shutting down")]
     Stopping,
+    /// The database does not answer: retry later.
+    #[error("the database is unreachable: {0}")]
+    StoreUnavailable(String),
     #[error("{0}")]
     InsufficientStorage(String),
     #[error("database: {0}")]
@@ -65,7 +68,7 @@ pub struct ErrorBody {
 pub struct ErrorDetail {
     /// Machine-readable: bad_request, invalid_field, invalid_image, not_found, unauthorized, forbidden,
     /// method_not_allowed, conflict, gone, too_large, unsupported_media_type, queue_full,
-    /// busy, stopping, insufficient_storage, internal.
+    /// busy, stopping, store_unavailable, insufficient_storage, internal.
     pub code: String,
     /// For people; a field error's starts with the field's name.
     pub message: String,
@@ -96,7 +99,7 @@ impl ApiError {
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::QueueFull { .. } | ApiError::Busy(_) => StatusCode::TOO_MANY_REQUESTS,
-            ApiError::Stopping => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Stopping | ApiError::StoreUnavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::InsufficientStorage(_) => StatusCode::INSUFFICIENT_STORAGE,
             ApiError::Database(_) | ApiError::Io(_) | ApiError::Task(_) | ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -118,6 +121,7 @@ impl ApiError {
             ApiError::QueueFull { .. } => "queue_full",
             ApiError::Busy(_) => "busy",
             ApiError::Stopping => "stopping",
+            ApiError::StoreUnavailable(_) => "store_unavailable",
             ApiError::InsufficientStorage(_) => "insufficient_storage",
             ApiError::Database(_) | ApiError::Io(_) | ApiError::Task(_) | ApiError::Internal(_) => "internal",
         }
@@ -137,8 +141,8 @@ impl IntoResponse for ApiError {
         let body = ErrorBody {
             error: ErrorDetail {
                 code: self.code().to_string(),
-                message: self.to_string(),
-                field,
+                message: shorten_quoted(&self.to_string()),
+                field: field.map(|f| shorten_quoted(&f)),
             },
         };
         let mut resp = (status, Json(body)).into_response();
@@ -153,3 +157,62 @@ impl IntoResponse for ApiError {
 }
 
 pub type ApiResult<T> = Result<T, ApiError>;
+
+/// Characters of a client's value an error quotes; the rest is cut to `…`.
+pub const QUOTED_PREFIX: usize = 48;
+/// Characters of a whole message.
+const MESSAGE_CHARS: usize = 600;
+
+/// A message that quotes at most a short prefix of each value it echoes: a run between
+/// backticks, single or double quotes longer than [`QUOTED_PREFIX`] is cut, and the whole
+/// message is bounded (serde and the validators quote the offending value whole).
+pub fn shorten_quoted(message: &str) -> String {
+    let mut out = String::with_capacity(message.len().min(MESSAGE_CHARS + 8));
+    let mut open: Option<char> = None;
+    let mut run = 0usize;
+    let mut previous = ' ';
+    for c in message.chars() {
+        if out.chars().count() >= MESSAGE_CHARS {
+            out.push('…');
+            break;
+        }
+        match open {
+            Some(q) if c == q => {
+                open = None;
+                out.push(c);
+            }
+            Some(_) => {
+                run += 1;
+                if run <= QUOTED_PREFIX {
+                    out.push(c);
+                } else if run == QUOTED_PREFIX + 1 {
+                    out.push('…');
+                }
+            }
+            None => {
+                // An apostrophe inside a word ("server's") opens nothing.
+                if matches!(c, '`' | '"') || (c == '\'' && !previous.is_alphanumeric()) {
+                    open = Some(c);
+                    run = 0;
+                }
+                out.push(c);
+            }
+        }
+        previous = c;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_long_quoted_value_is_cut_to_a_prefix() {
+        let long = "x".repeat(10_000);
+        let m = shorten_quoted(&format!("dataset: unknown variant `{long}`, expected one of `mnist`, `campus`"));
+        assert!(m.len() < 200, "{m}");
+        assert!(m.contains("`mnist`"), "{m}");
+        assert!(m.contains(&format!("`{}…`", "x".repeat(QUOTED_PREFIX))), "{m}");
+    }
+}

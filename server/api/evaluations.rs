@@ -13,7 +13,8 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::common::{
-    Accepted, Cancelled, ListQuery, MAX_SEED, cancel_job, delete_job, find_model, in_range, job_progress, job_row, json_bytes, queue_job,
+    Accepted, Cancelled, ListQuery, MAX_SEED, cancel_job, check_maps_fit, delete_job, find_model, in_range, job_progress, job_row,
+    json_bytes, queue_job,
 };
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
@@ -47,7 +48,7 @@ const MAX_LIST: usize = 20;
 #[derive(Deserialize, ToSchema, Default)]
 #[serde(deny_unknown_fields)]
 pub struct EvaluationRequest {
-    #[schema(max_length = 200)]
+    #[schema(min_length = 1, max_length = 200)]
     pub model: Option<String>,
     /// Dataset, built-in or uploaded (default: the model's).
     #[schema(pattern = "^[a-z0-9][a-z0-9-]{0,47}$", max_length = 48)]
@@ -67,7 +68,7 @@ pub struct EvaluationRequest {
     #[schema(max_items = 20)]
     pub compare: Option<Vec<String>>,
     /// The centralized model (default for `accuracy`: the central model of the same dataset).
-    #[schema(max_length = 200)]
+    #[schema(min_length = 1, max_length = 200)]
     pub central: Option<String>,
     pub policy: Option<PolicyName>,
     /// Robots removed, each count below the team size (`removal`).
@@ -168,15 +169,20 @@ fn checked_removal(r: &EvaluationRequest, experiment: Experiment, robots: &[usiz
         return Err(ApiError::field("removed", format!("at most {MAX_LIST} removal counts")));
     }
     in_range("removal_step", r.removal_step, 0, 0, 999)?;
-    if experiment == Experiment::Removal {
-        if let Some(bad) = removed.iter().find(|&&k| k >= robots[0]) {
-            return Err(ApiError::field("removed", format!("cannot remove {bad} of {} robots", robots[0])));
-        }
-        if let Some(st) = r.removal_step
-            && st >= horizon
-        {
-            return Err(ApiError::field("removal_step", format!("{st} is not below the horizon {horizon}")));
-        }
+    // Checked on every experiment, so that no value is taken without a look; the removal
+    // experiment removes from its first team, the others from every team.
+    let smallest = if experiment == Experiment::Removal {
+        robots[0]
+    } else {
+        robots.iter().copied().min().unwrap_or(1)
+    };
+    if let Some(bad) = removed.iter().find(|&&k| k >= smallest) {
+        return Err(ApiError::field("removed", format!("cannot remove {bad} of {smallest} robots")));
+    }
+    if let Some(st) = r.removal_step
+        && st >= horizon
+    {
+        return Err(ApiError::field("removal_step", format!("{st} is not below the horizon {horizon}")));
     }
     Ok(removed)
 }
@@ -209,16 +215,7 @@ pub fn validate_evaluation(s: &AppState, r: &EvaluationRequest) -> ApiResult<(Ev
     let compare = compared_models(s, r, &model, experiment)?;
     let central = central_model(s, r, &model, experiment)?;
     let ds = s.dataset(&dataset, split).map_err(|e| ApiError::field("dataset", e))?;
-    let (w, h) = ds.map_size();
-    if [w, h] != model.card.team.map_size {
-        return Err(ApiError::field(
-            "dataset",
-            format!(
-                "model '{}' flies over {:?} maps; {dataset} has {w}×{h}",
-                model.name, model.card.team.map_size
-            ),
-        ));
-    }
+    check_maps_fit(&model, &dataset, ds.as_ref(), "dataset")?;
     let samples = in_range("samples", r.samples, 1000.min(ds.len()), 1, ds.len())?;
     let rows_per_map = (1 + compare.len()) as u64
         * if experiment == Experiment::Removal {

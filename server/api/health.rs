@@ -1,5 +1,7 @@
 //! `/api/health`: whether the server is up, stopping, and how its queues are doing. It
-//! reads only counters (no store, no token), so it answers fast whatever else runs.
+//! reads counters and asks the store one `SELECT 1` (bounded by [`STORE_CHECK`]), so it
+//! answers fast whatever else runs, and `503` while the database is unreachable — what a
+//! load balancer needs to take the node out.
 
 use axum::Json;
 use axum::extract::State;
@@ -9,6 +11,7 @@ use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use super::error::{ApiError, ErrorBody};
 use super::state::{AppState, JobQueue};
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -65,8 +68,8 @@ pub struct Health {
     pub disk_used: u64,
     pub disk_quota: u64,
     pub max_job_robot_steps: u64,
-    /// The live Rerun proxy every running mission streams into
-    /// (`rerun --connect <this>`), if it runs.
+    /// The live Rerun proxy every running mission streams into (`rerun --connect <this>`),
+    /// if it runs and the caller may read it (with `--token`: only to a token holder).
     pub rerun_proxy: Option<String>,
     /// The Rerun web viewer served here (`/viewer/?url=<recording URL>`).
     pub viewer: String,
@@ -75,22 +78,32 @@ pub struct Health {
     pub database: StoreKind,
 }
 
-/// The proxy's URL as the caller reaches this server: the same host, the proxy's port.
-fn proxy_url(headers: &HeaderMap, port: u16) -> String {
-    let host = headers
-        .get(header::HOST)
-        .and_then(|h| h.to_str().ok())
-        .map(|h| match h.rsplit_once(':') {
-            Some((name, p)) if !name.is_empty() && p.bytes().all(|b| b.is_ascii_digit()) => name.to_string(),
-            _ => h.to_string(),
-        })
-        .unwrap_or_else(|| "127.0.0.1".into());
-    format!("rerun+http://{host}:{port}/proxy")
+/// The proxy's URL as the caller reaches this server: its own address (the proxy's read
+/// methods are served on the API's port).
+fn proxy_url(headers: &HeaderMap) -> String {
+    let authority = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("127.0.0.1");
+    format!("rerun+http://{authority}/proxy")
 }
 
-#[utoipa::path(get, path = "/api/health", tag = "service", responses((status = 200, body = Health)))]
-pub async fn health(State(s): State<AppState>, headers: HeaderMap) -> Json<Health> {
-    Json(Health {
+/// How long health waits for the database's answer.
+const STORE_CHECK: std::time::Duration = std::time::Duration::from_secs(3);
+
+async fn store_answers(s: &AppState) -> Result<(), ApiError> {
+    let state = s.clone();
+    let ping = tokio::task::spawn_blocking(move || state.store.ping());
+    match tokio::time::timeout(STORE_CHECK, ping).await {
+        Ok(Ok(Ok(()))) => Ok(()),
+        Ok(Ok(Err(e))) => Err(ApiError::StoreUnavailable(e.to_string())),
+        Ok(Err(e)) => Err(ApiError::StoreUnavailable(e.to_string())),
+        Err(_) => Err(ApiError::StoreUnavailable(format!("no answer within {STORE_CHECK:?}"))),
+    }
+}
+
+#[utoipa::path(get, path = "/api/health", tag = "service", responses(
+    (status = 200, body = Health), (status = 503, body = ErrorBody, description = "the database is unreachable")))]
+pub async fn health(State(s): State<AppState>, headers: HeaderMap) -> Result<Json<Health>, ApiError> {
+    store_answers(&s).await?;
+    Ok(Json(Health {
         status: if s.is_stopping() {
             ServerStatus::Stopping
         } else {
@@ -107,12 +120,12 @@ pub async fn health(State(s): State<AppState>, headers: HeaderMap) -> Json<Healt
         disk_used: s.disk_used.load(std::sync::atomic::Ordering::Relaxed),
         disk_quota: s.limits.disk_quota_bytes,
         max_job_robot_steps: s.limits.max_job_robot_steps,
-        rerun_proxy: s.live_port.map(|port| proxy_url(&headers, port)),
+        rerun_proxy: (s.live_streaming && super::security::caller_authorized(&s, &headers)).then(|| proxy_url(&headers)),
         viewer: "/viewer/".into(),
         database: if s.store.shared().is_some() {
             StoreKind::Postgres
         } else {
             StoreKind::Sqlite
         },
-    })
+    }))
 }

@@ -17,8 +17,8 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::common::{
-    Accepted, Cancelled, ListQuery, MAX_SEED, cancel_job, checked_id, delete_job, find_model, in_range, job_progress, job_row, json_bytes,
-    png, positive, queue_job,
+    Accepted, Cancelled, ListQuery, MAX_SEED, cancel_job, check_maps_fit, checked_id, delete_job, find_model, in_range, job_progress,
+    job_row, json_bytes, png, positive, queue_job,
 };
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
@@ -58,7 +58,7 @@ pub struct RemovalRequest {
 #[serde(deny_unknown_fields)]
 pub struct MissionRequest {
     /// Model name (default `mnist-star4`, else the first team model).
-    #[schema(max_length = 200)]
+    #[schema(min_length = 1, max_length = 200)]
     pub model: Option<String>,
     /// Dataset (default: the model's).
     #[schema(pattern = "^[a-z0-9][a-z0-9-]{0,47}$", max_length = 48)]
@@ -142,7 +142,6 @@ fn checked_map(
     model: &LoadedModel,
     seed: u64,
 ) -> ApiResult<(String, Split, Option<usize>, Option<String>)> {
-    let team = &model.card.team;
     let dataset = r.dataset.clone().unwrap_or_else(|| model.card.dataset.clone());
     let split: Split = r.split.unwrap_or(SplitName::Test).into();
     match (&r.map_id, r.index) {
@@ -156,16 +155,7 @@ fn checked_map(
         }
         (None, index) => {
             let ds = s.dataset(&dataset, split).map_err(|e| ApiError::field("dataset", e))?;
-            let (w, h) = ds.map_size();
-            if [w, h] != team.map_size || ds.channels() != model.card.brain.as_ref().map(|b| b.channels).unwrap_or(0) {
-                return Err(ApiError::field(
-                    "dataset",
-                    format!(
-                        "model '{}' flies over {}×{} {} maps; {dataset} has {w}×{h}",
-                        model.name, team.map_size[0], team.map_size[1], model.card.dataset
-                    ),
-                ));
-            }
+            check_maps_fit(model, &dataset, ds.as_ref(), "dataset")?;
             let index = index.unwrap_or_else(|| (crate::mix_seed(seed, 0xD1CE) % ds.len() as u64) as usize);
             if index >= ds.len() {
                 return Err(ApiError::field(
@@ -257,6 +247,8 @@ pub struct MissionView {
     pub result: Option<serde_json::Value>,
     pub map_url: String,
     pub events_url: String,
+    /// With `--token`, signed for an hour (`?ticket=…`): a viewer or a plain download that
+    /// cannot send the token opens it.
     pub recording_url: String,
     pub created: f64,
     pub updated: f64,
@@ -270,7 +262,7 @@ fn mission_view(s: &AppState, row: JobRow) -> MissionView {
     MissionView {
         map_url: format!("/api/missions/{id}/map.png"),
         events_url: format!("/api/missions/{id}/events"),
-        recording_url: format!("/api/missions/{id}/recording.rrd"),
+        recording_url: super::security::signed(s, &format!("/api/missions/{id}/recording.rrd")),
         id,
         status: row.status,
         error: row.error,
@@ -345,15 +337,15 @@ pub async fn mission_map_png(State(s): State<AppState>, ApiPath(id): ApiPath<Str
         (status = 409, description = "still running: the recording is not finished", body = ErrorBody),
         (status = 410, description = "evicted by the disk quota, or lost in a crash", body = ErrorBody)))]
 pub async fn mission_recording(State(s): State<AppState>, ApiPath(id): ApiPath<String>) -> ApiResult<Response> {
-    let (row, path, stored) = s
+    let (row, path, chunks) = s
         .blocking(move |s| {
             let row = job_row(s, &id, JobKind::Mission)?;
             let path = s.store.recording_path(&row.id);
-            let stored = match s.store.shared() {
-                Some(pg) if row.status.is_finished() => Some(pg.recording(&row.id)?),
+            let chunks = match s.store.shared() {
+                Some(pg) if row.status.is_finished() => Some(pg.recording_chunks(&row.id)?),
                 _ => None,
             };
-            Ok((row, path, stored))
+            Ok((row, path, chunks))
         })
         .await?;
     if !row.status.is_finished() {
@@ -362,18 +354,47 @@ pub async fn mission_recording(State(s): State<AppState>, ApiPath(id): ApiPath<S
         ));
     }
     let gone = || ApiError::Gone("this mission's recording is gone (evicted by the disk quota, or never finished)".into());
-    let bytes = match stored {
-        Some(rrd) => rrd.ok_or_else(gone)?,
-        None => tokio::fs::read(&path).await.map_err(|_| gone())?,
+    // Streamed, a chunk (or a file buffer) at a time: a recording is never held whole.
+    let body = match chunks {
+        Some(0) => return Err(gone()),
+        Some(n) => axum::body::Body::from_stream(stored_chunks(s.clone(), row.id.clone(), n)),
+        None => {
+            let file = tokio::fs::File::open(&path).await.map_err(|_| gone())?;
+            axum::body::Body::from_stream(tokio_util::io::ReaderStream::with_capacity(file, 256 << 10))
+        }
     };
     Ok((
         [
             (header::CONTENT_TYPE, "application/octet-stream".to_string()),
             (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{}.rrd\"", row.id)),
         ],
-        bytes,
+        body,
     )
         .into_response())
+}
+
+/// A stored recording's `n` chunks in order, each read from the store when the client
+/// has taken the one before.
+fn stored_chunks(s: AppState, id: String, n: usize) -> impl Stream<Item = Result<axum::body::Bytes, std::io::Error>> {
+    futures::stream::unfold(0usize, move |k| {
+        let (s, id) = (s.clone(), id.clone());
+        async move {
+            if k >= n {
+                return None;
+            }
+            let chunk = tokio::task::spawn_blocking(move || s.store.shared().map(|pg| pg.recording_chunk(&id, k))).await;
+            let item = match chunk {
+                Ok(Some(Ok(Some(bytes)))) => Ok(axum::body::Bytes::from(bytes)),
+                Ok(Some(Ok(None))) => Err(std::io::Error::other(format!("chunk {k} of the recording is gone"))),
+                Ok(Some(Err(e))) => Err(std::io::Error::other(e.to_string())),
+                Ok(None) => Err(std::io::Error::other("no shared store")),
+                Err(e) => Err(std::io::Error::other(e.to_string())),
+            };
+            // After an error the stream ends (the client sees a short body).
+            let next = if item.is_ok() { k + 1 } else { n };
+            Some((item, next))
+        }
+    })
 }
 
 #[utoipa::path(get, path = "/api/missions/{id}/events", tag = "missions", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$")),

@@ -17,14 +17,17 @@ mod extract;
 mod feed;
 mod health;
 mod jobs;
+mod listener;
 mod live;
 mod maps;
 mod missions;
 mod models;
+mod openapi;
 mod params;
 mod registry;
 mod reports;
 mod security;
+mod sessions;
 mod state;
 mod store;
 mod training_runs;
@@ -36,6 +39,7 @@ pub use dataset_upload::{DatasetSummary, UploadError, UploadLimits, unpack_datas
 pub use error::{ApiError, ErrorBody};
 pub use extract::MAX_BODY_BYTES;
 pub use jobs::{CancelReason, EvalSpec, JobKind, JobStatus, MissionOutcome, MissionSpec, TrainingSpec};
+pub use listener::ConnectionLimits;
 pub use live::LiveOptions;
 pub use maps::MAX_MAP_SIDE;
 pub use state::{AppState, Limits, Security, StateOptions};
@@ -51,7 +55,6 @@ use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use utoipa::OpenApi;
-use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityRequirement, SecurityScheme};
 use utoipa_axum::router::OpenApiRouter;
 
 #[derive(OpenApi)]
@@ -76,33 +79,14 @@ fn resources() -> (Router<AppState>, utoipa::openapi::OpenApi) {
         .merge(trainings::router())
         .merge(reports::router())
         .merge(registry::router())
+        .merge(sessions::router())
         .split_for_parts()
 }
 
-/// The OpenAPI 3 document, with the bearer scheme; `token_required` puts it on every
-/// operation but the public ones.
+/// The OpenAPI 3 document as the handlers' annotations make it, with the bearer scheme;
+/// `token_required` puts it on every operation but the public ones.
 pub fn openapi(token_required: bool) -> utoipa::openapi::OpenApi {
-    with_bearer(resources().1, token_required)
-}
-
-fn with_bearer(mut doc: utoipa::openapi::OpenApi, token_required: bool) -> utoipa::openapi::OpenApi {
-    let components = doc.components.get_or_insert_with(Default::default);
-    components.add_security_scheme(
-        "bearer",
-        SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
-    );
-    if token_required {
-        for (path, item) in doc.paths.paths.iter_mut() {
-            if path == "/api/health" {
-                continue;
-            }
-            let operations = [&mut item.get, &mut item.post, &mut item.delete, &mut item.put, &mut item.patch];
-            for op in operations.into_iter().flatten() {
-                op.security = Some(vec![SecurityRequirement::new("bearer", Vec::<String>::new())]);
-            }
-        }
-    }
-    doc
+    openapi::with_bearer(resources().1, token_required)
 }
 
 const INDEX_HTML: &str = include_str!("../../web/index.html");
@@ -120,15 +104,23 @@ async fn not_found() -> ApiError {
 /// The whole HTTP surface of a server with `state`.
 pub fn app(state: AppState) -> Router {
     let (api, doc) = resources();
-    let doc = Arc::new(
-        with_bearer(doc, state.security.token.is_some())
-            .to_json()
-            .unwrap_or_else(|_| "{}".into()),
-    );
-    let doc_route = get(move || {
-        let doc = doc.clone();
-        async move { ([(header::CONTENT_TYPE, "application/json")], (*doc).clone()) }
+    let base = Arc::new(serde_json::to_value(openapi::with_bearer(doc, state.security.token.is_some())).unwrap_or_default());
+    let doc_route = get(move |axum::extract::State(s): axum::extract::State<AppState>| {
+        let base = base.clone();
+        async move {
+            let doc = tokio::task::spawn_blocking(move || openapi::document_now(&base, &s))
+                .await
+                .unwrap_or_default();
+            axum::Json(doc)
+        }
     });
+    let live_readers = state
+        .live_proxy
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .as_ref()
+        .map(|p| p.readers())
+        .unwrap_or_default();
     let mut router = Router::new()
         .route("/", get(|| async { asset("text/html; charset=utf-8", INDEX_HTML) }))
         .route("/app.js", get(|| async { asset("text/javascript; charset=utf-8", APP_JS) }))
@@ -136,6 +128,7 @@ pub fn app(state: AppState) -> Router {
         .route("/api/openapi.json", doc_route)
         .merge(api)
         .merge(viewer::router())
+        .merge(live_readers)
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(axum::middleware::from_fn_with_state(state.clone(), security::require_token))
@@ -153,6 +146,7 @@ pub fn app(state: AppState) -> Router {
 /// `mapswarm serve` options.
 pub struct ServeOptions {
     pub bind: String,
+    pub connections: ConnectionLimits,
     pub state: StateOptions,
 }
 
@@ -204,33 +198,21 @@ pub async fn serve(o: ServeOptions) -> anyhow::Result<()> {
     if !addr.ip().is_unspecified() && !addr.ip().is_loopback() {
         opts.security.allowed_hosts.push(addr.ip().to_string());
     }
-    if let Some(live) = opts.live.as_mut() {
-        live.bind.set_ip(addr.ip());
-    }
     let state = tokio::task::spawn_blocking(move || start(&opts)).await??;
     tracing::info!(
-        "mapswarm serving {} model(s) on http://{addr} (data in {})",
+        "mapswarm serving {} model(s) on http://{addr} (data in {}; at most {} connections, {:?} to send a header)",
         state.models().len(),
-        state.store.dir.display()
+        state.store.dir.display(),
+        o.connections.effective_max_connections(),
+        o.connections.header_read_timeout,
     );
-    let (signalled_tx, signalled_rx) = tokio::sync::oneshot::channel::<()>();
     let stopping = state.clone();
-    let server = axum::serve(listener, app(state.clone())).with_graceful_shutdown(async move {
+    let signalled = async move {
         shutdown_signal().await;
-        let _ = signalled_tx.send(());
         tracing::info!("shutting down: stopping jobs and finishing recordings");
         let _ = tokio::task::spawn_blocking(move || stopping.shutdown()).await;
-    });
-    let deadline = async {
-        match signalled_rx.await {
-            Ok(()) => tokio::time::sleep(SHUTDOWN_DEADLINE).await,
-            Err(_) => std::future::pending::<()>().await,
-        }
     };
-    tokio::select! {
-        result = std::future::IntoFuture::into_future(server) => result?,
-        _ = deadline => tracing::warn!("clients still connected after {SHUTDOWN_DEADLINE:?}: closing them"),
-    }
+    listener::serve(listener, app(state.clone()), o.connections, signalled, SHUTDOWN_DEADLINE).await;
     let _ = tokio::task::spawn_blocking(move || state.shutdown()).await;
     tracing::info!("stopped");
     Ok(())

@@ -1,13 +1,23 @@
 //! Who may call the server and how its answers protect a browser: the bearer token on
-//! `/api` (all of it but health and the OpenAPI document), the `Host` check against DNS
-//! rebinding, the same-origin rule for requests that change something (CORS only for
-//! configured origins), security headers on every response, and every bare 404/405 the
-//! router makes turned into the API's error shape.
+//! `/api` (all of it but health and the OpenAPI document) and on the live Rerun proxy's
+//! read methods, the `Host` check against DNS rebinding, the same-origin rule for requests
+//! that change something (CORS only for configured origins), security headers on every
+//! response, and every bare 404/405 the router makes turned into the API's error shape.
+//!
+//! The hosted Rerun viewer cannot send a header. So a recording's URL, as a token holder is
+//! given it, carries a ticket (`?ticket=EXPIRY.MAC`, an HMAC under the token of that path
+//! and its expiry, an hour); and the live proxy takes a viewer session (`POST
+//! /api/viewer-session`): an `HttpOnly`, `SameSite=Strict` cookie, an HMAC of its expiry,
+//! good for reading (`GET` on `/api`, the proxy's read methods) and nothing else. The
+//! viewer's gRPC-web client sends the page's cookies; its file download sends none.
+
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use axum::extract::{Request, State};
 use axum::http::{HeaderMap, HeaderValue, Method, StatusCode, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
+use hmac::Mac as _;
 
 use super::error::ApiError;
 use super::state::{AppState, Security};
@@ -64,6 +74,16 @@ pub async fn check_host(State(s): State<AppState>, req: Request, next: Next) -> 
     next.run(req).await
 }
 
+/// Whether a page at `origin` is this server: the same host and port, over the scheme this
+/// listener speaks (plain HTTP; `https` only when the request itself says it came so).
+fn is_same_origin(origin: &str, own_authority: &str, request_scheme: Option<&str>) -> bool {
+    let Some((scheme, rest)) = origin.split_once("://") else {
+        return false;
+    };
+    let own_scheme = request_scheme.unwrap_or("http");
+    scheme.eq_ignore_ascii_case(own_scheme) && rest.eq_ignore_ascii_case(own_authority)
+}
+
 fn changes_something(method: &Method) -> bool {
     !matches!(*method, Method::GET | Method::HEAD | Method::OPTIONS)
 }
@@ -75,7 +95,10 @@ pub async fn same_origin_writes(State(s): State<AppState>, req: Request, next: N
         && let Some(origin) = req.headers().get(header::ORIGIN).and_then(|o| o.to_str().ok())
     {
         let own = request_authority(&req).unwrap_or_default();
-        let same = origin.split_once("://").is_some_and(|(_, rest)| rest.eq_ignore_ascii_case(&own));
+        // Behind a TLS-terminating proxy the page is https; a browser cannot set this
+        // header on a cross-origin request without a CORS preflight, which fails here.
+        let forwarded = req.headers().get("x-forwarded-proto").and_then(|v| v.to_str().ok());
+        let same = is_same_origin(origin, &own, forwarded.or(req.uri().scheme_str()));
         let configured = s.security.cors_origins.iter().any(|o| o.eq_ignore_ascii_case(origin));
         if !same && !configured {
             let shown: String = origin.chars().take(100).collect();
@@ -94,12 +117,115 @@ fn authorized(headers: &HeaderMap, token: &str) -> bool {
     given.len() == token.len() && given.bytes().zip(token.bytes()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
 }
 
-/// With a token, every `/api` route but [`PUBLIC_API`] needs `Authorization: Bearer <token>`.
+/// The viewer session's cookie.
+pub const VIEWER_COOKIE: &str = "mapswarm-viewer";
+/// How long a viewer session lasts.
+pub const VIEWER_SESSION: Duration = Duration::from_secs(3600);
+
+/// The MAC under `token` of what a cookie or ticket grants (`subject`) until `expiry`.
+fn grant_mac(token: &str, subject: &str, expiry: u64) -> hmac::Hmac<sha2::Sha256> {
+    let mut mac = hmac::Hmac::<sha2::Sha256>::new_from_slice(token.as_bytes()).expect("HMAC takes any key length");
+    mac.update(format!("{subject}\n{expiry}").as_bytes());
+    mac
+}
+
+/// `EXPIRY.MAC` for `subject`, good for [`VIEWER_SESSION`] from now.
+fn grant(token: &str, subject: &str) -> String {
+    let expiry = unix_now() + VIEWER_SESSION.as_secs();
+    let mac: String = grant_mac(token, subject, expiry)
+        .finalize()
+        .into_bytes()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    format!("{expiry}.{mac}")
+}
+
+/// Whether `value` (`EXPIRY.MAC`) grants `subject` now.
+fn granted(token: &str, subject: &str, value: &str) -> bool {
+    let Some((expiry, mac)) = value.split_once('.') else { return false };
+    let (Ok(expiry), Some(mac)) = (expiry.parse::<u64>(), hex_bytes(mac)) else {
+        return false;
+    };
+    expiry >= unix_now() && grant_mac(token, subject, expiry).verify_slice(&mac).is_ok()
+}
+
+/// `path` as a token holder is given it: with a token, signed with a ticket for an hour.
+pub fn signed(s: &AppState, path: &str) -> String {
+    match s.security.token.as_deref() {
+        Some(token) => format!("{path}?ticket={}", grant(token, path)),
+        None => path.to_string(),
+    }
+}
+
+fn valid_ticket(path: &str, query: Option<&str>, token: &str) -> bool {
+    query
+        .into_iter()
+        .flat_map(|q| q.split('&'))
+        .filter_map(|pair| pair.strip_prefix("ticket="))
+        .any(|value| granted(token, path, value))
+}
+
+fn unix_now() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0)
+}
+
+/// A `Set-Cookie` value for a viewer session that ends [`VIEWER_SESSION`] from now.
+pub fn viewer_session_cookie(token: &str) -> String {
+    format!(
+        "{VIEWER_COOKIE}={}; Path=/; Max-Age={}; HttpOnly; SameSite=Strict",
+        grant(token, VIEWER_COOKIE),
+        VIEWER_SESSION.as_secs()
+    )
+}
+
+fn hex_bytes(hex: &str) -> Option<Vec<u8>> {
+    if hex.len() % 2 != 0 || !hex.is_ascii() {
+        return None;
+    }
+    (0..hex.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&hex[i..i + 2], 16).ok())
+        .collect()
+}
+
+fn valid_viewer_session(headers: &HeaderMap, token: &str) -> bool {
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|pair| pair.trim().strip_prefix(VIEWER_COOKIE)?.strip_prefix('='))
+        .any(|value| granted(token, VIEWER_COOKIE, value))
+}
+
+/// Whether the request may pass where the token guards: the bearer token; or, to read (a
+/// `GET`, or the live proxy's read methods), a viewer session or a ticket for this path.
+fn may_pass(req: &Request, token: &str) -> bool {
+    let path = req.uri().path();
+    let get = matches!(*req.method(), Method::GET | Method::HEAD);
+    let read = get || super::live::is_read_path(path);
+    authorized(req.headers(), token)
+        || (read && valid_viewer_session(req.headers(), token))
+        || (get && valid_ticket(path, req.uri().query(), token))
+}
+
+/// Whether the caller may use what the token guards (anyone, without a token).
+pub fn caller_authorized(s: &AppState, headers: &HeaderMap) -> bool {
+    s.security
+        .token
+        .as_deref()
+        .is_none_or(|t| authorized(headers, t) || valid_viewer_session(headers, t))
+}
+
+/// With a token, every `/api` route but [`PUBLIC_API`], and the live proxy's read
+/// methods, need `Authorization: Bearer <token>` (or a viewer session, to read).
 pub async fn require_token(State(s): State<AppState>, req: Request, next: Next) -> Response {
     let path = req.uri().path();
-    let guarded = path.starts_with("/api/") && !PUBLIC_API.contains(&path) && req.method() != Method::OPTIONS;
+    let guarded =
+        (path.starts_with("/api/") && !PUBLIC_API.contains(&path) && req.method() != Method::OPTIONS) || super::live::is_read_path(path);
     if let (true, Some(token)) = (guarded, s.security.token.as_deref())
-        && !authorized(req.headers(), token)
+        && !may_pass(&req, token)
     {
         return ApiError::Unauthorized.into_response();
     }

@@ -102,6 +102,8 @@ pub struct StateOptions {
     pub lease_s: f64,
     /// With a shared store: maps per evaluation shard.
     pub shard_maps: usize,
+    /// With a shared store: the bytes of one stored chunk of a recording.
+    pub store_chunk_bytes: usize,
     /// Where trainings' tensors live (`serve --training-device`).
     pub training_device: TrainingDevice,
 }
@@ -123,6 +125,7 @@ impl StateOptions {
             runs_trainings: true,
             lease_s: 30.0,
             shard_maps: 1000,
+            store_chunk_bytes: 8 << 20,
             training_device: TrainingDevice::Flex,
         }
     }
@@ -162,14 +165,16 @@ pub struct Inner {
     pub upload_pixels: Arc<tokio::sync::Semaphore>,
     /// The live Rerun proxy, while it runs.
     pub live_proxy: Mutex<Option<LiveProxy>>,
-    /// Where missions stream live (the proxy's URL on this machine), and its port.
+    /// Where missions stream live (the proxy's writers' URL on this machine), and whether
+    /// viewers can read it (on the API's port).
     pub live_url: Option<String>,
-    pub live_port: Option<u16>,
+    pub live_streaming: bool,
     /// With a shared store: the lease and shard size its workers use.
     pub lease_s: f64,
     /// When this process started (epoch seconds).
     pub started: f64,
     pub shard_maps: usize,
+    pub store_chunk_bytes: usize,
     pub training_device: TrainingDevice,
 }
 
@@ -245,7 +250,7 @@ impl AppState {
                 Some(p)
             }
             Err(e) => {
-                tracing::warn!("no live Rerun proxy on {}: {e}", o.bind);
+                tracing::warn!("no live Rerun proxy on loopback port {}: {e}", o.write_port);
                 None
             }
         });
@@ -280,11 +285,12 @@ impl AppState {
             disk_used,
             upload_pixels: Arc::new(tokio::sync::Semaphore::new(opts.limits.upload_pixel_budget.max(1) as usize)),
             live_url: live_proxy.as_ref().map(|p| p.sdk_url.clone()),
-            live_port: live_proxy.as_ref().map(|p| p.port),
+            live_streaming: live_proxy.is_some(),
             live_proxy: Mutex::new(live_proxy),
             lease_s: opts.lease_s.clamp(1.0, 3600.0),
             started: super::store::now(),
             shard_maps: opts.shard_maps.clamp(1, 1_000_000),
+            store_chunk_bytes: opts.store_chunk_bytes.clamp(1, 256 << 20),
             training_device: opts.training_device,
         };
         let receivers = QueueReceivers {

@@ -5,7 +5,10 @@
 //!
 //! The viewer's page has inline scripts and compiles wasm, so it gets a policy of its own:
 //! its inline scripts by their SHA-256 (still no arbitrary inline script), `wasm-unsafe-eval`,
-//! and connections to any recording or proxy URL it is given.
+//! and connections to this server only — its recordings and the live proxy are both served
+//! here — so the viewer's analytics (`tel.rerun.io`, always on in its web build) and its
+//! version checks (`app.rerun.io`) never leave the browser; the page's web-font links are
+//! taken out of the HTML it is served as.
 
 use std::sync::OnceLock;
 
@@ -49,17 +52,40 @@ fn inline_script_hashes(html: &str) -> Vec<String> {
     hashes
 }
 
+/// The viewer's page without its `<link>`s to web fonts (Google Fonts).
+fn without_font_links(html: &str) -> String {
+    let mut out = String::with_capacity(html.len());
+    let mut rest = html;
+    while let Some(open) = rest.find("<link") {
+        out.push_str(&rest[..open]);
+        let tag_len = rest[open..].find('>').map_or(rest.len() - open, |e| e + 1);
+        let tag = &rest[open..open + tag_len];
+        if !tag.contains("fonts.googleapis.com") && !tag.contains("fonts.gstatic.com") {
+            out.push_str(tag);
+        }
+        rest = &rest[open + tag_len..];
+    }
+    out.push_str(rest);
+    out
+}
+
+fn index_html() -> &'static str {
+    static HTML: OnceLock<String> = OnceLock::new();
+    HTML.get_or_init(|| {
+        data()
+            .map(|d| without_font_links(&String::from_utf8_lossy(d.index_html())))
+            .unwrap_or_default()
+    })
+}
+
 fn page_policy() -> &'static str {
     static POLICY: OnceLock<String> = OnceLock::new();
     POLICY.get_or_init(|| {
-        let html = data()
-            .map(|d| String::from_utf8_lossy(d.index_html()).to_string())
-            .unwrap_or_default();
         format!(
             "default-src 'self'; script-src 'self' 'wasm-unsafe-eval' {}; style-src 'self' 'unsafe-inline'; \
-             img-src 'self' data: blob:; connect-src 'self' http: https: ws: wss:; worker-src 'self' blob:; \
+             img-src 'self' data: blob:; connect-src 'self'; worker-src 'self' blob:; \
              object-src 'none'; base-uri 'none'; frame-ancestors 'none'",
-            inline_script_hashes(&html).join(" ")
+            inline_script_hashes(index_html()).join(" ")
         )
     })
 }
@@ -89,10 +115,13 @@ fn served(pick: fn(&'static re_web_viewer_server::WebViewerData) -> &'static [u8
 pub fn router() -> Router<AppState> {
     Router::new()
         .route("/viewer", get(|| async { Redirect::permanent("/viewer/") }))
-        .route("/viewer/", get(|| async { served(|d| d.index_html(), "text/html; charset=utf-8") }))
+        .route(
+            "/viewer/",
+            get(|| async { served(|_| index_html().as_bytes(), "text/html; charset=utf-8") }),
+        )
         .route(
             "/viewer/index.html",
-            get(|| async { served(|d| d.index_html(), "text/html; charset=utf-8") }),
+            get(|| async { served(|_| index_html().as_bytes(), "text/html; charset=utf-8") }),
         )
         .route(
             "/viewer/re_viewer.js",

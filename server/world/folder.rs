@@ -3,7 +3,9 @@
 //! is resized to the size of the first image so that one model can fly over all of them.
 //! A split's maps are in a seeded shuffled order, so that any run of indexes (training's
 //! held-out validation maps are the last ones) mixes the classes. A `classes.json` beside
-//! the class folders (what the service writes for an upload) names the classes.
+//! the class folders (what the service writes for an upload) names the classes, and a
+//! `channels.json` (1 for a set whose images are all grey, else 3) keeps a grey upload grey;
+//! without one, maps are RGB.
 
 use std::path::{Path, PathBuf};
 
@@ -17,7 +19,11 @@ pub struct FolderDataset {
     classes: Vec<String>,
     files: Vec<(PathBuf, usize)>,
     size: (usize, usize),
+    channels: usize,
 }
+
+/// The file beside the class folders that says how many channels the maps have.
+pub const CHANNELS_FILE: &str = "channels.json";
 
 fn list_classes(root: &Path) -> Result<Vec<(String, Vec<PathBuf>)>, WorldError> {
     let io = |e: std::io::Error| WorldError::Io(format!("{}: {e}", root.display()));
@@ -81,19 +87,27 @@ impl FolderDataset {
         {
             names = named;
         }
-        let first = load(&files[0].0)?;
+        let channels = match std::fs::read(root.join(CHANNELS_FILE))
+            .ok()
+            .and_then(|b| serde_json::from_slice::<usize>(&b).ok())
+        {
+            Some(1) => 1,
+            _ => 3,
+        };
+        let first = load(&files[0].0, channels)?;
         Ok(Self {
             name: format!("folder:{}", root.display()),
             classes: names,
             size: (first.width, first.height),
             files,
+            channels,
         })
     }
 }
 
-fn load(path: &Path) -> Result<MapImage, WorldError> {
+fn load(path: &Path, channels: usize) -> Result<MapImage, WorldError> {
     let bytes = std::fs::read(path).map_err(|e| WorldError::Io(format!("{}: {e}", path.display())))?;
-    MapImage::decode(&bytes, 3).map_err(|e| WorldError::Corrupt {
+    MapImage::decode(&bytes, channels).map_err(|e| WorldError::Corrupt {
         file: path.display().to_string(),
         reason: e.to_string(),
     })
@@ -113,7 +127,7 @@ impl Dataset for FolderDataset {
         self.size
     }
     fn channels(&self) -> usize {
-        3
+        self.channels
     }
     fn get(&self, index: usize) -> Result<Sample, WorldError> {
         let (path, label) = self
@@ -121,7 +135,7 @@ impl Dataset for FolderDataset {
             .get(index)
             .ok_or(WorldError::IndexOutOfRange { index, len: self.len() })?;
         Ok(Sample {
-            image: load(path)?.resized(self.size.0, self.size.1),
+            image: load(path, self.channels)?.resized(self.size.0, self.size.1),
             label: *label,
         })
     }

@@ -7,7 +7,7 @@
 
 mod campus;
 mod dataset;
-mod folder;
+pub mod folder;
 mod graph;
 mod image;
 mod mnist;

@@ -63,10 +63,12 @@ await page.screenshot({ path: join(outDir, 'mission.png'), fullPage: true });
 
 // The mission view links its recording and the Rerun viewer.
 const rerunLink = await page.getAttribute('#mission-rerun', 'href');
-if (!/^\/viewer\/\?url=.*recording\.rrd$/.test(rerunLink)) fail(`Open in Rerun links to '${rerunLink}'`);
+// With a token, the recording's URL is signed (the viewer cannot send the token).
+const linked = token ? /^\/viewer\/\?url=.*recording\.rrd%3Fticket%3D\d+\.[0-9a-f]{64}$/ : /^\/viewer\/\?url=.*recording\.rrd$/;
+if (!linked.test(rerunLink)) fail(`Open in Rerun links to '${rerunLink}'`);
 // Missions list shows it with a recording link and an Open in Rerun link.
 await page.click('nav button[data-tab=missions]');
-await page.waitForSelector('#missions-table tbody tr a[href$=".rrd"]');
+await page.waitForSelector('#missions-table tbody tr a[data-filename$=".rrd"]');
 await page.waitForSelector('#missions-table tbody tr a[href^="/viewer/?url="]');
 
 // An evaluation, drawn as a plot.

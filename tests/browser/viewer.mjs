@@ -9,13 +9,18 @@ const [url, out, coloursJson] = process.argv.slice(2);
 const colours = JSON.parse(coloursJson);
 
 const { context, page } = await launch(['--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist', '--enable-webgl']);
-const csp = [];
-// The page's own scripts must run; its web fonts come from the internet, which it cannot
-// reach from here anyway, so that refusal is expected.
+const csp = [], offServer = [];
+// The page's own scripts must run. The viewer's analytics and version checks try other
+// hosts (tel.rerun.io, app.rerun.io): the page's policy refuses those connections before
+// any request is made, which is the policy doing its job. Any other refusal, or any request
+// that does leave for another host, is a failure.
+const origin = new URL(url).origin;
 page.on('console', m => {
   const t = m.text();
-  if (/Content Security Policy/i.test(t) && !/fonts\.googleapis\.com|fonts\.gstatic\.com/.test(t)) csp.push(t);
+  const offServerConnect = /connect-src 'self'|Refused to connect/.test(t) && /https:\/\/(tel|app)\.rerun\.io/.test(t);
+  if (/Content Security Policy/i.test(t) && !offServerConnect) csp.push(t);
 });
+page.on('request', r => { if (!r.url().startsWith(origin) && !/^(data|blob):/.test(r.url())) offServer.push(r.url()); });
 await page.goto(url);
 await page.waitForSelector('canvas', { timeout: 120_000 });
 
@@ -49,4 +54,5 @@ shot = await page.screenshot();
 writeFileSync(out, shot);
 await context.close();
 if (csp.length) fail(`CSP violations (${pixels} robot-coloured pixels): ${csp.join('; ')}`);
+if (offServer.length) fail(`requests off the server: ${[...new Set(offServer)].join(', ')}`);
 console.log(`viewer: ${pixels} robot-coloured pixels after ${Math.round((Date.now() - start) / 1000)} s`);

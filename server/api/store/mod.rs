@@ -105,6 +105,8 @@ pub trait Backend: Send + Sync {
     fn interrupt_unfinished(&self) -> StoreResult<usize>;
     fn insert_map(&self, id: &str, width: usize, height: usize, png: &[u8]) -> StoreResult<()>;
     fn map_exists(&self, id: &str) -> StoreResult<bool>;
+    /// Whether the database answers (health's check).
+    fn ping(&self) -> StoreResult<()>;
     /// The PostgreSQL backend's rows beyond the common ones (steps, recordings, shards,
     /// claims); `None` for SQLite.
     fn shared(&self) -> Option<&PgBackend> {

@@ -18,10 +18,13 @@ use crate::api::jobs::{INTERRUPTED, JobKind, JobStatus};
 const MIGRATIONS: &[(&str, &str)] = &[
     ("shared store", include_str!("../migrations/postgres/0001_shared_store.sql")),
     ("workers", include_str!("../migrations/postgres/0002_workers.sql")),
+    ("recording chunks", include_str!("../migrations/postgres/0003_recording_chunks.sql")),
 ];
 
 /// Connections one process keeps open.
 const POOL: usize = 4;
+/// How long opening a connection may take when the URL sets no `connect_timeout`.
+const CONNECT_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);
 
 const COLUMNS: &str = "id, kind, status, request, result, error, progress, steps, created, updated";
 const UNFINISHED: &str = "status IN ('queued', 'running')";
@@ -29,7 +32,7 @@ const UNFINISHED: &str = "status IN ('queued', 'running')";
 const DB_NOW: &str = "extract(epoch from clock_timestamp())::float8";
 
 pub struct PgBackend {
-    url: String,
+    config: postgres::Config,
     pool: Vec<Mutex<Option<Client>>>,
     next: AtomicUsize,
 }
@@ -75,6 +78,19 @@ pub struct ShardRow {
     pub request: serde_json::Value,
     /// When the evaluation was submitted (its report's elapsed time counts from there).
     pub created: f64,
+}
+
+/// Reads until `buf` is full or the file ends; the bytes read.
+fn read_full(file: &mut std::fs::File, buf: &mut [u8]) -> std::io::Result<usize> {
+    use std::io::Read as _;
+    let mut n = 0;
+    while n < buf.len() {
+        match file.read(&mut buf[n..])? {
+            0 => break,
+            k => n += k,
+        }
+    }
+    Ok(n)
 }
 
 fn parse<T: std::str::FromStr<Err = String>>(text: &str) -> StoreResult<T> {
@@ -135,7 +151,12 @@ impl PgBackend {
     /// Connects, migrates, and queues again the trainings the last API process left (they
     /// run on an API node, from its data folder).
     pub fn open(url: &str) -> anyhow::Result<Self> {
-        let mut client = Client::connect(url, NoTls)?;
+        let mut config: postgres::Config = url.parse()?;
+        if config.get_connect_timeout().is_none() {
+            // A database host that went away answers nothing: don't wait on it for ever.
+            config.connect_timeout(CONNECT_TIMEOUT);
+        }
+        let mut client = config.connect(NoTls)?;
         migrate(&mut client)?;
         client.execute(
             &format!("UPDATE jobs SET status='failed', error=$2, updated=$1 WHERE kind = 'training' AND {UNFINISHED}"),
@@ -145,7 +166,7 @@ impl PgBackend {
             .chain((1..POOL).map(|_| Mutex::new(None)))
             .collect();
         Ok(Self {
-            url: url.to_string(),
+            config,
             pool,
             next: AtomicUsize::new(0),
         })
@@ -159,7 +180,7 @@ impl PgBackend {
             .unwrap_or_else(|| self.pool[start % POOL].lock().unwrap_or_else(|p| p.into_inner()));
         let mut slot = slot;
         if slot.as_ref().is_none_or(|c| c.is_closed()) {
-            *slot = Some(Client::connect(&self.url, NoTls)?);
+            *slot = Some(self.config.connect(NoTls)?);
         }
         let client = slot.as_mut().expect("connected above");
         let out = f(client);
@@ -277,18 +298,48 @@ impl PgBackend {
         Ok(rows.into_iter().map(|r| r.get(0)).collect())
     }
 
-    pub fn put_recording(&self, id: &str, rrd: &[u8]) -> StoreResult<()> {
+    /// Stores the recording at `path` as chunks of at most `chunk_bytes`, in one
+    /// transaction (a reader sees all of it or none), reading one chunk at a time.
+    pub fn put_recording_file(&self, id: &str, path: &std::path::Path, chunk_bytes: usize) -> StoreResult<u64> {
+        let mut file = std::fs::File::open(path).map_err(|e| StoreError::Data(format!("{}: {e}", path.display())))?;
+        let mut buf = vec![0u8; chunk_bytes.max(1)];
+        let mut read_error = None;
+        let mut total = 0u64;
         self.with(|c| {
-            c.execute(
-                "INSERT INTO recordings(job, rrd) VALUES ($1, $2) ON CONFLICT (job) DO UPDATE SET rrd = EXCLUDED.rrd",
-                &[&id, &rrd],
-            )
+            let mut tx = c.transaction()?;
+            tx.execute("DELETE FROM recording_chunks WHERE job=$1", &[&id])?;
+            let insert = tx.prepare("INSERT INTO recording_chunks(job, k, bytes) VALUES ($1, $2, $3)")?;
+            for k in 0i32.. {
+                let n = match read_full(&mut file, &mut buf) {
+                    Ok(n) => n,
+                    Err(e) => {
+                        read_error = Some(e);
+                        return tx.rollback();
+                    }
+                };
+                if n == 0 {
+                    break;
+                }
+                tx.execute(&insert, &[&id, &k, &&buf[..n]])?;
+                total += n as u64;
+            }
+            tx.commit()
         })?;
-        Ok(())
+        match read_error {
+            Some(e) => Err(StoreError::Data(format!("reading {}: {e}", path.display()))),
+            None => Ok(total),
+        }
     }
 
-    pub fn recording(&self, id: &str) -> StoreResult<Option<Vec<u8>>> {
-        let row = self.with(|c| c.query_opt("SELECT rrd FROM recordings WHERE job=$1", &[&id]))?;
+    /// How many chunks a mission's recording has (0: none stored).
+    pub fn recording_chunks(&self, id: &str) -> StoreResult<usize> {
+        let row = self.with(|c| c.query_one("SELECT count(*) FROM recording_chunks WHERE job=$1", &[&id]))?;
+        Ok(row.get::<_, i64>(0).max(0) as usize)
+    }
+
+    /// Chunk `k` of a mission's recording.
+    pub fn recording_chunk(&self, id: &str, k: usize) -> StoreResult<Option<Vec<u8>>> {
+        let row = self.with(|c| c.query_opt("SELECT bytes FROM recording_chunks WHERE job=$1 AND k=$2", &[&id, &(k as i32)]))?;
         Ok(row.map(|r| r.get(0)))
     }
 
@@ -301,7 +352,7 @@ impl PgBackend {
     pub fn mission_bytes(&self) -> StoreResult<(i64, i64)> {
         let row = self.with(|c| {
             c.query_one(
-                "SELECT (SELECT coalesce(sum(octet_length(rrd)), 0)::bigint FROM recordings),
+                "SELECT (SELECT coalesce(sum(octet_length(bytes)), 0)::bigint FROM recording_chunks),
                         (SELECT coalesce(sum(octet_length(line)), 0)::bigint FROM steps)",
                 &[],
             )
@@ -313,7 +364,7 @@ impl PgBackend {
     pub fn evict_mission(&self, id: &str) -> StoreResult<()> {
         self.with(|c| {
             let mut tx = c.transaction()?;
-            tx.execute("DELETE FROM recordings WHERE job=$1", &[&id])?;
+            tx.execute("DELETE FROM recording_chunks WHERE job=$1", &[&id])?;
             tx.execute("DELETE FROM steps WHERE job=$1", &[&id])?;
             tx.commit()
         })?;
@@ -509,6 +560,10 @@ impl PgBackend {
 }
 
 impl Backend for PgBackend {
+    fn ping(&self) -> StoreResult<()> {
+        self.with(|c| c.simple_query("SELECT 1").map(|_| ()))
+    }
+
     fn insert_job(&self, id: &str, kind: JobKind, request: &serde_json::Value, needs: &[String]) -> StoreResult<()> {
         let t = now();
         self.with(|c| {

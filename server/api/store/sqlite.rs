@@ -92,6 +92,15 @@ impl SqliteBackend {
 }
 
 impl Backend for SqliteBackend {
+    fn ping(&self) -> StoreResult<()> {
+        // A connection in use answers; health never waits behind a long write.
+        match self.conn.try_lock() {
+            Ok(conn) => Ok(conn.query_row("SELECT 1", [], |_| Ok(()))?),
+            Err(std::sync::TryLockError::WouldBlock) => Ok(()),
+            Err(std::sync::TryLockError::Poisoned(p)) => Ok(p.into_inner().query_row("SELECT 1", [], |_| Ok(()))?),
+        }
+    }
+
     fn insert_job(&self, id: &str, kind: JobKind, request: &serde_json::Value, _needs: &[String]) -> StoreResult<()> {
         let t = now();
         self.conn().execute(
