@@ -370,3 +370,14 @@ fn the_hosted_viewer_may_connect_to_this_server_only_and_loads_no_web_fonts() {
     assert!(!html.contains("fonts.googleapis.com") && !html.contains("fonts.gstatic.com"));
     s.stop();
 }
+
+#[test]
+fn an_empty_team_sizes_list_is_a_422_not_the_default_mix() {
+    let data = tempfile::tempdir().unwrap();
+    let s = Server::start(data.path(), 1, 4, None);
+    let (code, body) = post_json(&s, "/api/trainings", &json!({"dataset": "mnist", "team_sizes": []}));
+    assert_eq!(code, 422, "{body}");
+    assert_eq!(body["error"]["field"], "team_sizes", "{body}");
+    assert!(get_json(&s, "/api/trainings").as_array().unwrap().is_empty(), "nothing queued");
+    s.stop();
+}

@@ -129,9 +129,11 @@ pub fn validate_training(s: &AppState, r: &TrainingRequest, id: &str) -> ApiResu
     let phase1 = in_range("phase1", r.phase1, epochs / 2, 0, epochs)?;
     let batch = in_range("batch", r.batch, 64, 1, 1024)?;
     let seed = in_range("seed", r.seed, 0, 0, MAX_SEED)?;
+    // Absent: the default mix; given: 1 to 20 sizes (an empty list would silently mean the
+    // default, which is not what it says).
     let team_sizes = r.team_sizes.clone().unwrap_or_default();
-    if team_sizes.len() > 20 || team_sizes.iter().any(|&n| n == 0 || n > 100) {
-        return Err(ApiError::field("team_sizes", "at most 20 sizes, each 1..=100"));
+    if r.team_sizes.as_ref().is_some_and(|t| t.is_empty()) || team_sizes.len() > 20 || team_sizes.iter().any(|&n| n == 0 || n > 100) {
+        return Err(ApiError::field("team_sizes", "1 to 20 sizes, each 1..=100"));
     }
     let training = TrainingConfig::new()
         .with_epochs(epochs)
