@@ -107,6 +107,7 @@ async fn first_bytes_arrive(stream: &TcpStream) -> bool {
 pub async fn serve(listener: TcpListener, app: Router, limits: ConnectionLimits, shutdown: impl Future<Output = ()>, drain: Duration) {
     let builder = Arc::new(limits.builder());
     let cap = limits.effective_max_connections();
+    tracing::info!("at most {cap} connections, {:?} to send a header", limits.header_read_timeout);
     let permits = Arc::new(Semaphore::new(cap));
     let (stopping_tx, stopping) = tokio::sync::watch::channel(false);
     tokio::pin!(shutdown);

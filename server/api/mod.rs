@@ -200,11 +200,9 @@ pub async fn serve(o: ServeOptions) -> anyhow::Result<()> {
     }
     let state = tokio::task::spawn_blocking(move || start(&opts)).await??;
     tracing::info!(
-        "mapswarm serving {} model(s) on http://{addr} (data in {}; at most {} connections, {:?} to send a header)",
+        "mapswarm serving {} model(s) on http://{addr} (data in {})",
         state.models().len(),
-        state.store.dir.display(),
-        o.connections.effective_max_connections(),
-        o.connections.header_read_timeout,
+        state.store.dir.display()
     );
     let stopping = state.clone();
     let signalled = async move {
