@@ -11,7 +11,6 @@ pub mod api;
 pub mod assets;
 pub mod bench;
 pub mod brain;
-pub mod crew;
 pub mod eval;
 pub mod mission;
 pub mod record;
@@ -61,25 +60,26 @@ pub fn one_core_matmuls() {
     gemm_common::gemm::set_threading_threshold(usize::MAX);
 }
 
-/// Runs `f` on each item — the first on this thread, the others on rayon's (persistent)
-/// threads, so a call pays neither a thread start nor a second wake-up — and returns the
-/// results in order. Training's shards run through it (a mission's parts of rows, a few
-/// hundred microseconds each, run on a [`crew::Crew`], which does not sleep between them).
+/// Runs `f` on each item — the first on this thread, each other on a scoped thread of its
+/// own — and returns the results in order. Training's shards (tens of milliseconds each)
+/// run through it; a thread's start (~20 µs) is lost in them. This and
+/// [`brain::host::Crew`] are the two ways mapswarm runs in parallel: whole pieces of work
+/// here (and in the evaluation's per-core batches, `std::thread::scope` too), and in a crew
+/// the parts of one mission step, a few hundred microseconds each, which only threads that
+/// stay awake can take without a wake-up's cost.
 pub fn on_threads<I: Send, R: Send>(items: Vec<I>, f: impl Fn(I) -> R + Sync + Send) -> Vec<R> {
     let mut items = items.into_iter();
     let Some(first) = items.next() else { return Vec::new() };
-    let rest: Vec<I> = items.collect();
-    let slots: Vec<std::sync::Mutex<Option<R>>> = rest.iter().map(|_| std::sync::Mutex::new(None)).collect();
     let f = &f;
-    let mut out = Vec::with_capacity(rest.len() + 1);
-    rayon::in_place_scope(|scope| {
-        for (item, slot) in rest.into_iter().zip(&slots) {
-            scope.spawn(move |_| *slot.lock().expect("slot") = Some(f(item)));
-        }
-        out.push(f(first));
-    });
-    out.extend(slots.into_iter().map(|s| s.into_inner().expect("slot").expect("ran")));
-    out
+    std::thread::scope(|scope| {
+        let rest: Vec<_> = items.map(|item| scope.spawn(move || f(item))).collect();
+        let mut out = vec![f(first)];
+        out.extend(
+            rest.into_iter()
+                .map(|h| h.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic))),
+        );
+        out
+    })
 }
 
 /// Mixes a seed with a stream key (SplitMix64), so that every map of every mission gets its

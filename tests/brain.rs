@@ -4,6 +4,7 @@ mod common;
 
 use burn::prelude::*;
 use common::rollouts::{VIEW, host, mnist_test_maps, small_options, star_rollout, tiny_brain};
+use mapswarm::brain::kernels::dense;
 use mapswarm::brain::*;
 use mapswarm::eval::{EvalControl, EvalRequest, run_eval};
 use mapswarm::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch};
@@ -335,12 +336,12 @@ fn each<const D: usize>(t: Tensor<D>, f: fn(f32) -> f32) -> Tensor<D> {
 
 /// The cell with fastmath's scalar activations, one element at a time.
 fn lane_cell(gates: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
-    use mapswarm::brain::fastmath::{sigmoid_lane, tanh_lane};
+    use mapswarm::brain::kernels::fastmath::{sigmoid_lane, tanh_lane};
     cell_with(gates, c, |t| each(t, sigmoid_lane), |t| each(t, tanh_lane))
 }
 
 fn lane_shared_cell(gates: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
-    use mapswarm::brain::fastmath::{sigmoid_lane, tanh_lane};
+    use mapswarm::brain::kernels::fastmath::{sigmoid_lane, tanh_lane};
     shared_cell_with(gates, c, |t| each(t, sigmoid_lane), |t| each(t, tanh_lane))
 }
 
@@ -438,7 +439,7 @@ fn the_training_gates_have_the_lane_values_and_burns_gradients_up_to_the_activat
     close(&run3(shared_gate_ops), &run3(burn_shared_cell), &["h'", "∂gates", "∂c"], 2e-6);
 }
 
-/// Training's linear layers (`brain::dense`: one gemm call into a buffer that becomes the
+/// Training's linear layers (`brain::kernels::dense`: one gemm call into a buffer that becomes the
 /// tensor, the bias added in place) give burn's `Linear::forward` to the bit, and its
 /// gradients of x, W and b up to rounding: with and without bias, on a 3-D input, on a
 /// strided one (a column range, as the heads read m̂) and on a product of the memory
@@ -460,7 +461,7 @@ fn the_dense_layers_give_burns_linear_bits_and_its_gradients() {
             }
             out
         };
-        let ours = run(&|x| flops::linear(layer, x));
+        let ours = run(&|x| dense::linear(layer, x));
         let burns = run(&|x| layer.forward(x));
         assert_eq!(bits_of(&ours[0]), bits_of(&burns[0]), "{name}: y");
         close(&ours[1..], &burns[1..], &["∂x", "∂W", "∂b"], 1e-5);
@@ -489,7 +490,7 @@ fn the_dense_layers_give_burns_linear_bits_and_its_gradients() {
             values(layer3.weight.grad(&grads).expect("W grad")),
         ]
     };
-    let (ours, burns) = (y3(&|x| flops::linear(&layer3, x)), y3(&|x| layer3.forward(x)));
+    let (ours, burns) = (y3(&|x| dense::linear(&layer3, x)), y3(&|x| layer3.forward(x)));
     assert_eq!(bits_of(&ours[0]), bits_of(&burns[0]), "3-D: y");
     close(&ours[1..], &burns[1..], &["∂x", "∂W"], 1e-5);
 }
@@ -542,7 +543,7 @@ fn worst_error(step: usize, f: fn(f32) -> f32, truth: fn(f64) -> f64) -> (f64, f
 /// compiled for the baseline CPU: `mul_add` through libm) and stay within the bounds
 /// fastmath states; `exp` gives libm's bits.
 fn check_activations(step: usize) {
-    use mapswarm::brain::fastmath::{exp_in_place, sigmoid_in_place, sigmoid_lane, tanh_in_place, tanh_lane};
+    use mapswarm::brain::kernels::fastmath::{exp_in_place, sigmoid_in_place, sigmoid_lane, tanh_in_place, tanh_lane};
     for (name, bad) in [
         ("tanh", mismatches(step, tanh_in_place, tanh_lane)),
         ("sigmoid", mismatches(step, sigmoid_in_place, sigmoid_lane)),
@@ -582,7 +583,7 @@ fn the_vectorized_activations_equal_their_lanes_and_stay_within_their_bounds_on_
 /// made of (with that bug it was 14× theirs; the bound is 2×, the best of 15 interleaved rounds each).
 #[test]
 fn the_gate_activations_cost_what_the_separate_sigmoid_and_tanh_kernels_cost() {
-    use mapswarm::brain::fastmath::{activate_lstm_gates, sigmoid_in_place, tanh_in_place};
+    use mapswarm::brain::kernels::fastmath::{activate_lstm_gates, sigmoid_in_place, tanh_in_place};
     let hidden = 128;
     let gates: Vec<f32> = (0..4 * hidden * 512).map(|i| ((i * 7919) % 2001) as f32 / 250.0 - 4.0).collect();
     let time = |f: &dyn Fn(&mut [f32])| {
@@ -614,7 +615,7 @@ fn the_gate_activations_cost_what_the_separate_sigmoid_and_tanh_kernels_cost() {
 /// row must still read its own state, whatever tile it is in.
 #[test]
 fn a_tile_that_starts_inside_a_shared_state_reads_that_state() {
-    use mapswarm::brain::fastmath::{lstm_state_rows, tanh_lane};
+    use mapswarm::brain::kernels::fastmath::{lstm_state_rows, tanh_lane};
     let (hidden, k, rows): (usize, usize, usize) = (16, 3, 66);
     let act: Vec<f32> = (0..rows * 4 * hidden).map(|i| ((i * 7919) % 1999) as f32 / 1999.0).collect();
     let c: Vec<f32> = (0..rows.div_ceil(k) * hidden)
@@ -688,7 +689,7 @@ fn a_run_stops_at_its_validation_target_or_its_time_limit_and_epochs_draw_epoch_
     let run = |stop_at_validation: Option<f64>, time_limit_s: Option<f64>| {
         let dir = tempfile::tempdir().unwrap();
         let mut opts = small_options(dir.path(), 4, false);
-        opts.training = opts.training.with_epoch_maps(Some(64)).with_phase1_epochs(1);
+        opts.settings.training = opts.settings.training.with_epoch_maps(Some(64)).with_phase1_epochs(1);
         opts.stop_at_validation = stop_at_validation;
         opts.time_limit_s = time_limit_s;
         let mut batches = BatchesPerEpoch(0);

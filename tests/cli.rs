@@ -110,7 +110,7 @@ fn a_mission_prints_beliefs_and_writes_a_recording() {
 fn bench_only_runs_the_named_sections_and_rejects_unknown_ones() {
     let err = mapswarm_fails(&["bench", "--only", "mission,everything"]);
     assert!(
-        err.contains("'everything' is not one of matmul, eval, sweeps, full, mission, train"),
+        err.contains("invalid value 'everything'") && err.contains("[possible values: matmul, eval, sweeps, full, mission, train]"),
         "{err}"
     );
 
@@ -144,5 +144,8 @@ fn a_device_missing_from_the_build_is_refused_with_the_feature_that_brings_it() 
         assert!(err.contains(&format!("--features {device}")), "{err}");
     }
     let err = mapswarm_fails(&["train", "--device", "cuda", "--out", &out_dir]);
-    assert!(err.contains("'cuda' is not a device (flex, wgpu, ndarray)"), "{err}");
+    assert!(
+        err.contains("invalid value 'cuda'") && err.contains("[possible values: flex, wgpu, ndarray]"),
+        "{err}"
+    );
 }

@@ -1,8 +1,9 @@
-//! The FLOP counter of `mapswarm bench` (`brain::flops`), alone in its binary: the counter
+//! The FLOP counter of `mapswarm bench` (`brain::kernels::flops`), alone in its binary: the counter
 //! is process-wide, so no other test's products may run while it counts, and the tests
 //! here take turns ([`one_at_a_time`]).
 
 use burn::prelude::*;
+use mapswarm::brain::kernels::flops;
 use mapswarm::brain::*;
 
 /// Held by each test while it counts: the counter is one for the process.

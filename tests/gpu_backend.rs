@@ -12,7 +12,7 @@ use burn::prelude::*;
 use common::rollouts::{host, mnist_test_maps, small_options, star_rollout, tiny_brain};
 use mapswarm::brain::*;
 use mapswarm::mission::MissionMap;
-use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, TrainingDevice, batch_gradients, train_team};
+use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, TrainingDevice, TrainingSettings, batch_gradients, train_team};
 
 fn wgpu() -> Device {
     TrainingDevice::Wgpu.device().expect("a wgpu build")
@@ -21,19 +21,23 @@ fn wgpu() -> Device {
 /// [`small_options`] shrunk to what software Vulkan runs in seconds: 4 batches of the same
 /// 64 maps an epoch, the last epoch with communication, 4 steps, one shard.
 fn options(out: &std::path::Path, device: TrainingDevice) -> TrainOptions {
+    let small = small_options(out, 3, false);
     TrainOptions {
-        horizon: 4,
-        training: TrainingConfig::new()
-            .with_epochs(3)
-            .with_phase1_epochs(2)
-            .with_batch(16)
-            .with_lr(3e-3)
-            .with_seed(5),
-        limit: Some(164),
-        validation: 100,
+        settings: TrainingSettings {
+            horizon: 4,
+            training: TrainingConfig::new()
+                .with_epochs(3)
+                .with_phase1_epochs(2)
+                .with_batch(16)
+                .with_lr(3e-3)
+                .with_seed(5),
+            limit: Some(164),
+            validation: 100,
+            ..small.settings.clone()
+        },
         shards: 1,
         device,
-        ..small_options(out, 3, false)
+        ..small
     }
 }
 

@@ -180,19 +180,8 @@ pub struct TrainingSpec {
     pub name: String,
     /// The service's name of the dataset (built-in or uploaded).
     pub dataset: String,
-    pub central: bool,
-    pub fusion: crate::brain::FusionKind,
-    pub robots: usize,
-    pub delta: usize,
-    pub horizon: usize,
-    pub obs: usize,
-    pub encoder_size: usize,
-    pub range: f32,
-    pub speed: f32,
-    pub goal_grid: [usize; 2],
-    pub training: crate::train::TrainingConfig,
-    pub validation: usize,
-    pub limit: Option<usize>,
+    #[serde(flatten)]
+    pub settings: crate::train::TrainingSettings,
     /// Robot-steps of the whole run (what the job-size budget was checked against).
     pub robot_steps: u64,
 }

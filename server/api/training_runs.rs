@@ -13,7 +13,7 @@ use serde_json::json;
 use super::jobs::{Job, LiveJob, TrainingSpec};
 use super::state::AppState;
 use crate::brain::{ModelCard, load_model, save_card};
-use crate::train::{EpochStats, TrainOptions, TrainProgress, train_central, train_team};
+use crate::train::{EpochStats, TrainOptions, TrainProgress, train};
 
 /// Progress lines an epoch writes at most, besides its own line.
 const BATCH_LINES_PER_EPOCH: usize = 50;
@@ -70,19 +70,7 @@ fn train_options(state: &AppState, id: &str, spec: &TrainingSpec) -> anyhow::Res
         time_limit_s: None,
         stop_at_validation: None,
         out,
-        robots: spec.robots,
-        delta: spec.delta,
-        horizon: spec.horizon,
-        obs: spec.obs,
-        encoder_size: spec.encoder_size,
-        range: spec.range,
-        speed: spec.speed,
-        goal_grid: spec.goal_grid,
-        fusion: spec.fusion,
-        training: spec.training.clone(),
-        validation_team_sizes: vec![],
-        limit: spec.limit,
-        validation: spec.validation,
+        settings: spec.settings.clone(),
         shards: 1,
         device: state.training_device,
         command: format!("POST /api/trainings {}", serde_json::to_string(spec)?),
@@ -103,14 +91,10 @@ pub fn run_training(state: &AppState, id: &str, spec: &TrainingSpec, live: &Live
     let mut progress = JobProgress {
         live,
         file: std::io::BufWriter::new(file),
-        epochs: spec.training.epochs,
+        epochs: spec.settings.training.epochs,
         error: None,
     };
-    let card = if spec.central {
-        train_central(&opts, &mut progress)
-    } else {
-        train_team(&opts, &mut progress)
-    };
+    let card = train(&opts, &mut progress);
     if let Some(e) = progress.error {
         return Err(anyhow::Error::from(e).context("writing the training's progress"));
     }

@@ -25,8 +25,8 @@ use super::jobs::{Job, JobKind, JobStatus, TrainingSpec};
 use super::state::AppState;
 use super::store::JobRow;
 use crate::brain::FusionKind;
-use crate::train::TrainingConfig;
-use crate::world::Split;
+use crate::train::{TrainingConfig, TrainingSettings};
+use crate::world::{DatasetSpec, Split};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -158,25 +158,27 @@ pub fn validate_training(s: &AppState, r: &TrainingRequest, id: &str) -> ApiResu
     if s.model(&name).is_some() || s.store.training_makes(&name)? {
         return Err(ApiError::Conflict(format!("a model '{name}' exists or is being trained")));
     }
+    // every world setting is set below, at this map's scale
+    let mut settings = TrainingSettings::new(&DatasetSpec::Mnist, robots);
+    settings.central = central;
+    settings.fusion = match r.fusion {
+        Some(FusionChoice::Complete) => FusionKind::Complete,
+        _ => FusionKind::Star,
+    };
+    settings.delta = delta;
+    settings.horizon = horizon;
+    settings.obs = obs;
+    settings.encoder_size = obs.min(16);
+    settings.range = side as f32 * 10.0 / 28.0;
+    settings.speed = side as f32 * 6.0 / 28.0;
+    settings.goal_grid = [7, 7];
+    settings.training = training;
+    settings.validation = validation;
+    settings.limit = r.limit;
     Ok(TrainingSpec {
         name,
         dataset,
-        central,
-        fusion: match r.fusion {
-            Some(FusionChoice::Complete) => FusionKind::Complete,
-            _ => FusionKind::Star,
-        },
-        robots,
-        delta,
-        horizon,
-        obs,
-        encoder_size: obs.min(16),
-        range: side as f32 * 10.0 / 28.0,
-        speed: side as f32 * 6.0 / 28.0,
-        goal_grid: [7, 7],
-        training,
-        validation,
-        limit: r.limit,
+        settings,
         robot_steps,
     })
 }

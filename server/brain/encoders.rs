@@ -7,7 +7,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
 use burn::prelude::*;
 
-use super::flops::linear;
+use super::kernels::dense::linear;
 use burn::tensor::activation::relu;
 
 #[derive(Config, Debug)]
@@ -78,7 +78,7 @@ impl PatchEncoder {
         // team on a long loss plateau at chance (measured: flat for 600 steps at lr 3e-3).
         let mut x = if self.convs.is_empty() { view } else { (view - 0.5) * 2.0 };
         for conv in &self.convs {
-            x = relu(super::flops::conv(conv, x)); // [rows, out, side/2, side/2]
+            x = relu(super::kernels::dense::conv(conv, x)); // [rows, out, side/2, side/2]
         }
         let x: Tensor<2> = x.flatten(1, 3); // [rows, flat]
         let x = match extra {

@@ -14,7 +14,7 @@
 use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::prelude::*;
 
-use super::flops::linear;
+use super::kernels::dense::linear;
 use burn::tensor::IndexingUpdateOp;
 use std::ops::Range;
 

@@ -5,8 +5,8 @@ use burn::module::Param;
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 
-use super::activations::{lstm_gate_activations, lstm_state_update};
-use super::flops::linear;
+use super::kernels::activations::{lstm_gate_activations, lstm_state_update};
+use super::kernels::dense::linear;
 
 #[derive(Config, Debug)]
 pub struct LstmCellConfig {
@@ -77,7 +77,7 @@ impl LstmCell {
 }
 
 /// The LSTM's element-wise half as tensor ops (training records them; inference computes
-/// the same on host buffers, [`super::HostBrain`]): the [`super::activations`] extension's
+/// the same on host buffers, [`super::HostBrain`]): the [`super::kernels::activations`] extension's
 /// gate activations (fastmath's kernels, burn's backward formulas), then its state update
 /// (`c' = σf·c + σi·g̃`, `h' = σo·tanh(c')` in one op with its own backward, where burn's ops
 /// recorded seven, and the backward of `chunk` zero-filled a gates-sized gradient for each

@@ -6,36 +6,40 @@
 //!
 //! This module owns no robots, maps or randomness: the mission loop feeds it tensors.
 
-pub mod activations;
 mod central;
-pub mod dense;
+mod device;
 mod encoders;
-pub mod fastmath;
-pub mod flops;
+mod exec;
 mod fusion;
-mod host;
+pub mod host;
+pub mod kernels;
+mod learning;
 mod lstm;
+mod mind;
 mod model_dir;
-mod scratch;
 mod training_config;
 
 pub use central::{CentralCnn, CentralCnnConfig, central_input, central_pixels, central_predict, central_scale};
+pub use device::TrainingDevice;
 pub use encoders::{PatchEncoder, PatchEncoderConfig};
+pub use exec::Exec;
 pub use fusion::{CompleteFusion, CompleteFusionConfig, DegreeGroup, StarLibrary, StarLibraryConfig, StarProcessor};
-pub use host::{HostBrain, HostLinear};
+pub use host::{HostBrain, HostLinear, Scratch};
 pub use lstm::{LstmCell, LstmCellConfig, gate_ops, shared_gate_ops};
+pub use mind::{Heard, Hearing, Listen, Mind, Thoughts, TrainTensors};
 pub use model_dir::{
     LoadedModel, ModelCard, ModelError, ModelKind, Net, TeamSettings, TrainingRecord, load_model, read_card, save_card, save_model,
 };
-pub use scratch::Scratch;
 pub use training_config::{AdvantageScaling, TrainingConfig};
 
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
 
+use kernels::dense;
+
 /// How a robot fuses its neighbours' messages.
-#[derive(Config, Debug, PartialEq, Eq, Copy)]
+#[derive(Config, Debug, PartialEq, Eq, Copy, clap::ValueEnum)]
 pub enum FusionKind {
     /// The star library {H_k, H̄_k}, k = 1..δ (the paper's method).
     Star,
@@ -89,7 +93,7 @@ impl Mlp {
     /// # Shapes
     /// `[rows, d_in]` → `[rows, d_out]`
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        flops::linear(&self.fc2, relu(flops::linear(&self.fc1, x)))
+        dense::linear(&self.fc2, relu(dense::linear(&self.fc1, x)))
     }
 }
 

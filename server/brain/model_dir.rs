@@ -75,7 +75,7 @@ pub struct TrainingRecord {
     pub shards: usize,
     /// The burn backend it trained on (`train --device`); absent = flex, the CPU.
     #[serde(default)]
-    pub device: crate::train::TrainingDevice,
+    pub device: super::TrainingDevice,
     /// Every setting of the run (absent in models trained before it was recorded).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub settings: Option<TrainingConfig>,
@@ -132,7 +132,7 @@ impl LoadedModel {
         }
     }
 
-    /// The team's networks for inference ([`crate::mission::Exec::Infer`]).
+    /// The team's networks for inference ([`super::Exec::Infer`]).
     pub fn host(&self) -> Option<&HostBrain> {
         self.host.as_deref()
     }

@@ -15,13 +15,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::brain::{HostBrain, LoadedModel, ModelKind, Net};
 use crate::brain::{central_predict, central_scale};
-use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch_until, team_belief};
+use crate::mission::{BatchOutcome, Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch_until, team_belief};
 use crate::world::{CompleteHearing, Dataset, MapImage, SensedMap, Split, load_maps_with};
 
 mod shards;
 pub use shards::{Shard, ShardPart, ShardResult, add_shard, eval_shards, run_shard};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Experiment {
     Accuracy,
@@ -307,7 +307,7 @@ pub fn settings_for(model: &LoadedModel, req: &EvalRequest, robots: usize, horiz
 /// How an evaluation spreads over the machine: robot rows per batch of the mission loop
 /// (whole maps, at least one) and threads running batches. The default, ~512 rows on
 /// every core, is the fastest measured (`mapswarm bench`'s sweep: ahead of 256 in five of
-/// round 5's six runs at N = 10, docs/PERFORMANCE.md).
+/// six runs at N = 10, docs/PERFORMANCE.md).
 #[derive(Clone, Copy, Debug)]
 pub struct Parallelism {
     pub rows_per_batch: usize,
@@ -395,21 +395,7 @@ fn run_team(
             if (ctl.cancel)() {
                 bail!("cancelled");
             }
-            for (k, v) in per_step.iter().enumerate() {
-                tally.curve[k].0 += v.0;
-                tally.curve[k].1 += v.1;
-            }
-            for (bi, map) in mm.iter().enumerate() {
-                for (q, a) in out.final_beliefs[bi].iter().zip(&out.active[bi]) {
-                    if *a {
-                        tally.total += 1;
-                        tally.correct += (argmax(q) == map.label) as usize;
-                    }
-                }
-                tally.team_correct += (argmax(&team_belief(&out.final_beliefs[bi], &out.active[bi])) == map.label) as usize;
-                tally.maps += 1;
-            }
-            tally.robot_steps += (mm.len() * s.robots * s.horizon) as u64;
+            tally.add_batch(&mm, &out, &per_step, s);
             tick();
         }
     };
@@ -425,6 +411,28 @@ fn run_team(
         total.add(&part?);
     }
     Ok(total)
+}
+
+impl Tally {
+    /// Adds a batch's outcome: each active robot's final prediction, the team's, and the
+    /// per-step counts `(correct, counted)` of the curve.
+    fn add_batch(&mut self, maps: &[MissionMap], out: &BatchOutcome, per_step: &[(usize, usize)], s: &MissionSettings) {
+        for (k, v) in per_step.iter().enumerate() {
+            self.curve[k].0 += v.0;
+            self.curve[k].1 += v.1;
+        }
+        for (bi, map) in maps.iter().enumerate() {
+            for (q, a) in out.final_beliefs[bi].iter().zip(&out.active[bi]) {
+                if *a {
+                    self.total += 1;
+                    self.correct += (argmax(q) == map.label) as usize;
+                }
+            }
+            self.team_correct += (argmax(&team_belief(&out.final_beliefs[bi], &out.active[bi])) == map.label) as usize;
+            self.maps += 1;
+        }
+        self.robot_steps += (maps.len() * s.robots * s.horizon) as u64;
+    }
 }
 
 /// Accuracy (%) of a team on maps in memory, every active robot's final prediction
@@ -657,42 +665,9 @@ pub fn assemble_report(
             rows.push(row);
             continue;
         }
-        let mut per_seed = Vec::new();
-        let mut team = Vec::new();
-        let mut curve_sum = vec![0.0; req.horizon];
-        for k in 0..req.seeds.len() {
-            let tally = tallies
-                .team
-                .get(&(i, k))
-                .with_context(|| format!("row {i}, seed {k} has no counts"))?;
-            per_seed.push(pct(tally.correct, tally.total));
-            team.push(pct(tally.team_correct, tally.maps));
-            for (c, (k, t)) in curve_sum.iter_mut().zip(&tally.curve) {
-                *c += pct(*k, *t);
-            }
-            robot_steps += tally.robot_steps;
-        }
-        let (accuracy, std) = mean_std(&per_seed);
-        let curve: Vec<f64> = if req.experiment == Experiment::Horizon {
-            curve_sum.iter().map(|c| c / req.seeds.len() as f64).collect()
-        } else {
-            vec![]
-        };
-        let horizon_needed = curve.iter().position(|a| *a >= req.target).map(|t| t + 1);
-        rows.push(Row {
-            model: models.get(run.model).name.clone(),
-            robots: run.robots,
-            horizon: req.horizon,
-            removed: run.removed,
-            accuracy,
-            std,
-            team_accuracy: mean_std(&team).0,
-            per_seed,
-            hearing: run.comm.complete_hearing(),
-            horizon_needed,
-            robot_steps_needed: horizon_needed.map(|t| t * run.robots),
-            curve,
-        });
+        let (row, steps) = planned_row(i, run, &models, req, tallies)?;
+        robot_steps += steps;
+        rows.push(row);
     }
     let centralized = match (req.experiment, models.central, tallies.central_correct) {
         (Experiment::Accuracy, Some(c), Some(correct)) => Some(CentralRow {
@@ -727,6 +702,49 @@ pub fn assemble_report(
             .map(|d| d.as_secs())
             .unwrap_or(0),
     })
+}
+
+/// The report's row of planned run `i` from its tallies, one a seed, and the robot-steps
+/// they counted.
+fn planned_row(i: usize, run: &PlannedRun, models: &EvalModels, req: &EvalRequest, tallies: &EvalTallies) -> anyhow::Result<(Row, u64)> {
+    let mut per_seed = Vec::new();
+    let mut team = Vec::new();
+    let mut curve_sum = vec![0.0; req.horizon];
+    let mut robot_steps = 0u64;
+    for k in 0..req.seeds.len() {
+        let tally = tallies
+            .team
+            .get(&(i, k))
+            .with_context(|| format!("row {i}, seed {k} has no counts"))?;
+        per_seed.push(pct(tally.correct, tally.total));
+        team.push(pct(tally.team_correct, tally.maps));
+        for (c, (k, t)) in curve_sum.iter_mut().zip(&tally.curve) {
+            *c += pct(*k, *t);
+        }
+        robot_steps += tally.robot_steps;
+    }
+    let (accuracy, std) = mean_std(&per_seed);
+    let curve: Vec<f64> = if req.experiment == Experiment::Horizon {
+        curve_sum.iter().map(|c| c / req.seeds.len() as f64).collect()
+    } else {
+        vec![]
+    };
+    let horizon_needed = curve.iter().position(|a| *a >= req.target).map(|t| t + 1);
+    let row = Row {
+        model: models.get(run.model).name.clone(),
+        robots: run.robots,
+        horizon: req.horizon,
+        removed: run.removed,
+        accuracy,
+        std,
+        team_accuracy: mean_std(&team).0,
+        per_seed,
+        hearing: run.comm.complete_hearing(),
+        horizon_needed,
+        robot_steps_needed: horizon_needed.map(|t| t * run.robots),
+        curve,
+    };
+    Ok((row, robot_steps))
 }
 
 /// Hearing the first N−1 others is hearing all of them when a robot has at most N−1: the

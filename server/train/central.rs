@@ -56,11 +56,11 @@ fn training_batch(
     device: &Device,
 ) -> Tensor<4> {
     let pixels = central_pixels(maps, cfg);
-    let k = opts.training.augment_shift as isize;
+    let k = opts.settings.training.augment_shift as isize;
     let pixels = if k == 0 {
         pixels
     } else {
-        let t = &opts.training;
+        let t = &opts.settings.training;
         let shifts: Vec<(isize, isize)> = ids
             .iter()
             .map(|&i| {
@@ -105,20 +105,20 @@ fn central_card(
 }
 
 pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyhow::Result<ModelCard> {
-    let t = &opts.training;
+    let t = &opts.settings.training;
     if t.batch == 0 {
         bail!("batch must be at least 1");
     }
     let device = opts.device.device()?;
     let ds = open_dataset(&opts.dataset, Split::Train, &crate::assets::assets_dir())?;
-    let n_total = opts.limit.unwrap_or(ds.len()).min(ds.len());
-    if n_total <= opts.validation {
+    let n_total = opts.settings.limit.unwrap_or(ds.len()).min(ds.len());
+    if n_total <= opts.settings.validation {
         bail!("{n_total} training maps leave none for validation");
     }
     let (mw, mh) = ds.map_size();
     let reduce = |img: MapImage| SensedMap::at_scale(&img, central_scale(mw));
-    let train = load_maps_with(ds.as_ref(), 0..n_total - opts.validation, &reduce)?;
-    let val = load_maps_with(ds.as_ref(), n_total - opts.validation..n_total, &reduce)?;
+    let train = load_maps_with(ds.as_ref(), 0..n_total - opts.settings.validation, &reduce)?;
+    let val = load_maps_with(ds.as_ref(), n_total - opts.settings.validation..n_total, &reduce)?;
     let (iw, ih) = central_input(mw, mh);
     let cfg = CentralCnnConfig::new(ds.channels(), iw, ih, ds.class_names().len())
         .with_hidden(CENTRAL_HIDDEN)
@@ -177,7 +177,7 @@ fn central_epoch(
     ad: &Device,
     progress: &mut dyn TrainProgress,
 ) -> anyhow::Result<(f64, f64)> {
-    let t = &opts.training;
+    let t = &opts.settings.training;
     let mut order: Vec<usize> = (0..train.len()).collect();
     order.shuffle(&mut ChaCha8Rng::seed_from_u64(crate::mix_seed(t.seed, epoch as u64)));
     let batches = order.len().div_ceil(t.batch);

@@ -12,12 +12,13 @@
 //! epoch; the test split is never touched here.
 
 mod central;
-mod device;
+mod settings;
 mod time_to_target;
 
+pub use crate::brain::TrainingDevice;
 pub use crate::brain::{AdvantageScaling, TrainingConfig};
 pub use central::{CENTRAL_DROPOUT, CENTRAL_HIDDEN, train_central};
-pub use device::TrainingDevice;
+pub use settings::TrainingSettings;
 pub use time_to_target::{TimeToTargetReport, TimeToTargetRow, time_to_target};
 
 use std::io::Write;
@@ -33,35 +34,17 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::brain::{Brain, BrainConfig, FusionKind, HostBrain, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_model};
+use crate::brain::{Brain, BrainConfig, HostBrain, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_model};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, argmax, run_batch};
 use crate::world::{DatasetSpec, MapImage, SensedMap, Split, ViewSpec, load_maps_with, open_dataset};
 
-/// Everything `mapswarm train` takes: the world the team is trained in, the training
-/// settings, and how this run is carried out.
+/// One run of a training: what it trains ([`TrainingSettings`]), on which maps, where it
+/// writes, and how this run is carried out.
 #[derive(Clone, Debug)]
 pub struct TrainOptions {
     pub dataset: DatasetSpec,
     pub out: PathBuf,
-    pub robots: usize,
-    pub delta: usize,
-    pub horizon: usize,
-    /// View side p in map pixels.
-    pub obs: usize,
-    /// Side the view is resized to for the encoders.
-    pub encoder_size: usize,
-    pub range: f32,
-    pub speed: f32,
-    pub goal_grid: [usize; 2],
-    pub fusion: FusionKind,
-    pub training: TrainingConfig,
-    /// Team sizes scored on the validation maps after each epoch; the epoch's validation
-    /// accuracy is their mean. Empty: `robots`.
-    pub validation_team_sizes: Vec<usize>,
-    /// Use only the first `limit` training maps (smoke tests).
-    pub limit: Option<usize>,
-    /// Held-out maps at the end of the training split.
-    pub validation: usize,
+    pub settings: TrainingSettings,
     pub resume: bool,
     /// Stop after this epoch (the schedule, e.g. the cosine, is still that of all epochs);
     /// `--resume` later goes on from there.
@@ -80,11 +63,16 @@ pub struct TrainOptions {
 
 impl TrainOptions {
     fn validation_sizes(&self) -> Vec<usize> {
-        if self.validation_team_sizes.is_empty() {
-            vec![self.robots]
-        } else {
-            self.validation_team_sizes.clone()
-        }
+        self.settings.validation_sizes()
+    }
+}
+
+/// Trains what the settings say: the centralized CNN or a team.
+pub fn train(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyhow::Result<ModelCard> {
+    if opts.settings.central {
+        train_central(opts, progress)
+    } else {
+        train_team(opts, progress)
     }
 }
 
@@ -177,11 +165,11 @@ fn start_csv(out: &Path) -> anyhow::Result<()> {
 }
 
 fn check_options(opts: &TrainOptions) -> anyhow::Result<()> {
-    let t = &opts.training;
-    if opts.robots == 0 || opts.horizon == 0 || t.batch == 0 || opts.delta == 0 {
+    let t = &opts.settings.training;
+    if opts.settings.robots == 0 || opts.settings.horizon == 0 || t.batch == 0 || opts.settings.delta == 0 {
         bail!("robots, horizon, batch and delta must be at least 1");
     }
-    if t.team_sizes.contains(&0) || opts.validation_team_sizes.contains(&0) {
+    if t.team_sizes.contains(&0) || opts.settings.validation_team_sizes.contains(&0) {
         bail!("team sizes must be at least 1");
     }
     if t.epoch_maps == Some(0) {
@@ -203,23 +191,23 @@ struct RunMaps {
 fn load_run_maps(opts: &TrainOptions, view: ViewSpec) -> anyhow::Result<RunMaps> {
     let ds = open_dataset(&opts.dataset, Split::Train, &crate::assets::assets_dir())?;
     let (mw, mh) = ds.map_size();
-    let n_total = opts.limit.unwrap_or(ds.len()).min(ds.len());
-    if n_total <= opts.validation {
+    let n_total = opts.settings.limit.unwrap_or(ds.len()).min(ds.len());
+    if n_total <= opts.settings.validation {
         bail!(
             "{n_total} training maps leave none after holding out {} for validation",
-            opts.validation
+            opts.settings.validation
         );
     }
     eprintln!(
         "loading {} training and {} validation maps of {}",
-        n_total - opts.validation,
-        opts.validation,
+        n_total - opts.settings.validation,
+        opts.settings.validation,
         ds.name()
     );
     let sense = |img: MapImage| SensedMap::new(&img, view);
     Ok(RunMaps {
-        train: load_maps_with(ds.as_ref(), 0..n_total - opts.validation, &sense)?,
-        validation: load_maps_with(ds.as_ref(), n_total - opts.validation..n_total, &sense)?,
+        train: load_maps_with(ds.as_ref(), 0..n_total - opts.settings.validation, &sense)?,
+        validation: load_maps_with(ds.as_ref(), n_total - opts.settings.validation..n_total, &sense)?,
         map_size: [mw, mh],
         channels: ds.channels(),
         classes: ds.class_names().to_vec(),
@@ -238,15 +226,15 @@ impl TeamRun {
     /// A fresh run, or the one checkpointed in `opts.out` when resuming.
     fn start(opts: &TrainOptions, maps: &RunMaps, view: ViewSpec, ad: &Device) -> anyhow::Result<TeamRun> {
         let brain_cfg = BrainConfig::new(
-            opts.encoder_size,
+            opts.settings.encoder_size,
             maps.channels,
             maps.classes.len(),
-            opts.delta,
-            opts.goal_grid,
-            opts.fusion,
+            opts.settings.delta,
+            opts.settings.goal_grid,
+            opts.settings.fusion,
         )
-        .with_complete_slots(opts.robots.saturating_sub(1).max(1));
-        let t = &opts.training;
+        .with_complete_slots(opts.settings.robots.saturating_sub(1).max(1));
+        let t = &opts.settings.training;
         let mut run = TeamRun {
             brain: brain_cfg.init(ad),
             optim: t.optimizer.init(),
@@ -257,12 +245,12 @@ impl TeamRun {
                 brain: Some(brain_cfg),
                 central: None,
                 team: TeamSettings {
-                    robots: opts.robots,
-                    delta: opts.delta,
-                    horizon: opts.horizon,
+                    robots: opts.settings.robots,
+                    delta: opts.settings.delta,
+                    horizon: opts.settings.horizon,
                     view,
-                    range: opts.range,
-                    speed: opts.speed,
+                    range: opts.settings.range,
+                    speed: opts.settings.speed,
                     map_size: maps.map_size,
                 },
                 training: training_record(opts, maps),
@@ -272,7 +260,13 @@ impl TeamRun {
         if opts.resume && ckpt.join("model.bpk").is_file() {
             let done = crate::brain::read_card(&opts.out)?.training;
             run.brain = run.brain.load_file(ckpt.join("model.bpk"));
-            run.optim = run.optim.load(ckpt.join("optim.bpk")).context("loading the optimizer checkpoint")?;
+            // A model committed without its optimizer state still resumes: Adam's moments
+            // start again from zero, and the log says so.
+            if ckpt.join("optim.bpk").is_file() {
+                run.optim = run.optim.load(ckpt.join("optim.bpk")).context("loading the optimizer checkpoint")?;
+            } else {
+                eprintln!("no optimizer state in {}: Adam starts afresh from the weights", ckpt.display());
+            }
             let r = &mut run.card.training;
             r.epochs_done = done.epochs_done;
             r.wall_seconds = done.wall_seconds;
@@ -302,7 +296,7 @@ impl TeamRun {
 }
 
 fn training_record(opts: &TrainOptions, maps: &RunMaps) -> TrainingRecord {
-    let t = &opts.training;
+    let t = &opts.settings.training;
     TrainingRecord {
         command: opts.command.clone(),
         seed: t.seed,
@@ -312,7 +306,7 @@ fn training_record(opts: &TrainOptions, maps: &RunMaps) -> TrainingRecord {
         lr: t.lr,
         train_maps: maps.train.len(),
         validation_maps: maps.validation.len(),
-        degree_histogram: vec![0; opts.delta + 1],
+        degree_histogram: vec![0; opts.settings.delta + 1],
         shards: opts.shards.max(1),
         device: opts.device,
         settings: Some(t.clone()),
@@ -324,16 +318,16 @@ fn training_record(opts: &TrainOptions, maps: &RunMaps) -> TrainingRecord {
 /// The settings every rollout of this run shares; `robots`, `policy` and `comm` are set per use.
 fn base_settings(opts: &TrainOptions, view: ViewSpec) -> MissionSettings {
     MissionSettings {
-        robots: opts.robots,
-        horizon: opts.horizon,
-        delta: opts.delta,
-        range: opts.range,
-        speed: opts.speed,
+        robots: opts.settings.robots,
+        horizon: opts.settings.horizon,
+        delta: opts.settings.delta,
+        range: opts.settings.range,
+        speed: opts.settings.speed,
         view,
         policy: Policy::Sample,
         comm: Comm::Off,
         removals: vec![],
-        seed: opts.training.seed,
+        seed: opts.settings.training.seed,
     }
 }
 
@@ -341,20 +335,20 @@ fn base_settings(opts: &TrainOptions, view: ViewSpec) -> MissionSettings {
 pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyhow::Result<ModelCard> {
     check_options(opts)?;
     let view = ViewSpec {
-        size: opts.obs,
-        encoder_size: opts.encoder_size,
+        size: opts.settings.obs,
+        encoder_size: opts.settings.encoder_size,
     };
     let device = opts.device.device()?;
     let maps = load_run_maps(opts, view)?;
-    device.seed(opts.training.seed);
+    device.seed(opts.settings.training.seed);
     let ad = device.clone().autodiff();
     let mut run = TeamRun::start(opts, &maps, view, &ad)?;
     eprintln!("training {} on {}", opts.out.display(), maps.name);
-    let last = opts.until_epoch.unwrap_or(usize::MAX).min(opts.training.epochs);
+    let last = opts.until_epoch.unwrap_or(usize::MAX).min(opts.settings.training.epochs);
     for epoch in run.card.training.epochs_done..last {
         let started = Instant::now();
-        let phase = if epoch < opts.training.phase1_epochs { 1 } else { 2 };
-        let comm = if phase == 1 { Comm::Off } else { Comm::fused(opts.fusion) };
+        let phase = if epoch < opts.settings.training.phase1_epochs { 1 } else { 2 };
+        let comm = if phase == 1 { Comm::Off } else { Comm::fused(opts.settings.fusion) };
         let (loss, train_accuracy) = train_epoch(&mut run, opts, &maps, view, epoch, comm, &ad, progress)?;
         let by_robots = validate(&run.brain.valid(), opts, &maps, view, comm, &device);
         let stats = EpochStats {
@@ -406,15 +400,15 @@ fn train_epoch(
     ad: &Device,
     progress: &mut dyn TrainProgress,
 ) -> anyhow::Result<(f64, f64)> {
-    let t = &opts.training;
+    let t = &opts.settings.training;
     let mut order: Vec<usize> = (0..maps.train.len()).collect();
     order.shuffle(&mut ChaCha8Rng::seed_from_u64(crate::mix_seed(t.seed, epoch as u64)));
     order.truncate(t.epoch_maps.unwrap_or(usize::MAX));
     let batches = order.len().div_ceil(t.batch);
     let sizes = if comm == Comm::Off {
-        vec![opts.robots]
+        vec![opts.settings.robots]
     } else {
-        t.phase2_team_sizes(opts.robots)
+        t.phase2_team_sizes(opts.settings.robots)
     };
     let (mut loss_sum, mut correct, mut seen, mut rows) = (0.0, 0usize, 0usize, 0usize);
     for (k, chunk) in order.chunks(t.batch).enumerate() {
@@ -465,7 +459,7 @@ fn validate(brain: &Brain, opts: &TrainOptions, maps: &RunMaps, view: ViewSpec, 
                 comm,
                 ..base_settings(opts, view)
             };
-            (robots, team_accuracy(&brain, opts.goal_grid, &maps.validation, &s, device))
+            (robots, team_accuracy(&brain, opts.settings.goal_grid, &maps.validation, &s, device))
         })
         .collect()
 }
@@ -489,7 +483,7 @@ pub struct BatchGradients {
 /// One shard's rollout, on its own fork of the brain (its own autodiff graph).
 struct ShardRollout {
     brain: Brain,
-    tensors: crate::mission::TrainTensors,
+    tensors: crate::brain::TrainTensors,
     /// `[rows]` CE of the beliefs at each step.
     ce: Vec<Tensor<1>>,
     final_ce_host: Vec<f32>,
@@ -503,7 +497,7 @@ fn rollout(brain: &Brain, opts: &TrainOptions, maps: &[MissionMap], s: &MissionS
     // A fork has fresh autodiff nodes (same parameter ids): two shards never share a graph,
     // so their rollouts and backward passes run on separate threads without one lock.
     let brain = if fork { brain.clone().fork(device) } else { brain.clone() };
-    let out = run_batch(Exec::Train(&brain), opts.goal_grid, maps, s, device, None);
+    let out = run_batch(Exec::Train(&brain), opts.settings.goal_grid, maps, s, device, None);
     let mut tensors = out.train.expect("training mode keeps tensors");
     let labels: Vec<i64> = maps.iter().flat_map(|m| std::iter::repeat_n(m.label as i64, n)).collect();
     let targets = Tensor::<2, Int>::from_data(TensorData::new(labels, [rows, 1]), device);
@@ -577,9 +571,10 @@ pub fn batch_gradients(brain: &Brain, opts: &TrainOptions, maps: &[MissionMap], 
     let final_ce: Vec<f32> = rollouts.iter().flat_map(|r| r.final_ce_host.iter().copied()).collect();
     let rewards: Vec<f32> = final_ce.chunks(n).map(|c| -c.iter().sum::<f32>() / n as f32).collect();
     let mean_r = rewards.iter().sum::<f32>() / rewards.len() as f32;
-    let scale = match opts.training.advantage_scaling {
+    let scale = match opts.settings.training.advantage_scaling {
         AdvantageScaling::BatchStd => {
-            (rewards.iter().map(|r| (r - mean_r).powi(2)).sum::<f32>() / rewards.len() as f32).sqrt() + opts.training.advantage_std_floor
+            (rewards.iter().map(|r| (r - mean_r).powi(2)).sum::<f32>() / rewards.len() as f32).sqrt()
+                + opts.settings.training.advantage_std_floor
         }
         AdvantageScaling::None => 1.0,
     };
@@ -599,7 +594,7 @@ pub fn batch_gradients(brain: &Brain, opts: &TrainOptions, maps: &[MissionMap], 
         let weight = if fork { rows as f32 / total_rows } else { 1.0 };
         jobs.push((r, a, weight));
     }
-    let parts: Vec<(GradientsParams, f64)> = crate::on_threads(jobs, |(r, a, w)| shard_gradients(r, a, w, &opts.training, device));
+    let parts: Vec<(GradientsParams, f64)> = crate::on_threads(jobs, |(r, a, w)| shard_gradients(r, a, w, &opts.settings.training, device));
     let mut sum = GradientsAccumulator::<Brain>::new();
     let mut loss = 0.0;
     for (g, v) in parts {
@@ -625,7 +620,7 @@ pub fn train_step(
     device: &Device,
 ) -> (f64, f64, Vec<u64>) {
     let g = batch_gradients(brain, opts, maps, s, device);
-    *brain = optim.step(opts.training.lr, brain.clone(), g.grads);
+    *brain = optim.step(opts.settings.training.lr, brain.clone(), g.grads);
     let rows = maps.len() * s.robots;
     (g.loss, g.correct as f64 / rows as f64, g.degree_histogram)
 }

@@ -192,77 +192,88 @@ fn class_layout(class: usize) -> Layout {
                 7 | 8 => Block::Field,
                 _ => Block::Pond,
             };
-            layout.lawns.push(block);
-            match kind {
-                Block::Buildings => {
-                    let roof = roof_palette[rng.gen_range(0..roof_palette.len())];
-                    let n = rng.gen_range(2..=6);
-                    for _ in 0..n {
-                        let bw = rng.gen_range(30.0..(block.w() * 0.6).max(31.0)) * building_scale;
-                        let bh = rng.gen_range(30.0..(block.h() * 0.6).max(31.0)) * building_scale;
-                        let x0 = rng.gen_range(block.x0..(block.x1 - bw).max(block.x0 + 1.0));
-                        let y0 = rng.gen_range(block.y0..(block.y1 - bh).max(block.y0 + 1.0));
-                        let tint = rng.gen_range(0.85..1.15);
-                        layout.buildings.push(Building {
-                            rect: Rect {
-                                x0,
-                                y0,
-                                x1: x0 + bw,
-                                y1: y0 + bh,
-                            },
-                            roof: [roof[0] * tint, roof[1] * tint, roof[2] * tint],
-                            height: rng.gen_range(4.0..14.0),
-                            span: Span::random(&mut rng, 0.6),
-                        });
-                    }
-                }
-                Block::Parking => {
-                    let lot = block.shrink(rng.gen_range(4.0..20.0));
-                    layout.lots.push((lot, Span::random(&mut rng, 0.8)));
-                }
-                Block::Field => layout.fields.push(block.shrink(rng.gen_range(6.0..24.0))),
-                Block::Pond => {
-                    let (cx, cy) = ((block.x0 + block.x1) / 2.0, (block.y0 + block.y1) / 2.0);
-                    layout
-                        .ponds
-                        .push((cx, cy, block.w() * rng.gen_range(0.25..0.45), block.h() * rng.gen_range(0.25..0.45)));
-                }
-                Block::Lawn => {
-                    let a = [rng.gen_range(block.x0..block.x1), block.y0];
-                    let b = [rng.gen_range(block.x0..block.x1), block.y1];
-                    layout.paths.push((a, b, Span::random(&mut rng, 0.5)));
-                }
-            }
-            let trees = rng.gen_range(4..22);
-            for _ in 0..trees {
-                layout.trees.push(Tree {
-                    x: rng.gen_range(block.x0..block.x1),
-                    y: rng.gen_range(block.y0..block.y1),
-                    r: rng.gen_range(5.0..13.0),
-                    span: Span::random(&mut rng, 0.85),
-                });
-            }
+            layout.fill_block(block, kind, &mut rng, &roof_palette, building_scale);
         }
     }
-    // Rows of trees along some roads.
-    for &(vertical, pos, width) in &layout.roads.clone() {
-        if rng.gen_bool(0.5) {
-            let len = if vertical { h } else { w };
-            let mut t = rng.gen_range(10.0..30.0);
-            while t < len {
-                let off = width / 2.0 + 10.0;
-                let (x, y) = if vertical { (pos + off, t) } else { (t, pos + off) };
-                layout.trees.push(Tree {
-                    x,
-                    y,
-                    r: rng.gen_range(6.0..9.0),
-                    span: Span::random(&mut rng, 0.9),
-                });
-                t += rng.gen_range(22.0..34.0);
-            }
-        }
-    }
+    layout.plant_road_trees(&mut rng, w, h);
     layout
+}
+
+impl Layout {
+    /// What stands on one block of the street grid: the block is lawn underneath, then its
+    /// kind's buildings, lot, field, pond or path, then its trees.
+    fn fill_block(&mut self, block: Rect, kind: Block, rng: &mut ChaCha8Rng, roof_palette: &[Rgb], building_scale: f32) {
+        self.lawns.push(block);
+        match kind {
+            Block::Buildings => {
+                let roof = roof_palette[rng.gen_range(0..roof_palette.len())];
+                let n = rng.gen_range(2..=6);
+                for _ in 0..n {
+                    let bw = rng.gen_range(30.0..(block.w() * 0.6).max(31.0)) * building_scale;
+                    let bh = rng.gen_range(30.0..(block.h() * 0.6).max(31.0)) * building_scale;
+                    let x0 = rng.gen_range(block.x0..(block.x1 - bw).max(block.x0 + 1.0));
+                    let y0 = rng.gen_range(block.y0..(block.y1 - bh).max(block.y0 + 1.0));
+                    let tint = rng.gen_range(0.85..1.15);
+                    self.buildings.push(Building {
+                        rect: Rect {
+                            x0,
+                            y0,
+                            x1: x0 + bw,
+                            y1: y0 + bh,
+                        },
+                        roof: [roof[0] * tint, roof[1] * tint, roof[2] * tint],
+                        height: rng.gen_range(4.0..14.0),
+                        span: Span::random(rng, 0.6),
+                    });
+                }
+            }
+            Block::Parking => {
+                let lot = block.shrink(rng.gen_range(4.0..20.0));
+                self.lots.push((lot, Span::random(rng, 0.8)));
+            }
+            Block::Field => self.fields.push(block.shrink(rng.gen_range(6.0..24.0))),
+            Block::Pond => {
+                let (cx, cy) = ((block.x0 + block.x1) / 2.0, (block.y0 + block.y1) / 2.0);
+                self.ponds
+                    .push((cx, cy, block.w() * rng.gen_range(0.25..0.45), block.h() * rng.gen_range(0.25..0.45)));
+            }
+            Block::Lawn => {
+                let a = [rng.gen_range(block.x0..block.x1), block.y0];
+                let b = [rng.gen_range(block.x0..block.x1), block.y1];
+                self.paths.push((a, b, Span::random(rng, 0.5)));
+            }
+        }
+        let trees = rng.gen_range(4..22);
+        for _ in 0..trees {
+            self.trees.push(Tree {
+                x: rng.gen_range(block.x0..block.x1),
+                y: rng.gen_range(block.y0..block.y1),
+                r: rng.gen_range(5.0..13.0),
+                span: Span::random(rng, 0.85),
+            });
+        }
+    }
+
+    /// Rows of trees along some roads.
+    fn plant_road_trees(&mut self, rng: &mut ChaCha8Rng, w: f32, h: f32) {
+        for &(vertical, pos, width) in &self.roads.clone() {
+            if rng.gen_bool(0.5) {
+                let len = if vertical { h } else { w };
+                let mut t = rng.gen_range(10.0..30.0);
+                while t < len {
+                    let off = width / 2.0 + 10.0;
+                    let (x, y) = if vertical { (pos + off, t) } else { (t, pos + off) };
+                    self.trees.push(Tree {
+                        x,
+                        y,
+                        r: rng.gen_range(6.0..9.0),
+                        span: Span::random(rng, 0.9),
+                    });
+                    t += rng.gen_range(22.0..34.0);
+                }
+            }
+        }
+    }
 }
 
 struct Canvas {
@@ -412,19 +423,7 @@ pub fn render_campus(class: usize, year: u32, season: Season, clouds: usize, see
         px: vec![[0.0; 3]; w * h],
     };
     let tex_seed = 77 + class as u64;
-    // Ground: soil mixed with the season's grass, textured by two octaves of noise.
-    for y in 0..h {
-        for x in 0..w {
-            let n = 0.6 * value_noise(x as f32, y as f32, 48.0, tex_seed) + 0.4 * value_noise(x as f32, y as f32, 9.0, tex_seed + 1);
-            let m = pal.ground_mix;
-            let base = if pal.snow { [0.93, 0.94, 0.96] } else { layout.ground };
-            let mut c = [0.0; 3];
-            for k in 0..3 {
-                c[k] = (base[k] * m + pal.grass[k] * (1.0 - m)) * (0.85 + 0.3 * n);
-            }
-            cv.px[y * w + x] = c;
-        }
-    }
+    paint_ground(&mut cv, &layout, &pal, tex_seed);
     for lawn in &layout.lawns {
         let c = if pal.snow {
             [0.95, 0.96, 0.98]
@@ -446,6 +445,52 @@ pub fn render_campus(class: usize, year: u32, season: Season, clouds: usize, see
         let mid = (inner.x0 + inner.x1) / 2.0;
         cv.line([mid, inner.y0], [mid, inner.y1], 2.0, [0.95, 0.95, 0.95], 0.9);
     }
+    paint_lots(&mut cv, &layout, year, seed);
+    paint_roads(&mut cv, &layout, &pal);
+    for (a, b, span) in &layout.paths {
+        if span.alive(year) {
+            cv.line(*a, *b, 5.0, [0.78, 0.72, 0.60], 0.95);
+        }
+    }
+    paint_buildings(&mut cv, &layout, &pal, year);
+    for t in layout.trees.iter().filter(|t| t.span.alive(year)) {
+        cv.ellipse(t.x + t.r * 0.5, t.y + t.r * 0.5, t.r, t.r, [0.05, 0.06, 0.04], 0.35);
+        let tree = mix(pal.tree, layout.tree, 0.4);
+        cv.ellipse(t.x, t.y, t.r, t.r, tree, 1.0);
+        let hi = [tree[0] * 1.35, tree[1] * 1.35, tree[2] * 1.35];
+        cv.ellipse(t.x - t.r * 0.3, t.y - t.r * 0.3, t.r * 0.45, t.r * 0.45, hi, 0.5);
+    }
+    if clouds > 0 {
+        add_clouds(&mut cv, clouds, seed);
+    }
+    let pixels = cv
+        .px
+        .iter()
+        .flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
+        .collect();
+    MapImage::new(w, h, 3, pixels)
+}
+
+/// The ground: soil mixed with the season's grass, textured by two octaves of noise.
+fn paint_ground(cv: &mut Canvas, layout: &Layout, pal: &Palette, tex_seed: u64) {
+    let (w, h) = (cv.w, cv.h);
+    for y in 0..h {
+        for x in 0..w {
+            let n = 0.6 * value_noise(x as f32, y as f32, 48.0, tex_seed) + 0.4 * value_noise(x as f32, y as f32, 9.0, tex_seed + 1);
+            let m = pal.ground_mix;
+            let base = if pal.snow { [0.93, 0.94, 0.96] } else { layout.ground };
+            let mut c = [0.0; 3];
+            for k in 0..3 {
+                c[k] = (base[k] * m + pal.grass[k] * (1.0 - m)) * (0.85 + 0.3 * n);
+            }
+            cv.px[y * w + x] = c;
+        }
+    }
+}
+
+/// The parking lots still there in `year`, their bays and the cars parked in them (a
+/// stream of the map's seed each).
+fn paint_lots(cv: &mut Canvas, layout: &Layout, year: u32, seed: u64) {
     for (i, (lot, span)) in layout.lots.iter().enumerate() {
         if !span.alive(year) {
             continue;
@@ -475,6 +520,11 @@ pub fn render_campus(class: usize, year: u32, season: Season, clouds: usize, see
             y += 22.0;
         }
     }
+}
+
+/// The roads with their kerbs and centre lines.
+fn paint_roads(cv: &mut Canvas, layout: &Layout, pal: &Palette) {
+    let (w, h) = (cv.w, cv.h);
     let road_c = if pal.snow { [0.55, 0.55, 0.57] } else { layout.asphalt };
     for &(vertical, pos, width) in &layout.roads {
         let (a, b) = if vertical {
@@ -496,11 +546,10 @@ pub fn render_campus(class: usize, year: u32, season: Season, clouds: usize, see
             t += 24.0;
         }
     }
-    for (a, b, span) in &layout.paths {
-        if span.alive(year) {
-            cv.line(*a, *b, 5.0, [0.78, 0.72, 0.60], 0.95);
-        }
-    }
+}
+
+/// The buildings still there in `year`: their shadows first, then pitched roofs.
+fn paint_buildings(cv: &mut Canvas, layout: &Layout, pal: &Palette, year: u32) {
     for b in layout.buildings.iter().filter(|b| b.span.alive(year)) {
         let s = b.height;
         cv.rect(
@@ -529,22 +578,6 @@ pub fn render_campus(class: usize, year: u32, season: Season, clouds: usize, see
             cv.line([mid, r.y0], [mid, r.y1], 1.5, [0.1, 0.1, 0.1], 0.4);
         }
     }
-    for t in layout.trees.iter().filter(|t| t.span.alive(year)) {
-        cv.ellipse(t.x + t.r * 0.5, t.y + t.r * 0.5, t.r, t.r, [0.05, 0.06, 0.04], 0.35);
-        let tree = mix(pal.tree, layout.tree, 0.4);
-        cv.ellipse(t.x, t.y, t.r, t.r, tree, 1.0);
-        let hi = [tree[0] * 1.35, tree[1] * 1.35, tree[2] * 1.35];
-        cv.ellipse(t.x - t.r * 0.3, t.y - t.r * 0.3, t.r * 0.45, t.r * 0.45, hi, 0.5);
-    }
-    if clouds > 0 {
-        add_clouds(&mut cv, clouds, seed);
-    }
-    let pixels = cv
-        .px
-        .iter()
-        .flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
-        .collect();
-    MapImage::new(w, h, 3, pixels)
 }
 
 /// 80 soft clouds, each a cluster of puffs; the mean radius is set so that together they

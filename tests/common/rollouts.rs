@@ -5,7 +5,7 @@
 use burn::prelude::*;
 use mapswarm::brain::{Brain, BrainConfig, FusionKind};
 use mapswarm::mission::{Comm, MissionSettings, Policy};
-use mapswarm::train::{TrainOptions, TrainingConfig, TrainingDevice};
+use mapswarm::train::{TrainOptions, TrainingConfig, TrainingDevice, TrainingSettings};
 use mapswarm::world::{DatasetSpec, MapImage, MnistDataset, SensedMap, Split, ViewSpec, load_maps_with};
 
 /// MNIST's 4×4 views.
@@ -52,24 +52,27 @@ pub fn small_options(out: &std::path::Path, epochs: usize, resume: bool) -> Trai
     TrainOptions {
         dataset: DatasetSpec::Mnist,
         out: out.to_path_buf(),
-        robots: 3,
-        delta: 2,
-        horizon: 6,
-        obs: 4,
-        encoder_size: 4,
-        range: 10.0,
-        speed: 6.0,
-        goal_grid: [7, 7],
-        fusion: FusionKind::Star,
-        training: TrainingConfig::new()
-            .with_epochs(epochs)
-            .with_phase1_epochs(2)
-            .with_batch(32)
-            .with_lr(3e-3)
-            .with_seed(11),
-        validation_team_sizes: vec![],
-        limit: Some(6500),
-        validation: 500,
+        settings: TrainingSettings {
+            central: false,
+            robots: 3,
+            delta: 2,
+            horizon: 6,
+            obs: 4,
+            encoder_size: 4,
+            range: 10.0,
+            speed: 6.0,
+            goal_grid: [7, 7],
+            fusion: FusionKind::Star,
+            training: TrainingConfig::new()
+                .with_epochs(epochs)
+                .with_phase1_epochs(2)
+                .with_batch(32)
+                .with_lr(3e-3)
+                .with_seed(11),
+            validation_team_sizes: vec![],
+            limit: Some(6500),
+            validation: 500,
+        },
         resume,
         until_epoch: None,
         time_limit_s: None,

@@ -12,10 +12,12 @@ use anyhow::Context;
 use burn::prelude::*;
 use serde::Serialize;
 
-use crate::brain::{HostLinear, LoadedModel, Scratch, load_model};
+mod peak;
+
+use crate::brain::{BrainConfig, HostBrain, HostLinear, LoadedModel, Scratch, load_model};
 use crate::eval::{Parallelism, team_accuracy, team_accuracy_with};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch, run_one};
-use crate::train::{TrainOptions, TrainingConfig, TrainingDevice, train_step};
+use crate::train::{TrainOptions, TrainingConfig, TrainingDevice, TrainingSettings, train_step};
 use crate::world::{Dataset, DatasetSpec, MapImage, MnistDataset, SensedMap, Split};
 
 /// Resets the kernel's peak-RSS mark for this process (Linux ≥ 4.0), after handing the heap
@@ -40,7 +42,7 @@ pub fn peak_rss_mb() -> f64 {
 }
 
 /// FLOPs the evaluation path executes per robot-step with `robots` robots: the products
-/// and convolutions counted as they run ([`crate::brain::flops`]) over `maps`, divided by
+/// and convolutions counted as they run ([`crate::brain::kernels::flops`]) over `maps`, divided by
 /// the robot-steps.
 pub fn executed_flops_per_robot_step(
     brain: &crate::brain::HostBrain,
@@ -49,7 +51,7 @@ pub fn executed_flops_per_robot_step(
     s: &MissionSettings,
     device: &Device,
 ) -> f64 {
-    let (_, flops) = crate::brain::flops::counted(|| team_accuracy(brain, grid, maps, s, device));
+    let (_, flops) = crate::brain::kernels::flops::counted(|| team_accuracy(brain, grid, maps, s, device));
     flops as f64 / (maps.len() * s.robots * s.horizon) as f64
 }
 
@@ -65,7 +67,7 @@ pub struct BenchReport {
     pub mission_n80_t15_ms: f64,
     pub train_steps_per_s: f64,
     /// FLOPs one training step executes: every product of its forward and backward passes
-    /// (`brain::flops`, dense layers; a convolution's backward is not counted).
+    /// (`brain::kernels::flops`, dense layers; a convolution's backward is not counted).
     pub train_executed_flops_per_step: f64,
     /// Executed FLOPs per second of training at the default shards, GFLOP/s.
     pub train_executed_gflops: f64,
@@ -75,7 +77,7 @@ pub struct BenchReport {
     /// [`crate::one_core_matmuls`]).
     pub matmul_gflops_one_core: f64,
     /// FLOPs the evaluation executes per robot-step, by N: its products and convolutions
-    /// counted as they run (`brain::flops`), not a formula.
+    /// counted as they run (`brain::kernels::flops`), not a formula.
     pub executed_flops_per_robot_step: std::collections::BTreeMap<String, f64>,
     /// Executed FLOPs per second of the evaluation, GFLOP/s, by N.
     pub eval_executed_gflops: std::collections::BTreeMap<String, f64>,
@@ -100,10 +102,58 @@ pub struct BenchReport {
     pub train_steps_per_s_by_shards: std::collections::BTreeMap<String, f64>,
     /// The sections run (`--only`); empty = all.
     pub only: Vec<String>,
+    /// The FMA loop that measured the ceiling: avx512, avx2 or scalar.
+    pub fma_kernel: String,
+    /// FP32 fused multiply-adds on registers on every core at once, GFLOP/s: the ceiling
+    /// (measured in every run, whatever `--only` says).
+    pub fma_peak_gflops: f64,
+    pub fma_peak_gflops_one_core: f64,
+    /// Each evaluation's executed GFLOP/s over the FMA peak, by N.
+    pub eval_share_of_fma_peak: std::collections::BTreeMap<String, f64>,
+    /// Each evaluation's executed GFLOP/s over the 1024³ matmul on all cores, by N (when
+    /// the matmul section ran).
+    pub eval_share_of_matmul: std::collections::BTreeMap<String, f64>,
+    pub train_share_of_fma_peak: f64,
+    pub train_share_of_matmul: f64,
+}
+
+impl BenchReport {
+    /// The executed figures as shares of the two ceilings measured in this run.
+    fn shares(&mut self) {
+        let share = |x: f64, of: f64| if of > 0.0 { x / of } else { 0.0 };
+        for (n, g) in &self.eval_executed_gflops {
+            self.eval_share_of_fma_peak.insert(n.clone(), share(*g, self.fma_peak_gflops));
+            self.eval_share_of_matmul.insert(n.clone(), share(*g, self.matmul_gflops));
+        }
+        self.train_share_of_fma_peak = share(self.train_executed_gflops, self.fma_peak_gflops);
+        self.train_share_of_matmul = share(self.train_executed_gflops, self.matmul_gflops);
+    }
 }
 
 /// The sections of the bench, in the order they run.
-pub const SECTIONS: [&str; 6] = ["matmul", "eval", "sweeps", "full", "mission", "train"];
+/// The parts of `mapswarm bench` (`--only`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Section {
+    Matmul,
+    Eval,
+    Sweeps,
+    Full,
+    Mission,
+    Train,
+}
+
+impl Section {
+    pub fn name(self) -> &'static str {
+        match self {
+            Section::Matmul => "matmul",
+            Section::Eval => "eval",
+            Section::Sweeps => "sweeps",
+            Section::Full => "full",
+            Section::Mission => "mission",
+            Section::Train => "train",
+        }
+    }
+}
 
 /// Best of 5 products `[n, k] × [k, m]` on `device`, read back, GFLOP/s.
 fn matmul_gflops(n: usize, k: usize, m: usize, device: &Device, backend: TrainingDevice) -> f64 {
@@ -162,11 +212,8 @@ fn settings(model: &LoadedModel, robots: usize, horizon: usize) -> MissionSettin
 
 /// `backend`: where the burn tensors live — the matmul microbenchmark and training (the
 /// evaluation and the mission run on host buffers whatever it is).
-pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice, only: &[String], out: &Path) -> anyhow::Result<()> {
-    if let Some(bad) = only.iter().find(|o| !SECTIONS.contains(&o.as_str())) {
-        anyhow::bail!("--only: '{bad}' is not one of {}", SECTIONS.join(", "));
-    }
-    let want = |section: &str| only.is_empty() || only.iter().any(|o| o == section);
+pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice, only: &[Section], out: &Path) -> anyhow::Result<()> {
+    let want = |section: Section| only.is_empty() || only.contains(&section);
     let device = backend.device()?;
     let dir = model_dir
         .map(Path::to_path_buf)
@@ -174,12 +221,21 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
     let model = load_model(&dir, &device).with_context(|| format!("loading {}", dir.display()))?;
     let brain = model.host().context("bench needs a team model")?;
     let cfg = model.card.brain.clone().expect("team");
-    let grid = cfg.goal_grid;
     let ds = MnistDataset::open(&crate::assets::assets_dir().join("mnist"), Split::Test)?;
     let maps: Vec<(MapImage, usize)> = (0..ds.len())
         .map(|i| ds.get(i).map(|s| (s.image, s.label)))
         .collect::<Result<_, _>>()?;
     let sensed: Vec<(SensedMap, usize)> = maps.iter().map(|(m, l)| (SensedMap::new(m, model.card.team.view), *l)).collect();
+    let bench = Bench {
+        model: &model,
+        brain,
+        cfg: &cfg,
+        sensed: &sensed,
+        maps: &maps,
+        device: &device,
+        quick,
+        backend,
+    };
     let mut r = BenchReport {
         machine: format!(
             "{} ({} threads)",
@@ -189,20 +245,71 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
         model: model.name.clone(),
         backend: backend.to_string(),
         threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
-        only: only.to_vec(),
+        only: only.iter().map(|o| o.name().to_string()).collect(),
         ..Default::default()
     };
-    if want("matmul") {
+    let kernel = peak::FmaKernel::detect();
+    let iters = if quick { 5_000_000 } else { 50_000_000 };
+    r.fma_kernel = kernel.name().into();
+    r.fma_peak_gflops = peak::fma_peak_gflops(kernel, r.threads, iters);
+    r.fma_peak_gflops_one_core = peak::fma_peak_gflops(kernel, 1, iters);
+    eprintln!(
+        "FMA peak ({}): {:.1} GFLOP/s on {} threads, {:.1} on one",
+        r.fma_kernel, r.fma_peak_gflops, r.threads, r.fma_peak_gflops_one_core
+    );
+    if want(Section::Matmul) {
+        bench.matmul(&mut r)?;
+    }
+    if want(Section::Eval) {
+        bench.eval(&mut r)?;
+    }
+    if want(Section::Sweeps) {
+        bench.sweeps(&mut r)?;
+    }
+    if want(Section::Full) {
+        bench.full(&mut r)?;
+    }
+    if want(Section::Mission) {
+        bench.mission(&mut r)?;
+    }
+    if want(Section::Train) {
+        bench.train(&mut r)?;
+    }
+    r.shares();
+    let json = serde_json::to_string_pretty(&r)? + "\n";
+    std::fs::write(out, &json).with_context(|| format!("writing {}", out.display()))?;
+    println!("{json}");
+    Ok(())
+}
+
+/// What every section of the bench measures with: the model, its host networks, the MNIST
+/// test maps (as images and as the cameras see them), the device.
+#[derive(Clone, Copy)]
+struct Bench<'a> {
+    model: &'a LoadedModel,
+    brain: &'a HostBrain,
+    cfg: &'a BrainConfig,
+    sensed: &'a [(SensedMap, usize)],
+    maps: &'a [(MapImage, usize)],
+    device: &'a Device,
+    quick: bool,
+    backend: TrainingDevice,
+}
+
+impl Bench<'_> {
+    /// gemm's own multi-core peak (its default threading), one core as the binary runs it, and the host engine's product of the model's shape.
+    fn matmul(&self, r: &mut BenchReport) -> anyhow::Result<()> {
+        let Bench { cfg, device, backend, .. } = *self;
         reset_peak();
         // gemm's own multi-core peak (its default threading), then one core as the binary runs it
         let kept = gemm_common::gemm::get_threading_threshold();
         gemm_common::gemm::set_threading_threshold(gemm_common::gemm::DEFAULT_THREADING_THRESHOLD);
-        r.matmul_gflops = matmul_gflops(1024, 1024, 1024, &device, backend);
-        r.matmul_gflops_model_shape = matmul_gflops(1024, cfg.hidden, 4 * cfg.hidden, &device, backend);
+        r.matmul_gflops = matmul_gflops(1024, 1024, 1024, device, backend);
+        r.matmul_gflops_model_shape = matmul_gflops(1024, cfg.hidden, 4 * cfg.hidden, device, backend);
         gemm_common::gemm::set_threading_threshold(usize::MAX);
-        r.matmul_gflops_one_core = matmul_gflops(1024, 1024, 1024, &device, backend);
+        r.matmul_gflops_one_core = matmul_gflops(1024, 1024, 1024, device, backend);
         gemm_common::gemm::set_threading_threshold(kept);
-        r.matmul_gflops_model_shape_host = host_matmul_gflops(1024, cfg.hidden, 4 * cfg.hidden, r.threads, &device);
+        r.matmul_gflops_model_shape_host = host_matmul_gflops(1024, cfg.hidden, 4 * cfg.hidden, r.threads, device);
         r.peak_rss_mb.insert("matmul".into(), peak_rss_mb());
         eprintln!(
             "matmul: {:.1} GFLOP/s (1024³, all cores), {:.1} GFLOP/s (1024×{}×{}; {:.1} as the evaluation runs it, one a core), {:.1} GFLOP/s (1024³, one core)",
@@ -213,29 +320,42 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
             r.matmul_gflops_model_shape_host,
             r.matmul_gflops_one_core
         );
+        Ok(())
     }
 
-    if want("eval") {
+    /// The evaluation's robot-steps per second at N = 1, 10 and 80, with the FLOPs they execute.
+    fn eval(&self, r: &mut BenchReport) -> anyhow::Result<()> {
+        let Bench {
+            model,
+            brain,
+            cfg,
+            sensed,
+            maps,
+            device,
+            quick,
+            ..
+        } = *self;
+        let grid = cfg.goal_grid;
         for n in [1usize, 10, 80] {
             reset_peak();
-            let s = settings(&model, n, 12);
+            let s = settings(model, n, 12);
             // full batches of the default ~512 robot rows, through the evaluation's own path (all cores)
             let count = ((if quick { 100_000 } else { 600_000 }) / (n * 12)).clamp(1, maps.len());
             let started = Instant::now();
-            team_accuracy(brain, grid, &sensed[..count], &s, &device);
+            team_accuracy(brain, grid, &sensed[..count], &s, device);
             let rate = (count * n * 12) as f64 / started.elapsed().as_secs_f64();
             r.eval_robot_steps_per_s.insert(n.to_string(), rate);
             let rows = Parallelism::default().rows_per_batch;
             r.eval_rows_per_batch.insert(n.to_string(), (rows / n).max(1) * n);
             r.peak_rss_mb.insert(format!("eval_n{n}"), peak_rss_mb());
             // The work of the same path, counted on a slice of the same maps (not timed).
-            let flops = executed_flops_per_robot_step(brain, grid, &sensed[..count.min(200)], &s, &device);
+            let flops = executed_flops_per_robot_step(brain, grid, &sensed[..count.min(200)], &s, device);
             let gflops = rate * flops / 1e9;
             r.executed_flops_per_robot_step.insert(n.to_string(), flops);
             r.eval_executed_gflops.insert(n.to_string(), gflops);
             if n == 80 {
                 let batch = MissionMap::keyed_by_index(&sensed[..12]);
-                let hist = run_batch(Exec::infer(brain), grid, &batch, &s, &device, None).degree_histogram;
+                let hist = run_batch(Exec::infer(brain), grid, &batch, &s, device, None).degree_histogram;
                 let total: u64 = hist.iter().sum();
                 r.mean_degree_n80 = hist.iter().enumerate().map(|(d, c)| d as f64 * *c as f64).sum::<f64>() / total.max(1) as f64;
                 if r.matmul_gflops_model_shape > 0.0 {
@@ -250,15 +370,27 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
                 flops / 1e6
             );
         }
+        Ok(())
     }
 
-    if want("sweeps") {
+    /// The alternatives: batch size and thread count, on the evaluation's own path.
+    fn sweeps(&self, r: &mut BenchReport) -> anyhow::Result<()> {
+        let Bench {
+            model,
+            brain,
+            cfg,
+            sensed,
+            device,
+            quick,
+            ..
+        } = *self;
+        let grid = cfg.goal_grid;
         // the alternatives: batch size and thread count, on the evaluation's own path
         let sweep_maps = &sensed[..if quick { 500 } else { 3000 }];
-        let s10 = settings(&model, 10, 12);
+        let s10 = settings(model, 10, 12);
         let rate_of = |par: Parallelism| {
             let started = Instant::now();
-            team_accuracy_with(brain, grid, sweep_maps, &s10, &device, par);
+            team_accuracy_with(brain, grid, sweep_maps, &s10, device, par);
             (sweep_maps.len() * 10 * 12) as f64 / started.elapsed().as_secs_f64()
         };
         for rows in [128usize, 256, 512, 1024, 4096] {
@@ -277,13 +409,25 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
             eprintln!("eval N=10, {threads} thread(s): {rate:.0} robot-steps/s");
             r.eval_n10_by_threads.insert(threads.to_string(), rate);
         }
+        Ok(())
     }
 
-    if want("full") {
+    /// The whole test split at N = 10, T = 12.
+    fn full(&self, r: &mut BenchReport) -> anyhow::Result<()> {
+        let Bench {
+            model,
+            brain,
+            cfg,
+            sensed,
+            device,
+            quick,
+            ..
+        } = *self;
+        let grid = cfg.goal_grid;
         reset_peak();
-        let full = if quick { &sensed[..2000] } else { &sensed[..] };
+        let full = if quick { &sensed[..2000] } else { sensed };
         let started = Instant::now();
-        r.eval_full_test_n10_t12_accuracy = team_accuracy(brain, grid, full, &settings(&model, 10, 12), &device);
+        r.eval_full_test_n10_t12_accuracy = team_accuracy(brain, grid, full, &settings(model, 10, 12), device);
         r.eval_full_test_n10_t12_s = started.elapsed().as_secs_f64();
         r.peak_rss_mb.insert("eval_full_test_n10".into(), peak_rss_mb());
         eprintln!(
@@ -292,16 +436,28 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
             r.eval_full_test_n10_t12_s,
             r.eval_full_test_n10_t12_accuracy
         );
+        Ok(())
     }
 
-    if want("mission") {
+    /// One mission of 80 robots, T = 15, as the server runs it (the median of 21).
+    fn mission(&self, r: &mut BenchReport) -> anyhow::Result<()> {
+        let Bench {
+            model,
+            brain,
+            cfg,
+            maps,
+            device,
+            quick,
+            ..
+        } = *self;
+        let grid = cfg.goal_grid;
         reset_peak();
-        let s = settings(&model, 80, 15);
+        let s = settings(model, 80, 15);
         let mut times = Vec::new();
         for (k, (img, label)) in maps.iter().enumerate().take(if quick { 5 } else { 21 }) {
             let started = Instant::now();
             let mut steps_json = 0usize;
-            run_one(brain, grid, img, Some(*label), k as u64, &s, &device, &mut |step| {
+            run_one(brain, grid, img, Some(*label), k as u64, &s, device, &mut |step| {
                 steps_json += serde_json::to_string(step).map(|j| j.len()).unwrap_or(0);
                 true
             });
@@ -311,30 +467,33 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
         r.mission_n80_t15_ms = times[times.len() / 2];
         r.peak_rss_mb.insert("mission_n80_t15".into(), peak_rss_mb());
         eprintln!("mission N=80 T=15 (median of {}): {:.1} ms", times.len(), r.mission_n80_t15_ms);
+        Ok(())
     }
 
-    if want("train") {
+    /// Training steps per second (N = 5, B = 64, T = 12) on 1 and 2 shards, and the FLOPs of a step.
+    fn train(&self, r: &mut BenchReport) -> anyhow::Result<()> {
+        let Bench {
+            model,
+            cfg,
+            sensed,
+            device,
+            quick,
+            backend,
+            ..
+        } = *self;
         reset_peak();
         let ad = device.clone().autodiff();
         let mut train_brain = cfg.init(&ad);
         let mut optim = TrainingConfig::default_optimizer().init();
-        let (obs, enc, range, speed, grid) = DatasetSpec::Mnist.world_defaults();
+        let mut train = TrainingSettings::new(&DatasetSpec::Mnist, 5);
+        train.delta = cfg.delta;
+        train.fusion = cfg.fusion;
+        train.training = TrainingConfig::new().with_epochs(1).with_phase1_epochs(0);
+        train.validation = 0;
         let opts = TrainOptions {
             dataset: DatasetSpec::Mnist,
             out: std::env::temp_dir(),
-            robots: 5,
-            delta: cfg.delta,
-            horizon: 12,
-            obs,
-            encoder_size: enc,
-            range,
-            speed,
-            goal_grid: grid,
-            fusion: cfg.fusion,
-            training: TrainingConfig::new().with_epochs(1).with_phase1_epochs(0),
-            validation_team_sizes: vec![],
-            limit: None,
-            validation: 0,
+            settings: train,
             resume: false,
             until_epoch: None,
             time_limit_s: None,
@@ -343,7 +502,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
             device: backend,
             command: String::new(),
         };
-        let mut ts = settings(&model, 5, 12);
+        let mut ts = settings(model, 5, 12);
         ts.policy = Policy::Sample;
         let batch = MissionMap::keyed_by_index(&sensed[..64]);
         let n_steps = if quick { 3 } else { 10 };
@@ -362,7 +521,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
             r.train_steps_per_s = rate;
         }
         // The work of one more step (the same for any shard count), counted, not timed.
-        let (_, flops) = crate::brain::flops::counted(|| train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad));
+        let (_, flops) = crate::brain::kernels::flops::counted(|| train_step(&mut train_brain, &mut optim, &opts, &batch, &ts, &ad));
         r.train_executed_flops_per_step = flops as f64;
         r.train_executed_gflops = flops as f64 * r.train_steps_per_s / 1e9;
         eprintln!(
@@ -371,12 +530,8 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
             r.train_executed_gflops
         );
         r.peak_rss_mb.insert("train".into(), peak_rss_mb());
+        Ok(())
     }
-
-    let json = serde_json::to_string_pretty(&r)? + "\n";
-    std::fs::write(out, &json).with_context(|| format!("writing {}", out.display()))?;
-    println!("{json}");
-    Ok(())
 }
 
 fn cpu_name() -> String {

@@ -3,7 +3,7 @@
 //! `FlexTensor::empty` — a zero-filled `Vec<u8>` that cubecl then copies again to align it
 //! (it records the byte vector's alignment, 1) — and then adds the bias as a second op; its
 //! backward makes two more such products. In training that allocation was ~19 % of a step
-//! (docs/PERFORMANCE.md, round 6). Here the product writes straight into an uninitialised
+//! (docs/PERFORMANCE.md). Here the product writes straight into an uninitialised
 //! `Vec<f32>` that becomes the tensor without a copy, and the bias is added in place.
 //!
 //! The forward is burn-flex's to the bit: the same gemm call (operands, strides, α = 0,
@@ -25,6 +25,7 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
 use burn::nn::Linear;
+use burn::nn::conv::Conv2d;
 use burn::prelude::*;
 
 use super::activations::elements;
@@ -291,6 +292,24 @@ impl KeptFor {
     fn state<B: Backend>(&self, x: &FloatTensor<B>, weight: &FloatTensor<B>) -> Kept<B> {
         (self.x.then(|| x.clone()), self.weight.then(|| weight.clone()))
     }
+}
+
+/// `layer.forward(x)` through [`Dense`], its products counted from the shapes
+/// ([`super::flops`]): 2 · rows · d_in · d_out, rows being every leading dimension.
+pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    let dims = x.dims();
+    let [d_in, d_out] = layer.weight.dims();
+    super::flops::add_product(dims[..D - 1].iter().product(), d_in, d_out);
+    dense(layer, x)
+}
+
+/// `conv.forward(x)` (burn's convolution), counted: 2 · output elements · (input channels
+/// per group · kernel area).
+pub fn conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let y = conv.forward(x);
+    let [_, c_in_per_group, kh, kw] = conv.weight.dims();
+    super::flops::add_convolution(y.shape().num_elements(), c_in_per_group * kh * kw);
+    y
 }
 
 /// `layer.forward(x)` through [`Dense`].

@@ -5,7 +5,7 @@
 //! buffers ([`crate::brain::HostBrain`], rows of a few dozen robots a step are latency-bound),
 //! so a model trained on any device is read back into the same host networks.
 //!
-//! On flex the LSTM's activations are the vectorized kernels (`brain::activations`); other
+//! On flex the LSTM's activations are the vectorized kernels (`brain::kernels::activations`); other
 //! backends get burn's own `sigmoid` and `tanh`, equal up to the kernels' error (≤ 3.3e−7),
 //! their kernels' summation orders (cubecl autotunes which kernels) and their own random
 //! stream for the initial weights: a run on a GPU is not the CPU's run to the bit.
@@ -17,7 +17,7 @@ use burn::prelude::Device;
 use serde::{Deserialize, Serialize};
 
 /// A burn backend training can run on (`config.json` records which one a model used).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum TrainingDevice {
     /// burn-flex on the CPU (every build).
