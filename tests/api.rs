@@ -376,7 +376,7 @@ fn with_a_token_reads_and_writes_need_it_but_health_does_not() {
         1
     );
     // Health, the OpenAPI document and the dashboard's files are public.
-    for path in ["/api/health", "/api/openapi.json", "/", "/app.js", "/style.css"] {
+    for path in ["/api/health", "/api/openapi.json", "/", "/js/main.js", "/style.css"] {
         let (code, _) = call(agent().get(&s.url(path)), None);
         assert_eq!(code, 200, "GET {path}");
     }

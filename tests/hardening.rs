@@ -319,7 +319,7 @@ fn router_errors_and_bad_queries_have_the_error_shape() {
 fn every_response_has_security_headers_and_foreign_hosts_and_origins_are_refused() {
     let data = tempfile::tempdir().unwrap();
     let s = Server::start(data.path(), 1, 4, None);
-    for path in ["/", "/app.js", "/api/health", "/api/nothing", "/api/missions/m-000000000000"] {
+    for path in ["/", "/js/main.js", "/api/health", "/api/nothing", "/api/missions/m-000000000000"] {
         let raw = raw_get(&s.base, path, None).to_ascii_lowercase();
         for header in [
             "content-security-policy: default-src 'self'; script-src 'self'",

@@ -90,11 +90,32 @@ pub fn openapi(token_required: bool) -> utoipa::openapi::OpenApi {
 }
 
 const INDEX_HTML: &str = include_str!("../../web/index.html");
-const APP_JS: &str = include_str!("../../web/app.js");
+/// The dashboard's ES modules, served at `/js/NAME`.
+const WEB_MODULES: [(&str, &str); 11] = [
+    ("api.js", include_str!("../../web/js/api.js")),
+    ("catalogue.js", include_str!("../../web/js/catalogue.js")),
+    ("dom.js", include_str!("../../web/js/dom.js")),
+    ("evaluations.js", include_str!("../../web/js/evaluations.js")),
+    ("main.js", include_str!("../../web/js/main.js")),
+    ("mission.js", include_str!("../../web/js/mission.js")),
+    ("missions.js", include_str!("../../web/js/missions.js")),
+    ("models.js", include_str!("../../web/js/models.js")),
+    ("plot.js", include_str!("../../web/js/plot.js")),
+    ("tabs.js", include_str!("../../web/js/tabs.js")),
+    ("training.js", include_str!("../../web/js/training.js")),
+];
 const STYLE_CSS: &str = include_str!("../../web/style.css");
 
 fn asset(content_type: &'static str, body: &'static str) -> Response {
     ([(header::CONTENT_TYPE, content_type), (header::CACHE_CONTROL, "no-cache")], body).into_response()
+}
+
+async fn web_module(axum::extract::Path(module): axum::extract::Path<String>) -> Result<Response, ApiError> {
+    let (_, body) = WEB_MODULES
+        .iter()
+        .find(|(name, _)| *name == module)
+        .ok_or_else(|| ApiError::NotFound("no such dashboard module".into()))?;
+    Ok(asset("text/javascript; charset=utf-8", body))
 }
 
 async fn not_found() -> ApiError {
@@ -123,7 +144,7 @@ pub fn app(state: AppState) -> Router {
         .unwrap_or_default();
     let mut router = Router::new()
         .route("/", get(|| async { asset("text/html; charset=utf-8", INDEX_HTML) }))
-        .route("/app.js", get(|| async { asset("text/javascript; charset=utf-8", APP_JS) }))
+        .route("/js/{module}", get(web_module))
         .route("/style.css", get(|| async { asset("text/css; charset=utf-8", STYLE_CSS) }))
         .route("/api/openapi.json", doc_route)
         .merge(api)

@@ -61,6 +61,27 @@ const starText = await page.textContent('#robot-star');
 if (!/^star S\d/.test(starText)) fail(`robot panel says '${starText}'`);
 await page.screenshot({ path: join(outDir, 'mission.png'), fullPage: true });
 
+// Layers switch off and on; the wheel zooms the map and a double-click shows it whole.
+const linksShown = await page.$eval('#map-canvas', c => c.dataset.linksDrawn);
+await page.uncheck('#layer-links');
+await page.waitForFunction(() => document.querySelector('#map-canvas').dataset.linksDrawn === '0');
+await page.check('#layer-links');
+await page.waitForFunction(n => document.querySelector('#map-canvas').dataset.linksDrawn === n, linksShown);
+await page.uncheck('#layer-views');
+await page.waitForFunction(() => document.querySelector('#map-canvas').dataset.robotsDrawn === '10');
+await page.check('#layer-views');
+await page.mouse.move(box.x + box.w / 2, box.y + box.h / 2);
+await page.mouse.wheel(0, -300);
+await page.waitForFunction(() => Number(document.querySelector('#map-canvas').dataset.zoom) > 1);
+await page.dblclick('#map-canvas');
+await page.waitForFunction(() => document.querySelector('#map-canvas').dataset.zoom === '1');
+// The form shows the settings of the mission that is open, whatever it held before.
+await page.fill('#mission-form [name=robots]', '7');
+await page.reload();
+await page.waitForFunction(() => document.querySelector('#mission-status').textContent === 'done');
+const formRobots = await page.inputValue('#mission-form [name=robots]');
+if (formRobots !== '10') fail(`the open 10-robot mission's form says ${formRobots} robots`);
+
 // The mission view links its recording and the Rerun viewer.
 const rerunLink = await page.getAttribute('#mission-rerun', 'href');
 // With a token, the recording's URL is signed (the viewer cannot send the token).
