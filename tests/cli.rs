@@ -110,7 +110,8 @@ fn a_mission_prints_beliefs_and_writes_a_recording() {
 fn bench_only_runs_the_named_sections_and_rejects_unknown_ones() {
     let err = mapswarm_fails(&["bench", "--only", "mission,everything"]);
     assert!(
-        err.contains("invalid value 'everything'") && err.contains("[possible values: matmul, eval, sweeps, full, mission, train]"),
+        err.contains("invalid value 'everything'")
+            && err.contains("[possible values: matmul, eval, sweeps, full, mission, train, train-scale]"),
         "{err}"
     );
 

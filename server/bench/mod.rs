@@ -14,7 +14,7 @@ use serde::Serialize;
 
 mod peak;
 
-use crate::brain::{BrainConfig, HostBrain, HostLinear, LoadedModel, Scratch, load_model};
+use crate::brain::{BrainConfig, FusionKind, HostBrain, HostLinear, LoadedModel, Scratch, load_model};
 use crate::eval::{Parallelism, team_accuracy, team_accuracy_with};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, run_batch, run_one};
 use crate::train::{TrainOptions, TrainingConfig, TrainingDevice, TrainingSettings, train_step};
@@ -115,6 +115,13 @@ pub struct BenchReport {
     pub eval_share_of_matmul: std::collections::BTreeMap<String, f64>,
     pub train_share_of_fma_peak: f64,
     pub train_share_of_matmul: f64,
+    /// Training robot-steps per second (2 shards, T = 12, ~320 robot rows a step: 64 maps at
+    /// N = 5, 16 at 20, 4 at 80), by fusion ("star", "complete") and N.
+    pub train_robot_steps_per_s: std::collections::BTreeMap<String, std::collections::BTreeMap<String, f64>>,
+    /// The FLOPs those steps execute a second, GFLOP/s, by fusion and N.
+    pub train_executed_gflops_by_team: std::collections::BTreeMap<String, std::collections::BTreeMap<String, f64>>,
+    /// Those GFLOP/s over the FMA peak, by fusion and N.
+    pub train_share_of_fma_peak_by_team: std::collections::BTreeMap<String, std::collections::BTreeMap<String, f64>>,
 }
 
 impl BenchReport {
@@ -126,12 +133,15 @@ impl BenchReport {
             self.eval_share_of_matmul.insert(n.clone(), share(*g, self.matmul_gflops));
         }
         self.train_share_of_fma_peak = share(self.train_executed_gflops, self.fma_peak_gflops);
+        for (fusion, by_n) in &self.train_executed_gflops_by_team {
+            let shares = by_n.iter().map(|(n, g)| (n.clone(), share(*g, self.fma_peak_gflops))).collect();
+            self.train_share_of_fma_peak_by_team.insert(fusion.clone(), shares);
+        }
         self.train_share_of_matmul = share(self.train_executed_gflops, self.matmul_gflops);
     }
 }
 
-/// The sections of the bench, in the order they run.
-/// The parts of `mapswarm bench` (`--only`).
+/// The sections of `mapswarm bench` (`--only`), in the order they run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Section {
     Matmul,
@@ -140,6 +150,8 @@ pub enum Section {
     Full,
     Mission,
     Train,
+    /// Training at N = 5, 20 and 80, star and Complete-⟨N⟩.
+    TrainScale,
 }
 
 impl Section {
@@ -151,6 +163,7 @@ impl Section {
             Section::Full => "full",
             Section::Mission => "mission",
             Section::Train => "train",
+            Section::TrainScale => "train-scale",
         }
     }
 }
@@ -274,6 +287,9 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
     }
     if want(Section::Train) {
         bench.train(&mut r)?;
+    }
+    if want(Section::TrainScale) {
+        bench.train_scale(&mut r)?;
     }
     r.shares();
     let json = serde_json::to_string_pretty(&r)? + "\n";
@@ -470,6 +486,80 @@ impl Bench<'_> {
         Ok(())
     }
 
+    /// Training robot-steps per second at N = 5, 20 and 80 for both fusions (a fresh network
+    /// of the model's widths, Complete-⟨N⟩ with N−1 slots), ~320 robot rows a step.
+    fn train_scale(&self, r: &mut BenchReport) -> anyhow::Result<()> {
+        let Bench {
+            model,
+            cfg,
+            sensed,
+            device,
+            ..
+        } = *self;
+        let ad = device.clone().autodiff();
+        let steps = if self.quick { 1 } else { 3 };
+        for fusion in [FusionKind::Star, FusionKind::Complete] {
+            let name = if fusion == FusionKind::Star { "star" } else { "complete" };
+            for n in [5usize, 20, 80] {
+                let team = BrainConfig {
+                    fusion,
+                    complete_slots: n - 1,
+                    ..cfg.clone()
+                };
+                let mut brain = team.init(&ad);
+                let mut optim = TrainingConfig::default_optimizer().init();
+                let opts = self.train_options(fusion, n, 2);
+                let mut ts = settings(model, n, 12);
+                ts.policy = Policy::Sample;
+                ts.comm = Comm::fused(fusion);
+                let batch = MissionMap::keyed_by_index(&sensed[..(320 / n).max(1)]);
+                train_step(&mut brain, &mut optim, &opts, &batch, &ts, &ad); // warm-up
+                let started = Instant::now();
+                for _ in 0..steps {
+                    train_step(&mut brain, &mut optim, &opts, &batch, &ts, &ad);
+                }
+                let seconds = started.elapsed().as_secs_f64() / steps as f64;
+                let (_, flops) = crate::brain::kernels::flops::counted(|| train_step(&mut brain, &mut optim, &opts, &batch, &ts, &ad));
+                let rate = (batch.len() * n * 12) as f64 / seconds;
+                let gflops = flops as f64 / seconds / 1e9;
+                eprintln!(
+                    "training {name} N={n} ({} maps): {rate:.0} robot-steps/s, {gflops:.1} GFLOP/s",
+                    batch.len()
+                );
+                r.train_robot_steps_per_s
+                    .entry(name.into())
+                    .or_default()
+                    .insert(n.to_string(), rate);
+                r.train_executed_gflops_by_team
+                    .entry(name.into())
+                    .or_default()
+                    .insert(n.to_string(), gflops);
+            }
+        }
+        Ok(())
+    }
+
+    /// A bench training's options: `n` robots, the model's δ, one epoch of phase 2.
+    fn train_options(&self, fusion: FusionKind, n: usize, shards: usize) -> TrainOptions {
+        let mut train = TrainingSettings::new(&DatasetSpec::Mnist, n);
+        train.delta = self.cfg.delta;
+        train.fusion = fusion;
+        train.training = TrainingConfig::new().with_epochs(1).with_phase1_epochs(0);
+        train.validation = 0;
+        TrainOptions {
+            dataset: DatasetSpec::Mnist,
+            out: std::env::temp_dir(),
+            settings: train,
+            resume: false,
+            until_epoch: None,
+            time_limit_s: None,
+            stop_at_validation: None,
+            shards,
+            device: self.backend,
+            command: String::new(),
+        }
+    }
+
     /// Training steps per second (N = 5, B = 64, T = 12) on 1 and 2 shards, and the FLOPs of a step.
     fn train(&self, r: &mut BenchReport) -> anyhow::Result<()> {
         let Bench {
@@ -478,30 +568,13 @@ impl Bench<'_> {
             sensed,
             device,
             quick,
-            backend,
             ..
         } = *self;
         reset_peak();
         let ad = device.clone().autodiff();
         let mut train_brain = cfg.init(&ad);
         let mut optim = TrainingConfig::default_optimizer().init();
-        let mut train = TrainingSettings::new(&DatasetSpec::Mnist, 5);
-        train.delta = cfg.delta;
-        train.fusion = cfg.fusion;
-        train.training = TrainingConfig::new().with_epochs(1).with_phase1_epochs(0);
-        train.validation = 0;
-        let opts = TrainOptions {
-            dataset: DatasetSpec::Mnist,
-            out: std::env::temp_dir(),
-            settings: train,
-            resume: false,
-            until_epoch: None,
-            time_limit_s: None,
-            stop_at_validation: None,
-            shards: 2,
-            device: backend,
-            command: String::new(),
-        };
+        let opts = self.train_options(cfg.fusion, 5, 2);
         let mut ts = settings(model, 5, 12);
         ts.policy = Policy::Sample;
         let batch = MissionMap::keyed_by_index(&sensed[..64]);
