@@ -20,6 +20,7 @@ mod jobs;
 mod listener;
 mod live;
 mod maps;
+mod metrics;
 mod missions;
 mod models;
 mod openapi;
@@ -147,6 +148,7 @@ pub fn app(state: AppState) -> Router {
         .route("/js/{module}", get(web_module))
         .route("/style.css", get(|| async { asset("text/css; charset=utf-8", STYLE_CSS) }))
         .route("/api/openapi.json", doc_route)
+        .merge(metrics::router())
         .merge(api)
         .merge(viewer::router())
         .merge(live_readers)

@@ -21,9 +21,15 @@ pub fn router() -> OpenApiRouter<AppState> {
 #[utoipa::path(get, path = "/api/workers", tag = "service", responses(
     (status = 200, body = Vec<WorkerRow>), (status = 401, body = ErrorBody)))]
 pub async fn list_workers(State(s): State<AppState>) -> ApiResult<Response> {
-    s.blocking(|s| match s.store.shared() {
-        Some(pg) => json_bytes(&pg.workers(s.lease_s)?),
-        None => json_bytes(&[WorkerRow {
+    s.blocking(|s| json_bytes(&workers(s)?)).await
+}
+
+/// The processes running this deployment's jobs: the store's entries, or this server's own
+/// pools on SQLite.
+pub fn workers(s: &AppState) -> ApiResult<Vec<WorkerRow>> {
+    Ok(match s.store.shared() {
+        Some(pg) => pg.workers(s.lease_s)?,
+        None => vec![WorkerRow {
             id: "local".into(),
             host: "this server".into(),
             pid: std::process::id(),
@@ -32,7 +38,6 @@ pub async fn list_workers(State(s): State<AppState>) -> ApiResult<Response> {
             started: s.started,
             seen_s_ago: 0.0,
             alive: !s.is_stopping(),
-        }]),
+        }],
     })
-    .await
 }

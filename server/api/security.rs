@@ -222,8 +222,9 @@ pub fn caller_authorized(s: &AppState, headers: &HeaderMap) -> bool {
 /// methods, need `Authorization: Bearer <token>` (or a viewer session, to read).
 pub async fn require_token(State(s): State<AppState>, req: Request, next: Next) -> Response {
     let path = req.uri().path();
-    let guarded =
-        (path.starts_with("/api/") && !PUBLIC_API.contains(&path) && req.method() != Method::OPTIONS) || super::live::is_read_path(path);
+    let guarded = (path.starts_with("/api/") && !PUBLIC_API.contains(&path) && req.method() != Method::OPTIONS)
+        || path == "/metrics"
+        || super::live::is_read_path(path);
     if let (true, Some(token)) = (guarded, s.security.token.as_deref())
         && !may_pass(&req, token)
     {

@@ -173,6 +173,8 @@ pub struct Inner {
     pub lease_s: f64,
     /// When this process started (epoch seconds).
     pub started: f64,
+    /// What `/metrics` counts in this process.
+    pub metrics: super::metrics::ProcessMetrics,
     pub shard_maps: usize,
     pub store_chunk_bytes: usize,
     pub training_device: TrainingDevice,
@@ -289,6 +291,7 @@ impl AppState {
             live_proxy: Mutex::new(live_proxy),
             lease_s: opts.lease_s.clamp(1.0, 3600.0),
             started: super::store::now(),
+            metrics: Default::default(),
             shard_maps: opts.shard_maps.clamp(1, 1_000_000),
             store_chunk_bytes: opts.store_chunk_bytes.clamp(1, 256 << 20),
             training_device: opts.training_device,
@@ -362,7 +365,14 @@ impl AppState {
     /// threads stay free for other requests.
     pub async fn blocking<R: Send + 'static>(&self, f: impl FnOnce(&AppState) -> ApiResult<R> + Send + 'static) -> ApiResult<R> {
         let s = self.clone();
-        tokio::task::spawn_blocking(move || f(&s)).await?
+        tokio::task::spawn_blocking(move || {
+            let result = f(&s);
+            if let Err(ApiError::Database(_) | ApiError::StoreUnavailable(_)) = &result {
+                s.metrics.store_error();
+            }
+            result
+        })
+        .await?
     }
 
     pub fn queue(&self, kind: JobKind) -> &JobQueue {

@@ -13,7 +13,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 
-use super::jobs::{CancelReason, EvalSpec, INTERRUPTED, Job, JobStatus, LiveJob, MissionOutcome, MissionSpec, end_event};
+use super::jobs::{CancelReason, EvalSpec, INTERRUPTED, Job, JobKind, JobStatus, LiveJob, MissionOutcome, MissionSpec, end_event};
 use super::state::{AppState, StateOptions};
 use crate::brain::LoadedModel;
 use crate::eval::{EvalControl, run_eval};
@@ -204,6 +204,7 @@ pub fn fly_mission(
                 .map_err(anyhow::Error::from)
                 .and_then(|json| sink(step, &json))
                 .and_then(|_| recorder.step(step));
+            state.metrics.robot_steps(JobKind::Mission, spec.settings.robots as u64);
             match written {
                 Ok(()) => live.step_written(),
                 Err(e) => {
@@ -258,6 +259,7 @@ fn run_evaluation(
         cancel: &cancel,
     };
     let report = run_eval(model, &compare, central, ds.as_ref(), &spec.request, &control)?;
+    state.metrics.robot_steps(JobKind::Evaluation, report.robot_steps);
     Ok(serde_json::to_value(&report)?)
 }
 

@@ -88,6 +88,10 @@ pub trait Backend: Send + Sync {
     fn jobs(&self, kind: JobKind, limit: usize) -> StoreResult<Vec<JobRow>>;
     /// Jobs of a kind waiting for a worker.
     fn queued(&self, kind: JobKind) -> StoreResult<usize>;
+    /// How many jobs there are of each (kind, status).
+    fn job_counts(&self) -> StoreResult<Vec<(String, String, u64)>>;
+    /// The newest `limit` finished jobs' (kind, seconds from submission to end).
+    fn finished_durations(&self, limit: usize) -> StoreResult<Vec<(String, f64)>>;
     /// Finished missions, oldest first (the order recordings are evicted in).
     fn finished_missions_oldest_first(&self) -> StoreResult<Vec<String>>;
     /// Trainings the last process stopped (shutdown or crash) before they finished: they

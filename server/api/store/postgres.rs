@@ -633,6 +633,21 @@ impl Backend for PgBackend {
         Ok(row.get::<_, i64>(0) as usize)
     }
 
+    fn job_counts(&self) -> StoreResult<Vec<(String, String, u64)>> {
+        let rows = self.with(|c| c.query("SELECT kind, status, count(*) FROM jobs GROUP BY kind, status", &[]))?;
+        Ok(rows.into_iter().map(|r| (r.get(0), r.get(1), r.get::<_, i64>(2) as u64)).collect())
+    }
+
+    fn finished_durations(&self, limit: usize) -> StoreResult<Vec<(String, f64)>> {
+        let rows = self.with(|c| {
+            c.query(
+                "SELECT kind, updated - created FROM jobs WHERE status IN ('done', 'failed', 'cancelled') ORDER BY updated DESC LIMIT $1",
+                &[&(limit as i64)],
+            )
+        })?;
+        Ok(rows.into_iter().map(|r| (r.get(0), r.get(1))).collect())
+    }
+
     fn finished_missions_oldest_first(&self) -> StoreResult<Vec<String>> {
         let rows = self.with(|c| {
             c.query(

@@ -170,6 +170,22 @@ impl Backend for SqliteBackend {
         Ok(n as usize)
     }
 
+    fn job_counts(&self) -> StoreResult<Vec<(String, String, u64)>> {
+        let conn = self.conn();
+        let mut stmt = conn.prepare("SELECT kind, status, count(*) FROM jobs GROUP BY kind, status")?;
+        let rows = stmt.query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get::<_, i64>(2)? as u64)))?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+
+    fn finished_durations(&self, limit: usize) -> StoreResult<Vec<(String, f64)>> {
+        let conn = self.conn();
+        let mut stmt = conn.prepare(
+            "SELECT kind, updated - created FROM jobs WHERE status IN ('done', 'failed', 'cancelled') ORDER BY updated DESC LIMIT ?1",
+        )?;
+        let rows = stmt.query_map(params![limit as i64], |r| Ok((r.get(0)?, r.get(1)?)))?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+
     /// Finished missions, oldest first (the order recordings are evicted in).
     fn finished_missions_oldest_first(&self) -> StoreResult<Vec<String>> {
         let conn = self.conn();
