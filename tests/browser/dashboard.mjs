@@ -21,6 +21,8 @@ page.setDefaultTimeout(90_000);
 
 await page.goto(base);
 await page.waitForFunction(() => document.querySelectorAll('#mission-form [name=model] option').length > 0);
+// The header shows the cluster: this server's own pools, alive.
+await page.waitForFunction(() => document.querySelector('#cluster').dataset.alive === '1');
 
 // An invalid value is explained next to its field, with the API's message.
 await page.fill('#mission-form [name=robots]', '0');

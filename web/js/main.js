@@ -45,10 +45,25 @@ async function init() {
   if (!catalogue.liveProxy && hasToken()) {
     try { catalogue.liveProxy = (await api('/api/health')).rerun_proxy || null; } catch (_) { /* shown above */ }
   }
+  showCluster();
+  setInterval(showCluster, 5000);
   $('#mission-form [name=model]').addEventListener('change', applyModelDefaults);
   applyModelDefaults();
   const id = new URLSearchParams(location.search).get('mission');
   if (id) openMission(id);
+}
+
+// The header's view of the deployment: the processes running jobs, alive or not, and their
+// threads (hover for each one's models).
+async function showCluster() {
+  let workers;
+  try { workers = await api('/api/workers'); } catch (_) { return; }
+  const alive = workers.filter(w => w.alive);
+  const el = $('#cluster');
+  el.textContent = `${alive.length} of ${workers.length} worker${workers.length === 1 ? '' : 's'} alive: `
+    + alive.map(w => `${w.host} (${w.threads} thread${w.threads === 1 ? '' : 's'})`).join(', ');
+  el.title = workers.map(w => `${w.host} pid ${w.pid}${w.alive ? '' : ' (not seen lately)'}: ${w.models.join(', ')}`).join('\n');
+  el.dataset.alive = String(alive.length);
 }
 
 init();
