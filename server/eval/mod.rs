@@ -15,14 +15,16 @@ use serde::{Deserialize, Serialize};
 
 use crate::brain::{HostBrain, LoadedModel, ModelKind, Net};
 use crate::brain::{central_predict, central_scale};
-use crate::mission::{BatchOutcome, Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch_until, team_belief};
+use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch_until};
 use crate::world::{Dataset, MapImage, SensedMap, Split, load_maps_with};
 
 mod report;
 mod shards;
+mod tally;
 use report::pct;
 pub use report::{CentralRow, Report, Row, assemble_report};
 pub use shards::{Shard, ShardPart, ShardResult, add_shard, eval_shards, run_shard};
+pub use tally::Tally;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -159,44 +161,6 @@ impl<'a> MapSource<'a> {
     }
 }
 
-/// Counts of one (model, settings) run over some maps; two runs over disjoint maps add up
-/// to the run over both.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct Tally {
-    pub correct: usize,
-    pub total: usize,
-    pub team_correct: usize,
-    pub maps: usize,
-    /// correct/total after each step
-    pub curve: Vec<(usize, usize)>,
-    pub robot_steps: u64,
-}
-
-impl Tally {
-    fn empty(horizon: usize) -> Self {
-        Tally {
-            curve: vec![(0, 0); horizon],
-            ..Default::default()
-        }
-    }
-
-    /// Adds the counts of a run over other maps.
-    pub fn add(&mut self, other: &Tally) {
-        self.correct += other.correct;
-        self.total += other.total;
-        self.team_correct += other.team_correct;
-        self.maps += other.maps;
-        self.robot_steps += other.robot_steps;
-        if self.curve.len() < other.curve.len() {
-            self.curve.resize(other.curve.len(), (0, 0));
-        }
-        for (t, p) in self.curve.iter_mut().zip(&other.curve) {
-            t.0 += p.0;
-            t.1 += p.1;
-        }
-    }
-}
-
 /// The mission settings an evaluation uses for a model and team size.
 pub fn settings_for(model: &LoadedModel, req: &EvalRequest, robots: usize, horizon: usize, seed: u64) -> MissionSettings {
     let team = &model.card.team;
@@ -322,28 +286,6 @@ fn run_team(
         total.add(&part?);
     }
     Ok(total)
-}
-
-impl Tally {
-    /// Adds a batch's outcome: each active robot's final prediction, the team's, and the
-    /// per-step counts `(correct, counted)` of the curve.
-    fn add_batch(&mut self, maps: &[MissionMap], out: &BatchOutcome, per_step: &[(usize, usize)], s: &MissionSettings) {
-        for (k, v) in per_step.iter().enumerate() {
-            self.curve[k].0 += v.0;
-            self.curve[k].1 += v.1;
-        }
-        for (bi, map) in maps.iter().enumerate() {
-            for (q, a) in out.final_beliefs[bi].iter().zip(&out.active[bi]) {
-                if *a {
-                    self.total += 1;
-                    self.correct += (argmax(q) == map.label) as usize;
-                }
-            }
-            self.team_correct += (argmax(&team_belief(&out.final_beliefs[bi], &out.active[bi])) == map.label) as usize;
-            self.maps += 1;
-        }
-        self.robot_steps += (maps.len() * s.robots * s.horizon) as u64;
-    }
 }
 
 /// Accuracy (%) of a team on maps in memory, every active robot's final prediction
