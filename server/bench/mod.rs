@@ -70,20 +70,6 @@ pub enum Section {
     TrainScale,
 }
 
-impl Section {
-    pub fn name(self) -> &'static str {
-        match self {
-            Section::Matmul => "matmul",
-            Section::Eval => "eval",
-            Section::Sweeps => "sweeps",
-            Section::Full => "full",
-            Section::Mission => "mission",
-            Section::Train => "train",
-            Section::TrainScale => "train-scale",
-        }
-    }
-}
-
 /// Best of 5 products `[n, k] × [k, m]` on `device`, read back, GFLOP/s.
 fn matmul_gflops(n: usize, k: usize, m: usize, device: &Device, backend: TrainingDevice) -> f64 {
     let a = Tensor::<2>::random([n, k], burn::tensor::Distribution::Normal(0.0, 1.0), device);
@@ -174,7 +160,12 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
         model: model.name.clone(),
         backend: backend.to_string(),
         threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
-        only: only.iter().map(|o| o.name().to_string()).collect(),
+        // the names `--only` takes (clap's, so they cannot drift)
+        only: only
+            .iter()
+            .filter_map(clap::ValueEnum::to_possible_value)
+            .map(|v| v.get_name().to_string())
+            .collect(),
         ..Default::default()
     };
     let kernel = peak::FmaKernel::detect();
@@ -317,7 +308,6 @@ impl Bench<'_> {
             ..
         } = *self;
         let grid = cfg.goal_grid;
-        // the alternatives: batch size and thread count, on the evaluation's own path
         let sweep_maps = &sensed[..if quick { 500 } else { 3000 }];
         let s10 = settings(model, 10, 12);
         let rate_of = |par: Parallelism| {

@@ -62,12 +62,6 @@ pub struct TrainOptions {
     pub command: String,
 }
 
-impl TrainOptions {
-    fn validation_sizes(&self) -> Vec<usize> {
-        self.settings.validation_sizes()
-    }
-}
-
 /// Trains what the settings say: the centralized CNN or a team.
 pub fn train(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyhow::Result<ModelCard> {
     if opts.settings.central {
@@ -311,7 +305,7 @@ fn training_record(opts: &TrainOptions, maps: &RunMaps) -> TrainingRecord {
         shards: opts.shards.max(1),
         device: opts.device,
         settings: Some(t.clone()),
-        validation_team_sizes: opts.validation_sizes(),
+        validation_team_sizes: opts.settings.validation_sizes(),
         ..Default::default()
     }
 }
@@ -451,7 +445,8 @@ fn train_epoch(
 /// Validation accuracy (%) at each team size of [`TrainOptions::validation_team_sizes`].
 fn validate(brain: &Brain, opts: &TrainOptions, maps: &RunMaps, view: ViewSpec, comm: Comm, device: &Device) -> Vec<(usize, f64)> {
     let brain = HostBrain::new(brain);
-    opts.validation_sizes()
+    opts.settings
+        .validation_sizes()
         .into_iter()
         .map(|robots| {
             let s = MissionSettings {
