@@ -470,3 +470,209 @@ fn health_answers_503_while_postgresql_is_stopped_and_200_when_it_is_back() {
         std::thread::sleep(Duration::from_millis(200));
     }
 }
+
+/// A dataset zip uploaded to `node` (as `common::upload` does for an in-process server).
+fn upload_to(node: &ServeProcess, name: &str, append: bool, zip: &[u8]) -> (u16, serde_json::Value) {
+    let url = node.url(&format!("/api/datasets?name={name}{}", if append { "&append=true" } else { "" }));
+    let (code, body) = match agent().post(&url).set("content-type", "application/zip").send_bytes(zip) {
+        Ok(resp) => (resp.status(), resp.into_string().unwrap()),
+        Err(ureq::Error::Status(code, resp)) => (code, resp.into_string().unwrap()),
+        Err(e) => panic!("transport error: {e}"),
+    };
+    (code, serde_json::from_str(&body).unwrap_or(serde_json::Value::Null))
+}
+
+/// The worker process (of `workers`) whose pid the lease owner `host-PID-…` names.
+fn holder<'a>(workers: &'a mut [Worker], owner: &str) -> &'a mut Worker {
+    workers
+        .iter_mut()
+        .find(|w| owner.split('-').any(|part| part == w.pid().to_string()))
+        .unwrap_or_else(|| panic!("no worker holds '{owner}'"))
+}
+
+#[test]
+fn a_model_trained_on_a_worker_from_an_upload_flies_everywhere_after_its_worker_is_killed() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let pg = Postgres::start();
+    let url = pg.database("engine");
+    let api_data = tempfile::tempdir().unwrap();
+    let api = api_node(api_data.path(), &url, "40");
+    let (w1_data, w2_data) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let mut workers = [Worker::start(w1_data.path(), &url, "40"), Worker::start(w2_data.path(), &url, "40")];
+
+    // A dataset in two parts (it grows), to the node that runs no job.
+    let all = common::patterns::pattern_dataset(60);
+    let (first, second): (Vec<_>, Vec<_>) = all.into_iter().enumerate().partition(|(k, _)| k % 2 == 0);
+    let strip = |v: Vec<(usize, (String, Vec<u8>))>| v.into_iter().map(|(_, e)| e).collect::<Vec<_>>();
+    let (code, up) = upload_to(&api, "patterns", false, &common::patterns::zip_of(&strip(first)));
+    assert_eq!(code, 201, "{up}");
+    let (code, grown) = upload_to(&api, "patterns", true, &common::patterns::zip_of(&strip(second)));
+    assert_eq!(code, 201, "{grown}");
+    assert_eq!(grown["summary"]["train_counts"], json!([60, 60, 60]), "{grown}");
+    assert_eq!(grown["summary"]["parts"], 2);
+
+    let request = json!({"dataset": "patterns", "name": "patterns-star", "robots": 2, "delta": 1, "horizon": 4,
+        "epochs": 6, "phase1": 3, "batch": 16, "lr": 0.01, "seed": 3, "validation": 30});
+    let (code, accepted) = post_url(&api.url("/api/trainings"), &request);
+    assert_eq!(code, 202, "{accepted}");
+    let id = accepted["id"].as_str().unwrap().to_string();
+
+    // Once a checkpoint is in the store, the worker running the training is killed.
+    let mut db = postgres::Client::connect(&url, postgres::NoTls).unwrap();
+    let start = Instant::now();
+    let first_owner: String = loop {
+        let row = db
+            .query_opt(
+                "SELECT j.lease_owner FROM jobs j JOIN checkpoints c ON c.job = j.id WHERE j.id = $1 AND c.epochs >= 1",
+                &[&id],
+            )
+            .unwrap();
+        if let Some(owner) = row.and_then(|r| r.get::<_, Option<String>>(0)) {
+            break owner;
+        }
+        assert!(start.elapsed() < Duration::from_secs(300), "no checkpoint within 300 s");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    holder(&mut workers, &first_owner).kill9();
+    let status: String = db.query_one("SELECT status FROM jobs WHERE id = $1", &[&id]).unwrap().get(0);
+    assert_eq!(status, "running", "killed before it finished");
+    let done = wait_until(&api.url(&format!("/api/trainings/{id}")), Duration::from_secs(300), |v| {
+        v["status"] != "queued" && v["status"] != "running"
+    });
+    assert_eq!(done["status"], "done", "{done}");
+    assert!(done["result"]["validation_accuracy"].as_f64().unwrap() > 60.0, "{done}");
+    let (code, events) = call(agent().get(&api.url(&format!("/api/trainings/{id}/events"))), None);
+    assert_eq!(code, 200, "{events}");
+    let epochs: Vec<u64> = sse_events(&events)
+        .iter()
+        .filter(|(e, _)| e == "progress")
+        .map(|(_, d)| serde_json::from_str::<serde_json::Value>(d).unwrap())
+        .filter(|e| e["kind"] == "epoch")
+        .map(|e| e["epoch"].as_u64().unwrap())
+        .collect();
+    assert_eq!(epochs, (1..=6).collect::<Vec<u64>>(), "each epoch once, across the two workers");
+    let checkpoints: i64 = db.query_one("SELECT count(*) FROM checkpoints", &[]).unwrap().get(0);
+    assert_eq!(checkpoints, 0, "a finished training's checkpoint is dropped");
+    assert!(
+        !api_data.path().join("trainings").join(&id).exists(),
+        "the API node at --workers 0 ran no part of it"
+    );
+
+    // The model is listed on the API node and flown by the worker left.
+    let models = wait_until(&api.url("/api/models"), Duration::from_secs(30), |v| {
+        v.as_array().is_some_and(|a| a.iter().any(|m| m["name"] == "patterns-star"))
+    });
+    let model = models.as_array().unwrap().iter().find(|m| m["name"] == "patterns-star");
+    assert_eq!(model.map(|m| m["dataset"].clone()), Some(json!("patterns")), "{models}");
+    let (code, m) = post_url(&api.url("/api/missions"), &json!({"model": "patterns-star", "index": 3, "seed": 1}));
+    assert_eq!(code, 202, "{m}");
+    let mission_url = format!("/api/missions/{}", m["id"].as_str().unwrap());
+    let flown = wait_until(&api.url(&mission_url), Duration::from_secs(60), |v| {
+        v["status"] != "queued" && v["status"] != "running"
+    });
+    assert_eq!(flown["status"], "done", "{flown}");
+    let rrd = {
+        let r = agent().get(&api.url(&format!("{mission_url}/recording.rrd"))).call().unwrap();
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut r.into_reader(), &mut bytes).unwrap();
+        bytes
+    };
+    let file = api_data.path().join("flown.rrd");
+    std::fs::write(&file, &rrd).unwrap();
+    let steps = mapswarm::record::read_rrd(&file).unwrap().steps.len();
+    assert_eq!(Some(steps as u64), flown["steps"].as_u64(), "the API node serves its recording");
+    let (code, e) = post_url(
+        &api.url("/api/evaluations"),
+        &json!({"model": "patterns-star", "robots": [1, 2], "seeds": 1}),
+    );
+    assert_eq!(code, 202, "{e}");
+    let evaluated = wait_until(
+        &api.url(&format!("/api/evaluations/{}", e["id"].as_str().unwrap())),
+        Duration::from_secs(120),
+        |v| v["status"] != "queued" && v["status"] != "running",
+    );
+    assert_eq!(evaluated["status"], "done", "{evaluated}");
+}
+
+#[test]
+fn a_mission_outlives_postgresql_stopped_for_20_s_and_requests_meanwhile_answer_503() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let mut pg = Postgres::start();
+    let url = pg.database("outage");
+    let api_data = tempfile::tempdir().unwrap();
+    let api = api_node(api_data.path(), &url, "100");
+    let w_data = tempfile::tempdir().unwrap();
+    let _worker = Worker::start(w_data.path(), &url, "100");
+    let (code, m) = post_url(
+        &api.url("/api/missions"),
+        &json!({"model": "mnist-star4", "robots": 80, "horizon": 300, "seed": 2}),
+    );
+    assert_eq!(code, 202, "{m}");
+    let mission_url = format!("/api/missions/{}", m["id"].as_str().unwrap());
+    wait_until(&api.url(&mission_url), Duration::from_secs(60), |v| {
+        v["steps"].as_u64().unwrap_or(0) > 0
+    });
+
+    pg.stop();
+    let started = Instant::now();
+    for (method, path) in [("GET", mission_url.as_str()), ("GET", "/api/missions"), ("POST", "/api/missions")] {
+        let req = agent().request(method, &api.url(path));
+        let (code, body) = if method == "POST" { call(req, Some("{}")) } else { call(req, None) };
+        assert_eq!(code, 503, "{method} {path}: {body}");
+        let body: serde_json::Value = serde_json::from_str(&body).unwrap();
+        assert_eq!(body["error"]["code"], "store_unavailable", "{body}");
+    }
+    std::thread::sleep(Duration::from_secs(20).saturating_sub(started.elapsed()));
+    pg.run();
+
+    let end = wait_until(&api.url(&mission_url), Duration::from_secs(120), |v| {
+        v["status"] != "queued" && v["status"] != "running"
+    });
+    assert_eq!((end["status"].as_str(), end["steps"].as_u64()), (Some("done"), Some(300)), "{end}");
+    let (_, replay) = call(agent().get(&api.url(&format!("{mission_url}/events"))), None);
+    let steps = sse_events(&replay).iter().filter(|(e, _)| e == "step").count();
+    assert_eq!(steps, 300, "every step once");
+}
+
+/// `mapswarm serve` on `url` that must fail to start: what it printed.
+fn refused_start(url: &str) -> String {
+    let data = tempfile::tempdir().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_mapswarm"))
+        .args(["serve", "--bind", &format!("127.0.0.1:{}", common::free_port()), "--data"])
+        .arg(data.path())
+        .args(["--database", url, "--workers", "0", "--no-rerun-live"])
+        .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "it started on {url}");
+    String::from_utf8_lossy(&out.stderr).to_string()
+}
+
+#[test]
+fn sslmode_verify_full_connects_encrypted_and_require_is_refused_by_a_server_without_tls() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let (pg, ca) = Postgres::start_tls();
+    let url = pg.database("tls");
+    let verified = format!("{url}?sslmode=verify-full&sslrootcert={}", ca.display());
+    let data = tempfile::tempdir().unwrap();
+    let api = ServeProcess::start(data.path(), &["--database", &verified, "--workers", "0", "--no-rerun-live"]);
+    assert_eq!(call(agent().get(&api.url("/api/missions")), None).0, 200);
+    let mut db = postgres::Client::connect(&url, postgres::NoTls).unwrap();
+    let encrypted: i64 = db
+        .query_one(
+            "SELECT count(*) FROM pg_stat_ssl s JOIN pg_stat_activity a ON a.pid = s.pid WHERE a.datname = 'tls' AND s.ssl",
+            &[],
+        )
+        .unwrap()
+        .get(0);
+    assert!(encrypted >= 1, "the API node's connections are TLS");
+
+    // A certificate no trusted root signed is refused; so is TLS a server does not offer.
+    let other = tempfile::tempdir().unwrap();
+    let stranger = common::postgres::make_ca(other.path(), "stranger");
+    let said = refused_start(&format!("{url}?sslmode=verify-full&sslrootcert={}", stranger.display()));
+    assert!(said.to_lowercase().contains("certificate"), "{said}");
+    let plain = Postgres::start();
+    let said = refused_start(&format!("{}?sslmode=require", plain.database("plain")));
+    assert!(said.to_lowercase().contains("tls") || said.to_lowercase().contains("ssl"), "{said}");
+}

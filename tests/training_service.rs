@@ -274,3 +274,45 @@ fn a_cancelled_training_ends_cancelled_and_serves_no_model() {
     assert!(!data.path().join(format!("trainings/{id}")).exists());
     s.stop();
 }
+
+#[test]
+fn a_dataset_grows_by_parts_of_the_same_classes_and_a_zip_over_the_configured_limit_is_413() {
+    let data = tempfile::tempdir().unwrap();
+    let mut opts = Server::options(data.path());
+    opts.limits.dataset_upload.max_zip_bytes = 256 << 10;
+    let s = Server::start_with(opts);
+    let part = |per_class: usize, skip: usize| -> Vec<(String, Vec<u8>)> {
+        pattern_dataset(per_class + skip)
+            .into_iter()
+            .filter(|(name, _)| name[name.len() - 8..name.len() - 4].parse::<usize>().unwrap() >= skip)
+            .collect()
+    };
+    assert_eq!(upload(&s, "grown", &zip_of(&part(20, 0))).0, 201);
+    let append = |zip: &[u8]| common::raw_post(&s, "/api/datasets?name=grown&append=true", "application/zip", zip);
+    let (code, body) = append(&zip_of(&part(10, 20)));
+    assert_eq!(code, 201, "{body}");
+    let grown: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(grown["summary"]["train_counts"], json!([30, 30, 30]), "{grown}");
+    assert_eq!(grown["summary"]["parts"], 2);
+    let listed = get_json(&s, "/api/datasets");
+    let mine = listed.as_array().unwrap().iter().find(|d| d["name"] == "grown").unwrap();
+    assert_eq!((mine["train"].as_u64(), mine["test"].as_u64()), (Some(72), Some(18)), "{mine}");
+
+    // Other classes are refused and change nothing; so is a part of no dataset.
+    let other: Vec<(String, Vec<u8>)> = part(5, 0).into_iter().filter(|(n, _)| !n.contains("/checks/")).collect();
+    let (code, body) = append(&zip_of(&other));
+    assert_eq!(code, 422, "{body}");
+    let again = get_json(&s, "/api/datasets");
+    let mine = again.as_array().unwrap().iter().find(|d| d["name"] == "grown").unwrap();
+    assert_eq!((mine["train"].as_u64(), mine["test"].as_u64()), (Some(72), Some(18)), "unchanged");
+    let (code, body) = common::raw_post(&s, "/api/datasets?name=nothing&append=true", "application/zip", &zip_of(&part(5, 0)));
+    assert_eq!(code, 404, "{body}");
+
+    // Past --dataset-zip-mb (here 256 KiB): 413, naming the limit and the way round it.
+    let big = zip_of(&part(300, 0));
+    assert!(big.len() > 256 << 10);
+    let (code, body) = common::raw_post(&s, "/api/datasets?name=big", "application/zip", &big);
+    assert_eq!(code, 413, "{body}");
+    assert!(body.contains("append=true"), "{body}");
+    s.stop();
+}

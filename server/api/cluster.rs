@@ -1,17 +1,18 @@
 //! Workers of a deployment past one machine: threads of `mapswarm worker` (or of a
-//! server, unless `--workers 0`) that claim missions and evaluation shards from the
-//! shared PostgreSQL store, each under a lease a heartbeat renews. A worker killed with -9
-//! stops renewing: its lease runs out and another worker takes the mission (run again
-//! from step 0: the same steps, since a mission is deterministic) or the shard over. One
-//! that is stopped (SIGTERM) gives its work back to the queue at once. Every thread runs
-//! one job at a time on one core, so `--threads K` is K jobs at once.
+//! server, unless `--workers 0`) that claim missions, evaluation shards and trainings from
+//! the shared PostgreSQL store, each under a lease a heartbeat renews. A worker killed
+//! with -9 stops renewing: its lease runs out and another worker takes the job over — a
+//! mission runs again from step 0 (the same steps, since a mission is deterministic), a
+//! shard again whole, a training from its last checkpoint in the store. One that is
+//! stopped (SIGTERM) gives its work back to the queue at once. Every thread runs one job
+//! at a time on one core, so `--threads K` is K jobs at once.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
-use super::jobs::{CancelReason, EvalSpec, JobStatus, LiveJob, MissionSpec};
+use super::jobs::{CancelReason, EvalSpec, JobKind, JobStatus, LiveJob, MissionSpec};
 use super::state::AppState;
 use super::store::{Backend, Claimed, PgBackend, ShardRow, WorkerRow};
 use super::workers::fly_mission;
@@ -48,6 +49,7 @@ pub fn spawn(state: &AppState, count: usize) -> anyhow::Result<Vec<std::thread::
         threads: count,
         models: state.models().keys().cloned().collect(),
         started: super::store::now(),
+        running: vec![],
         seen_s_ago: 0.0,
         alive: true,
     };
@@ -82,7 +84,7 @@ fn stay_registered(state: AppState, entry: WorkerRow) {
 }
 
 /// This machine's name (`gethostname`), for the registry and the lease owners.
-fn host_name() -> String {
+pub fn host_name() -> String {
     let mut buf = [0u8; 256];
     // SAFETY: the buffer is writable for its length; gethostname NUL-terminates within it.
     let ok = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) } == 0;
@@ -112,14 +114,8 @@ fn claim_loop(state: AppState, owner: String) {
 fn claim_and_run(state: &AppState, pg: &PgBackend, owner: &str) -> anyhow::Result<bool> {
     let models: Vec<String> = state.models().keys().cloned().collect();
     let lease = state.lease_s;
-    if let Some(claimed) = pg.claim_mission(owner, &models, lease)? {
-        let id = claimed.id.clone();
-        // A panic fails that mission (as on a single node), not this thread: left running,
-        // it would be claimed again and again.
-        if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_claimed_mission(state, pg, owner, claimed))).is_err() {
-            let error = Some("internal error (panic) while running the job");
-            pg.finish_owned(&id, owner, JobStatus::Failed, None, error, 0)?;
-        }
+    if let Some(claimed) = pg.claim_job(JobKind::Mission, owner, &models, lease)? {
+        run_claimed(state, pg, owner, claimed, &fly_claimed_mission)?;
         return Ok(true);
     }
     if pg.plan_evaluation(&models, &mut |_, request| plan_shards(state, request).map_err(|e| format!("{e:#}")))? {
@@ -130,6 +126,10 @@ fn claim_and_run(state: &AppState, pg: &PgBackend, owner: &str) -> anyhow::Resul
         if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_claimed_shard(state, pg, owner, shard))).is_err() {
             pg.fail_job(&job, "internal error (panic) while running a shard")?;
         }
+        return Ok(true);
+    }
+    if let Some(claimed) = pg.claim_job(JobKind::Training, owner, &models, lease)? {
+        run_claimed(state, pg, owner, claimed, &super::training_runs::train_claimed)?;
         return Ok(true);
     }
     Ok(false)
@@ -168,45 +168,52 @@ impl Drop for SetOnDrop<'_> {
     }
 }
 
-fn run_claimed_mission(state: &AppState, pg: &PgBackend, owner: &str, claimed: Claimed) {
+/// What a claimed job runs: its result, given the claim, its live view, and whether its
+/// lease was lost.
+pub type ClaimedWork = dyn Fn(&AppState, &PgBackend, &Claimed, &LiveJob, &AtomicBool) -> anyhow::Result<serde_json::Value> + Sync;
+
+/// Runs a claimed mission or training under its lease's heartbeat and ends its row. A
+/// panic fails that job (as on a single node), not this thread: left running, it would be
+/// claimed again and again.
+fn run_claimed(state: &AppState, pg: &PgBackend, owner: &str, claimed: Claimed, work: &ClaimedWork) -> anyhow::Result<()> {
+    let id = claimed.id.clone();
+    let run = std::panic::AssertUnwindSafe(|| run_owned(state, pg, owner, claimed, work));
+    if std::panic::catch_unwind(run).is_err() {
+        let error = Some("internal error (panic) while running the job");
+        pg.finish_owned(&id, owner, JobStatus::Failed, None, error, 0)?;
+    }
+    Ok(())
+}
+
+fn run_owned(state: &AppState, pg: &PgBackend, owner: &str, claimed: Claimed, work: &ClaimedWork) {
     let id = claimed.id.as_str();
     let live = LiveJob::new();
     let lost = AtomicBool::new(false);
-    let outcome = (|| -> anyhow::Result<serde_json::Value> {
-        anyhow::ensure!(!claimed.cancel, "cancelled");
-        let spec: MissionSpec = serde_json::from_value(claimed.request.clone()).context("the mission's request")?;
-        let model = state
-            .model(&spec.model)
-            .with_context(|| format!("no model '{}' on this worker", spec.model))?;
-        let renew = || match pg.heartbeat_job(id, owner, state.lease_s, live.progress(), live.steps()) {
+    let renew = || {
+        if state.is_stopping() {
+            live.cancel(CancelReason::Shutdown);
+        }
+        match pg.heartbeat_job(id, owner, state.lease_s, live.progress(), live.steps()) {
             Ok(Some(false)) => true,
             Ok(Some(true)) => {
                 live.cancel(CancelReason::User);
                 true
             }
-            Ok(None) => false,
+            Ok(None) => {
+                live.cancel(CancelReason::Shutdown);
+                false
+            }
             // The store is unreachable: keep going; the lease tells the others.
             Err(_) => true,
-        };
-        let mut to_rows = |step: &crate::mission::Step, json: &str| -> anyhow::Result<()> {
-            if state.is_stopping() {
-                live.cancel(CancelReason::Shutdown);
-            }
-            if lost.load(Ordering::SeqCst) {
-                live.cancel(CancelReason::Shutdown);
-                anyhow::bail!("lost the lease");
-            }
-            Ok(pg.add_step(id, step.t, json)?)
-        };
-        let value = with_heartbeat(state.lease_s, &lost, renew, || {
-            fly_mission(state, id, &spec, &model, &live, state.live_url.as_deref(), &mut to_rows)
-        });
-        // A mission whose recording cannot be kept has not delivered: it fails, saying why.
-        store_recording(state, pg, id)?;
-        value
-    })();
+        }
+    };
+    let outcome = if claimed.cancel {
+        Err(anyhow::anyhow!("cancelled"))
+    } else {
+        with_heartbeat(state.lease_s, &lost, renew, || work(state, pg, &claimed, &live, &lost))
+    };
     if lost.load(Ordering::SeqCst) {
-        tracing::warn!(mission = id, "lost its lease: another worker has it");
+        tracing::warn!(job = id, "lost its lease: another worker has it");
         return;
     }
     let reason = if claimed.cancel { CancelReason::User } else { live.cancel_reason() };
@@ -223,9 +230,38 @@ fn run_claimed_mission(state: &AppState, pg: &PgBackend, owner: &str, claimed: C
         (Err(e), CancelReason::None) => (JobStatus::Failed, None, Some(format!("{e:#}"))),
     };
     if let Err(e) = pg.finish_owned(id, owner, status, result.as_ref(), error.as_deref(), live.steps()) {
-        tracing::error!(mission = id, "could not store the mission's end: {e}");
+        tracing::error!(job = id, "could not store the job's end: {e}");
     }
     crate::release_freed_memory();
+}
+
+/// A claimed mission: its steps to the store's rows, then its recording.
+fn fly_claimed_mission(
+    state: &AppState,
+    pg: &PgBackend,
+    claimed: &Claimed,
+    live: &LiveJob,
+    lost: &AtomicBool,
+) -> anyhow::Result<serde_json::Value> {
+    let id = claimed.id.as_str();
+    let spec: MissionSpec = serde_json::from_value(claimed.request.clone()).context("the mission's request")?;
+    let model = state
+        .model(&spec.model)
+        .with_context(|| format!("no model '{}' on this worker", spec.model))?;
+    let mut to_rows = |step: &crate::mission::Step, json: &str| -> anyhow::Result<()> {
+        if state.is_stopping() {
+            live.cancel(CancelReason::Shutdown);
+        }
+        if lost.load(Ordering::SeqCst) {
+            live.cancel(CancelReason::Shutdown);
+            anyhow::bail!("lost the lease");
+        }
+        Ok(pg.add_step(id, step.t, json)?)
+    };
+    let value = fly_mission(state, id, &spec, &model, live, state.live_url.as_deref(), &mut to_rows);
+    // A mission whose recording cannot be kept has not delivered: it fails, saying why.
+    store_recording(state, pg, id)?;
+    value
 }
 
 /// Moves a finished recording from this machine's disk into the shared store, in chunks;

@@ -66,8 +66,14 @@ pub fn checked_name<'a>(field: &str, name: &'a str) -> ApiResult<&'a str> {
     }
 }
 
-/// A model by name, or the default team model.
+/// A model by name, or the default team model. With a shared store, a name this node
+/// does not know yet is looked for there first (another node may have added it just now).
 pub fn find_model(s: &AppState, name: Option<&str>, field: &str) -> ApiResult<Arc<LoadedModel>> {
+    if let (Some(n), Some(pg)) = (name, s.store.shared())
+        && s.model(n).is_none()
+    {
+        super::artifacts::sync_models(s, pg)?;
+    }
     match name {
         Some(n) => s.model(n).ok_or_else(|| {
             ApiError::field(
@@ -138,7 +144,7 @@ pub fn queue_job_as(
         id: id.clone(),
         status: JobStatus::Queued,
     };
-    if s.store.shared().is_some() && kind != JobKind::Training {
+    if s.store.shared().is_some() {
         // The shared queue is the jobs table: any worker that holds the models takes it.
         let capacity = s.queue(kind).capacity;
         if s.store.queued(kind)? >= capacity {
@@ -205,7 +211,7 @@ pub struct Cancelled {
 /// Asks an unfinished job to stop (it ends `cancelled`); a finished one is left as it is.
 pub fn cancel_job(s: &AppState, id: &str, kind: JobKind) -> ApiResult<Cancelled> {
     let row = job_row(s, id, kind)?;
-    if let Some(pg) = s.store.shared().filter(|_| kind != JobKind::Training) {
+    if let Some(pg) = s.store.shared() {
         let (status, message) = match pg.cancel(&row.id)? {
             Some(status) => (status, "cancelling: it stops at its next step"),
             None => (row.status, "already finished"),

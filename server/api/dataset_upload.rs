@@ -13,9 +13,11 @@ use std::path::{Component, Path, PathBuf};
 use serde::Serialize;
 use utoipa::ToSchema;
 
-/// What one upload may hold.
+/// What one upload may hold (`serve --dataset-…`); a larger set is uploaded in parts.
 #[derive(Clone, Debug)]
 pub struct UploadLimits {
+    /// Bytes of the zip itself.
+    pub max_zip_bytes: usize,
     /// Entries in the zip's directory (files and folders).
     pub max_entries: usize,
     /// Inflated bytes of one image.
@@ -29,6 +31,7 @@ pub struct UploadLimits {
 impl Default for UploadLimits {
     fn default() -> Self {
         Self {
+            max_zip_bytes: 64 << 20,
             max_entries: 20_000,
             max_file_bytes: 8 << 20,
             max_total_bytes: 256 << 20,
@@ -68,7 +71,7 @@ pub enum UploadError {
 
 /// What a checked upload holds: its classes, how many images each split has of each, and
 /// the size of its first image (every map is brought to it).
-#[derive(Clone, Debug, Serialize, ToSchema)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize, ToSchema)]
 pub struct DatasetSummary {
     pub classes: Vec<String>,
     /// Images per class in `train/` (or all of them, when the zip has no splits).
@@ -78,6 +81,13 @@ pub struct DatasetSummary {
     pub map_size: [usize; 2],
     /// Inflated bytes written.
     pub bytes: u64,
+    /// Uploads the dataset was made of (`append=true` adds one).
+    #[serde(default = "one_part")]
+    pub parts: usize,
+}
+
+fn one_part() -> usize {
+    1
 }
 
 /// Where one image goes: split (`None`: no split folders), class, and its name in the zip.
@@ -299,6 +309,7 @@ pub fn unpack_dataset(zip_bytes: &[u8], dest: &Path, limits: &UploadLimits) -> R
                 test_counts,
                 map_size,
                 bytes,
+                parts: 1,
             })
         }
         Err(e) => {
@@ -350,4 +361,68 @@ fn write_images(
 pub fn class_folder(k: usize, classes: &[String]) -> String {
     let digits = classes.len().to_string().len();
     format!("c{k:0digits$}")
+}
+
+/// Unpacks part `part` of a dataset into `dest`: the first as [`unpack_dataset`] does; a
+/// later one (the dataset grows) is checked whole the same way, must name the same classes
+/// in the same layout, and its images join `dest` beside the ones already there (under
+/// names of their own part). On an error `dest` is as it was.
+pub fn unpack_part(zip_bytes: &[u8], dest: &Path, part: usize, limits: &UploadLimits) -> Result<DatasetSummary, UploadError> {
+    if part == 0 {
+        return unpack_dataset(zip_bytes, dest, limits);
+    }
+    let name = dest.file_name().and_then(|n| n.to_str()).unwrap_or("upload");
+    let tmp = dest.with_file_name(format!(".part{part}-{name}"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let summary = unpack_dataset(zip_bytes, &tmp, limits)?;
+    let joined = join_part(&tmp, dest, part, &summary);
+    let _ = std::fs::remove_dir_all(&tmp);
+    joined.map(|()| summary)
+}
+
+fn join_part(tmp: &Path, dest: &Path, part: usize, summary: &DatasetSummary) -> Result<(), UploadError> {
+    let classes: Vec<String> = std::fs::read(dest.join("classes.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or_default();
+    if classes != summary.classes {
+        return Err(UploadError::Layout(
+            "classes".into(),
+            format!("this part names {:?}; the dataset has {classes:?}", summary.classes),
+        ));
+    }
+    let splits = |root: &Path| root.join("train").is_dir();
+    if splits(tmp) != splits(dest) {
+        return Err(UploadError::Layout(
+            "train/".into(),
+            "a part must have train/ and test/ folders exactly when the dataset has".into(),
+        ));
+    }
+    let mut moves = Vec::new();
+    for split in if splits(tmp) { vec!["train", "test"] } else { vec![""] } {
+        for k in 0..classes.len() {
+            let folder = class_folder(k, &classes);
+            let (from, to) = (tmp.join(split).join(&folder), dest.join(split).join(&folder));
+            for entry in std::fs::read_dir(&from).into_iter().flatten() {
+                let file = entry?.file_name();
+                let renamed = format!("p{part:04}-{}", file.to_string_lossy());
+                moves.push((from.join(&file), to.join(renamed)));
+            }
+        }
+    }
+    for (from, to) in &moves {
+        if let Some(parent) = to.parent() {
+            std::fs::create_dir_all(parent)?;
+        }
+        std::fs::rename(from, to)?;
+    }
+    let channels = |root: &Path| -> usize {
+        std::fs::read_to_string(root.join(crate::world::folder::CHANNELS_FILE))
+            .ok()
+            .and_then(|s| s.trim().parse().ok())
+            .unwrap_or(1)
+    };
+    let both = channels(tmp).max(channels(dest));
+    std::fs::write(dest.join(crate::world::folder::CHANNELS_FILE), both.to_string())?;
+    Ok(())
 }

@@ -14,14 +14,15 @@ use utoipa_axum::routes;
 use super::common::{checked_name, json_bytes, png};
 use super::dataset_upload::{DatasetSummary, UploadError, unpack_dataset};
 use super::error::{ApiError, ApiResult, ErrorBody};
-use super::extract::{ApiPath, ApiQuery, MAX_DATASET_ZIP_BYTES, body_rejection, content_type};
+use super::extract::{ApiPath, ApiQuery, content_type};
 use super::params::{DatasetName, SplitName};
 use super::state::AppState;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
+        // The zip's own limit is a setting, applied by `ZipBody`.
         .routes(routes!(list_datasets, upload_dataset))
-        .layer(DefaultBodyLimit::max(MAX_DATASET_ZIP_BYTES))
+        .layer(DefaultBodyLimit::disable())
         .routes(routes!(delete_dataset))
         .routes(routes!(dataset_image))
 }
@@ -93,16 +94,20 @@ pub struct UploadQuery {
     /// Lowercase letters, digits and dashes; not a built-in dataset's name.
     #[param(pattern = "^[a-z0-9][a-z0-9-]{0,47}$")]
     pub name: String,
+    /// `true`: the zip's images join the uploaded dataset `name` (same classes, same
+    /// layout), so a set larger than one upload may hold arrives in parts.
+    #[serde(default)]
+    pub append: bool,
 }
 
 /// A dataset upload's body: `Content-Type: application/zip` (or `application/octet-stream`,
 /// what a plain binary upload sends), not empty.
 pub struct ZipBody(pub Bytes);
 
-impl<S: Send + Sync> FromRequest<S> for ZipBody {
+impl FromRequest<AppState> for ZipBody {
     type Rejection = ApiError;
 
-    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
+    async fn from_request(req: Request, state: &AppState) -> Result<Self, ApiError> {
         if !matches!(
             content_type(req.headers()).as_deref(),
             Some("application/zip" | "application/x-zip-compressed" | "application/octet-stream")
@@ -111,7 +116,18 @@ impl<S: Send + Sync> FromRequest<S> for ZipBody {
                 "send the dataset as 'Content-Type: application/zip' (or application/octet-stream)".into(),
             ));
         }
-        let bytes = Bytes::from_request(req, state).await.map_err(body_rejection)?;
+        let limit = state.limits.dataset_upload.max_zip_bytes;
+        let bytes: Bytes = axum::body::to_bytes(req.into_body(), limit).await.map_err(|e| {
+            let too_large = std::error::Error::source(&e).is_some_and(|s| s.is::<http_body_util::LengthLimitError>());
+            if too_large {
+                ApiError::TooLarge(format!(
+                    "the zip is over this server's {} MiB limit (--dataset-zip-mb): upload it in parts with append=true",
+                    limit >> 20
+                ))
+            } else {
+                ApiError::BadRequest(format!("cannot read the body: {e}"))
+            }
+        })?;
         if bytes.is_empty() {
             return Err(ApiError::BadRequest("the body must be a zip of an ImageFolder tree".into()));
         }
@@ -162,7 +178,11 @@ pub async fn upload_dataset(State(s): State<AppState>, ApiQuery(q): ApiQuery<Upl
     let uploaded = s
         .blocking(move |s| {
             let _permit = permit;
-            store_dataset(s, &name, &zip)
+            if q.append {
+                grow_dataset(s, &name, &zip)
+            } else {
+                store_dataset(s, &name, &zip)
+            }
         })
         .await?;
     Ok((StatusCode::CREATED, axum::Json(uploaded)).into_response())
@@ -185,7 +205,9 @@ fn store_dataset(s: &AppState, name: &str, zip: &[u8]) -> ApiResult<UploadedData
             .insert_dataset(name, &serde_json::to_value(&summary).map_err(anyhow::Error::from)?)
             .map_err(ApiError::from)
     };
+    let kept = kept.and_then(|()| keep_part(s, name, 0, zip));
     if let Err(e) = kept {
+        let _ = s.store.delete_dataset(name);
         let _ = std::fs::remove_dir_all(&dest);
         s.release_disk(summary.bytes);
         return Err(e);
@@ -194,6 +216,73 @@ fn store_dataset(s: &AppState, name: &str, zip: &[u8]) -> ApiResult<UploadedData
         preview_url: format!("/api/datasets/{name}/train/0.png"),
         name: name.to_string(),
         summary,
+    })
+}
+
+/// With a shared store: the upload's zip as part `k` of the dataset's files, so every node
+/// unpacks the same folder (`artifacts::sync_dataset`).
+fn keep_part(s: &AppState, name: &str, k: usize, zip: &[u8]) -> ApiResult<()> {
+    let Some(pg) = s.store.shared() else { return Ok(()) };
+    let tmp = s.store.dir.join("datasets").join(format!(".zip-{}", super::common::new_id("u")));
+    std::fs::write(&tmp, zip)?;
+    let hash = pg.put_blob(&tmp, s.store_chunk_bytes);
+    let _ = std::fs::remove_file(&tmp);
+    let part = super::store::ArtifactFile {
+        path: super::artifacts::dataset_part(k),
+        hash: hash?,
+    };
+    pg.add_files(&format!("dataset:{name}"), &[part])?;
+    let stamp: String = pg
+        .files(&format!("dataset:{name}"))?
+        .iter()
+        .map(|p| format!("{}\n", p.hash))
+        .collect();
+    std::fs::write(s.store.dataset_dir(name).join(super::artifacts::PARTS_STAMP), stamp)?;
+    Ok(())
+}
+
+/// Adds an upload's images to an uploaded dataset: checked whole as a first upload is,
+/// then joined to the images it has.
+fn grow_dataset(s: &AppState, name: &str, zip: &[u8]) -> ApiResult<UploadedDataset> {
+    let Some((_, mut summary, _)) = s.store.datasets()?.into_iter().find(|d| d.0 == name) else {
+        return Err(ApiError::NotFound(format!("no uploaded dataset '{name}' to add to")));
+    };
+    if s.store.training_reads(name)? {
+        return Err(ApiError::Conflict(format!(
+            "a training is reading '{name}': add to it once it ends"
+        )));
+    }
+    // This node's folder as the store has it, before the new part joins it.
+    s.sync_dataset(name).map_err(|e| ApiError::Internal(e.into()))?;
+    let part = summary["parts"].as_u64().unwrap_or(1) as usize;
+    let dest = s.store.dataset_dir(name);
+    let added = super::dataset_upload::unpack_part(zip, &dest, part, &s.limits.dataset_upload)?;
+    let used = s.disk_used.fetch_add(added.bytes, std::sync::atomic::Ordering::SeqCst) + added.bytes;
+    if used > s.limits.disk_quota_bytes {
+        s.release_disk(added.bytes);
+        return Err(ApiError::InsufficientStorage(format!(
+            "the part's {} bytes would put the server over its disk quota",
+            added.bytes
+        )));
+    }
+    let add = |old: &serde_json::Value, more: &[usize]| -> serde_json::Value {
+        let old: Vec<usize> = serde_json::from_value(old.clone()).unwrap_or_default();
+        let sum: Vec<usize> = (0..old.len().max(more.len()))
+            .map(|k| old.get(k).copied().unwrap_or(0) + more.get(k).copied().unwrap_or(0))
+            .collect();
+        serde_json::json!(sum)
+    };
+    summary["train_counts"] = add(&summary["train_counts"], &added.train_counts);
+    summary["test_counts"] = add(&summary["test_counts"], &added.test_counts);
+    summary["bytes"] = serde_json::json!(summary["bytes"].as_u64().unwrap_or(0) + added.bytes);
+    summary["parts"] = serde_json::json!(part + 1);
+    keep_part(s, name, part, zip)?;
+    s.store.update_dataset(name, &summary)?;
+    s.forget_dataset(name);
+    Ok(UploadedDataset {
+        preview_url: format!("/api/datasets/{name}/train/0.png"),
+        name: name.to_string(),
+        summary: serde_json::from_value(summary).map_err(anyhow::Error::from)?,
     })
 }
 

@@ -50,13 +50,33 @@ pub enum ApiError {
     #[error("{0}")]
     InsufficientStorage(String),
     #[error("database: {0}")]
-    Database(#[from] super::store::StoreError),
+    Database(super::store::StoreError),
     #[error("I/O: {0}")]
     Io(#[from] std::io::Error),
     #[error("a background task failed: {0}")]
     Task(#[from] tokio::task::JoinError),
     #[error("{0:#}")]
-    Internal(#[from] anyhow::Error),
+    Internal(anyhow::Error),
+}
+
+impl From<super::store::StoreError> for ApiError {
+    /// A database that does not answer is a 503 (retry), not the server's fault.
+    fn from(e: super::store::StoreError) -> Self {
+        if e.is_unavailable() {
+            ApiError::StoreUnavailable(e.to_string())
+        } else {
+            ApiError::Database(e)
+        }
+    }
+}
+
+impl From<anyhow::Error> for ApiError {
+    fn from(e: anyhow::Error) -> Self {
+        match e.downcast::<super::store::StoreError>() {
+            Ok(store) => store.into(),
+            Err(e) => ApiError::Internal(e),
+        }
+    }
 }
 
 #[derive(Serialize, utoipa::ToSchema)]

@@ -13,8 +13,6 @@ use super::error::ApiError;
 
 /// Largest accepted request body (map uploads included).
 pub const MAX_BODY_BYTES: usize = 8 << 20;
-/// Largest dataset zip `POST /api/datasets` takes.
-pub const MAX_DATASET_ZIP_BYTES: usize = 64 << 20;
 
 pub fn content_type(headers: &HeaderMap) -> Option<String> {
     let value = headers.get(header::CONTENT_TYPE)?.to_str().ok()?;

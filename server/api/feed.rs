@@ -125,7 +125,7 @@ impl JobFeed {
 }
 
 /// A job's events as an SSE body streams them: from the shared store's step rows for a
-/// mission any node of a deployment may be running, else from this node's step file.
+/// job any node of a deployment may be running, else from this node's step file.
 pub fn job_events(
     s: &AppState,
     id: &str,
@@ -133,7 +133,7 @@ pub fn job_events(
     line_event: &'static str,
 ) -> ApiResult<futures::stream::BoxStream<'static, Result<Event, Infallible>>> {
     use futures::StreamExt;
-    if let Some(pg) = s.store.shared().filter(|_| kind != JobKind::Training) {
+    if let Some(pg) = s.store.shared() {
         let row = job_row(s, id, kind)?;
         if row.status.is_finished() && row.steps > 0 && pg.steps_from(&row.id, 0, 1)?.is_empty() {
             return Err(ApiError::Gone(format!(

@@ -7,6 +7,7 @@
 //!
 //! The API never runs models, SQLite or large serialisation on the async threads.
 
+mod artifacts;
 mod cluster;
 mod common;
 mod dataset_upload;

@@ -36,6 +36,7 @@ pub fn workers(s: &AppState) -> ApiResult<Vec<WorkerRow>> {
             threads: s.missions.workers + s.evaluations.workers,
             models: s.models().keys().cloned().collect(),
             started: s.started,
+            running: s.live.lock().unwrap_or_else(|p| p.into_inner()).keys().cloned().collect(),
             seen_s_ago: 0.0,
             alive: !s.is_stopping(),
         }],

@@ -95,8 +95,9 @@ pub struct StateOptions {
     pub live: Option<LiveOptions>,
     /// Where the rows live: the data folder's SQLite file when `None`.
     pub database: Option<DatabaseUrl>,
-    /// Whether this process runs trainings (an API node) or not (`mapswarm worker`).
-    pub runs_trainings: bool,
+    /// With a shared store: bytes of fetched artifacts (models, datasets, checkpoints) the
+    /// local cache keeps.
+    pub cache_bytes: u64,
     /// With a shared store: how long a worker's claim on a mission or shard lasts without a
     /// heartbeat before another worker may take it over.
     pub lease_s: f64,
@@ -122,7 +123,7 @@ impl StateOptions {
             limits: Limits::default(),
             live: None,
             database: None,
-            runs_trainings: true,
+            cache_bytes: 2 << 30,
             lease_s: 30.0,
             shard_maps: 1000,
             store_chunk_bytes: 8 << 20,
@@ -178,6 +179,10 @@ pub struct Inner {
     pub shard_maps: usize,
     pub store_chunk_bytes: usize,
     pub training_device: TrainingDevice,
+    /// With a shared store: what this node fetched of its artifacts.
+    pub artifacts: super::artifacts::ArtifactCache,
+    /// One dataset brought up to date with the shared store at a time.
+    dataset_sync: Mutex<()>,
 }
 
 /// The state handlers share; cheap to clone.
@@ -295,6 +300,8 @@ impl AppState {
             shard_maps: opts.shard_maps.clamp(1, 1_000_000),
             store_chunk_bytes: opts.store_chunk_bytes.clamp(1, 256 << 20),
             training_device: opts.training_device,
+            artifacts: super::artifacts::ArtifactCache::new(opts.data.join("cache").join("blobs"), opts.cache_bytes),
+            dataset_sync: Mutex::new(()),
         };
         let receivers = QueueReceivers {
             missions: mission_rx,
@@ -344,8 +351,28 @@ impl AppState {
         }
     }
 
+    /// Brings an uploaded dataset's folder up to date with the shared store (another node
+    /// took the upload, or it grew), forgetting its opened splits when it changed.
+    pub fn sync_dataset(&self, name: &str) -> Result<(), WorldError> {
+        let (Some(pg), true) = (self.store.shared(), self.store.has_dataset(name)) else {
+            return Ok(());
+        };
+        let _one = self.dataset_sync.lock().unwrap_or_else(|p| p.into_inner());
+        let changed = super::artifacts::sync_dataset(self, pg, name, &self.store.dataset_dir(name))
+            .map_err(|e| WorldError::Io(format!("dataset '{name}' from the shared store: {e:#}")))?;
+        if changed {
+            let key = DatasetSpec::Folder(self.store.dataset_dir(name)).to_string();
+            self.datasets
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .retain(|(k, _), _| *k != key);
+        }
+        Ok(())
+    }
+
     /// A dataset split, opened once however many requests ask for it at the same time.
     pub fn dataset(&self, name: &str, split: Split) -> Result<Arc<dyn Dataset>, WorldError> {
+        self.sync_dataset(name)?;
         let spec = self.dataset_spec(name)?;
         let cell = self
             .datasets

@@ -20,7 +20,7 @@ use super::common::{
 };
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
-use super::feed::JobFeed;
+use super::feed::job_events;
 use super::jobs::{Job, JobKind, JobStatus, TrainingSpec};
 use super::state::AppState;
 use super::store::JobRow;
@@ -305,11 +305,12 @@ pub struct TrainingEvent {
     responses(
         (status = 200, content_type = "text/event-stream", body = TrainingEvent, description = "`progress` events from the start, then one `end` event"),
         (status = 401, body = ErrorBody),
-        (status = 404, body = ErrorBody)))]
+        (status = 404, body = ErrorBody),
+        (status = 410, description = "the progress lines were evicted", body = ErrorBody)))]
 pub async fn training_events(
     State(s): State<AppState>,
     ApiPath(id): ApiPath<String>,
 ) -> ApiResult<Sse<impl futures::Stream<Item = Result<axum::response::sse::Event, std::convert::Infallible>>>> {
-    let feed = s.blocking(move |s| JobFeed::open(s, &id, JobKind::Training, "progress")).await?;
-    Ok(Sse::new(feed.into_stream()).keep_alive(KeepAlive::default()))
+    let feed = s.blocking(move |s| job_events(s, &id, JobKind::Training, "progress")).await?;
+    Ok(Sse::new(feed).keep_alive(KeepAlive::default()))
 }

@@ -30,18 +30,20 @@ pub fn start(opts: &StateOptions) -> anyhow::Result<AppState> {
     for id in state.store.take_interrupted_missions() {
         repair_interrupted_mission(&state, &id);
     }
-    // With a shared store, missions and evaluations are claimed from it (`cluster`); only
-    // trainings use this node's queue.
+    // With a shared store every job is claimed from it (`cluster`), by `--workers` threads
+    // (none at `--workers 0`); on one machine each kind has its own pool.
     let shared = state.store.shared().is_some();
     let local = |n: usize| if shared { 0 } else { n };
     let claiming = if shared { opts.workers } else { 0 };
-    let trainings = if opts.runs_trainings { state.trainings.workers } else { 0 };
     let pools = [
         ("mission", local(state.missions.workers), receivers.missions),
         ("evaluation", local(state.evaluations.workers), receivers.evaluations),
-        ("training", trainings, receivers.trainings),
+        ("training", local(state.trainings.workers), receivers.trainings),
     ];
     let mut handles = super::cluster::spawn(&state, claiming)?;
+    if shared {
+        handles.push(super::artifacts::spawn_catalogue(&state)?);
+    }
     for (name, count, rx) in pools {
         let rx = Arc::new(Mutex::new(rx));
         for k in 0..count {
@@ -54,7 +56,7 @@ pub fn start(opts: &StateOptions) -> anyhow::Result<AppState> {
         }
     }
     *state.workers.lock().unwrap_or_else(|p| p.into_inner()) = handles;
-    if opts.runs_trainings {
+    if !shared {
         super::training_runs::resume_interrupted(&state);
     }
     Ok(state)

@@ -21,6 +21,10 @@ pub struct ClusterArgs {
     /// one message or one buffer).
     #[arg(long, default_value_t = 8192, value_parser = clap::value_parser!(u32).range(1..=262_144))]
     pub store_chunk_kb: u32,
+    /// MiB of models, datasets and checkpoints fetched from a shared store this node keeps
+    /// (least recently used out first).
+    #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u64).range(1..=1_048_576))]
+    pub cache_mb: u64,
 }
 
 #[derive(Args)]
@@ -70,6 +74,15 @@ pub struct ServeArgs {
     /// Mega-pixels all uploads being decoded at once may hold.
     #[arg(long, default_value_t = 64)]
     pub upload_megapixels: u32,
+    /// MiB of one dataset zip (`POST /api/datasets`); a larger set goes in parts (append=true).
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=4096))]
+    pub dataset_zip_mb: u64,
+    /// Files one dataset upload may hold.
+    #[arg(long, default_value_t = 20_000, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
+    pub dataset_max_files: u64,
+    /// MiB one dataset upload may inflate to.
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..=1_048_576))]
+    pub dataset_inflated_mb: u64,
     /// A host name this server answers to besides loopback ones and the bound address
     /// (repeat it, or MAPSWARM_ALLOWED_HOSTS=a,b); `*` for any. Guards against DNS rebinding.
     #[arg(long = "allowed-host", env = "MAPSWARM_ALLOWED_HOSTS", value_delimiter = ',')]
@@ -130,13 +143,19 @@ impl ServeArgs {
             disk_quota_bytes: self.disk_quota_mb.saturating_mul(1 << 20),
             upload_pixel_budget: self.upload_megapixels.clamp(17, 4095) << 20,
             queue: self.queue.max(1),
-            dataset_upload: Default::default(),
+            dataset_upload: mapswarm::api::UploadLimits {
+                max_zip_bytes: (self.dataset_zip_mb as usize) << 20,
+                max_entries: self.dataset_max_files as usize,
+                max_total_bytes: self.dataset_inflated_mb << 20,
+                ..Default::default()
+            },
         };
         let connections = mapswarm::api::ConnectionLimits {
             header_read_timeout: std::time::Duration::from_secs(self.header_read_timeout_s.clamp(1, 3600)),
             keep_alive_interval: std::time::Duration::from_secs(self.keep_alive_s.clamp(1, 3600)),
             max_connections: self.max_connections.max(1),
         };
+        state.cache_bytes = self.cluster.cache_mb << 20;
         Ok(mapswarm::api::ServeOptions {
             bind: self.bind,
             connections,

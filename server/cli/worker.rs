@@ -18,7 +18,8 @@ pub struct WorkerArgs {
     /// Folder of model directories (default: the shipped assets/models).
     #[arg(long)]
     pub models: Option<PathBuf>,
-    /// Scratch space: recordings being written before they go to the store.
+    /// Scratch space: recordings being written before they go to the store, trainings
+    /// between checkpoints, and the cache of what it fetched from the store.
     #[arg(long, default_value = "mapswarm-worker")]
     pub data: PathBuf,
     /// MiB of recordings and step logs the shared database keeps; past it, a worker that
@@ -36,7 +37,7 @@ pub fn run(a: WorkerArgs) -> anyhow::Result<()> {
     let mut state = mapswarm::api::StateOptions::new(a.data, a.models.unwrap_or_else(mapswarm::assets::models_dir));
     state.database = Some(a.database);
     state.workers = a.threads.max(1) as usize;
-    state.runs_trainings = false;
+    state.cache_bytes = a.cluster.cache_mb << 20;
     state.limits.disk_quota_bytes = a.disk_quota_mb.saturating_mul(1 << 20);
     state.lease_s = a.cluster.lease_s;
     state.shard_maps = a.cluster.shard_maps;

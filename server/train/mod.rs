@@ -121,6 +121,8 @@ impl EpochStats {
 pub trait TrainProgress {
     fn batch(&mut self, _epoch: usize, _done: usize, _total: usize, _loss: f64, _accuracy: f64) {}
     fn epoch(&mut self, _stats: &EpochStats) {}
+    /// The run's folder holds the checkpoint of `epochs_done` epochs (to keep elsewhere).
+    fn checkpointed(&mut self, _epochs_done: usize) {}
     /// Asked before every batch: true ends the run at once with [`TrainingStopped`]; the
     /// last finished epoch's checkpoint stays, for `resume`.
     fn stop(&mut self) -> bool {
@@ -363,6 +365,7 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
         r.validation_accuracy = Some(stats.validation_accuracy);
         r.validation_by_robots = stats.validation_by_robots.clone();
         run.save(opts)?;
+        progress.checkpointed(epoch + 1);
         if let Some(reason) = early_stop(opts, &run.card.training) {
             eprintln!("stopping after epoch {}: {reason}", epoch + 1);
             break;

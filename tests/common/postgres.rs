@@ -12,6 +12,40 @@ pub struct Postgres {
     bin: PathBuf,
     pub port: u16,
     child: Option<Child>,
+    /// `-c` settings the server starts with besides the usual ones (TLS).
+    settings: Vec<String>,
+}
+
+/// Runs `openssl` with `args` in `dir`.
+fn openssl(dir: &Path, args: &[&str]) {
+    let out = Command::new("openssl").args(args).current_dir(dir).output().expect("openssl");
+    assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// A throw-away certificate authority in `dir` (`NAME.pem`, `NAME.key`).
+pub fn make_ca(dir: &Path, name: &str) -> PathBuf {
+    let (pem, key) = (format!("{name}.pem"), format!("{name}.key"));
+    openssl(
+        dir,
+        &[
+            "req",
+            "-x509",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+            "-nodes",
+            "-keyout",
+            &key,
+            "-out",
+            &pem,
+            "-days",
+            "2",
+            "-subj",
+            &format!("/CN={name}"),
+        ],
+    );
+    dir.join(pem)
 }
 
 /// The newest installed server's programs (`/usr/lib/postgresql/<version>/bin`).
@@ -70,9 +104,74 @@ impl Postgres {
             bin,
             port: super::free_port(),
             child: None,
+            settings: vec![],
         };
         pg.run();
         pg
+    }
+
+    /// A server that also takes TLS connections, its certificate (for 127.0.0.1) signed by a
+    /// throw-away authority: the server and that authority's certificate.
+    pub fn start_tls() -> (Self, PathBuf) {
+        let mut pg = Self::start();
+        pg.stop();
+        let dir = pg._dir.path().to_path_buf();
+        let ca = make_ca(&dir, "ca");
+        openssl(
+            &dir,
+            &[
+                "req",
+                "-newkey",
+                "ec",
+                "-pkeyopt",
+                "ec_paramgen_curve:prime256v1",
+                "-nodes",
+                "-keyout",
+                "server.key",
+                "-out",
+                "server.csr",
+                "-subj",
+                "/CN=127.0.0.1",
+            ],
+        );
+        std::fs::write(
+            dir.join("ext"),
+            "subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\n",
+        )
+        .unwrap();
+        openssl(
+            &dir,
+            &[
+                "x509",
+                "-req",
+                "-in",
+                "server.csr",
+                "-CA",
+                "ca.pem",
+                "-CAkey",
+                "ca.key",
+                "-CAcreateserial",
+                "-out",
+                "server.pem",
+                "-days",
+                "2",
+                "-extfile",
+                "ext",
+            ],
+        );
+        let key = dir.join("server.key");
+        std::fs::set_permissions(&key, std::os::unix::fs::PermissionsExt::from_mode(0o600)).unwrap();
+        if is_root() {
+            let status = Command::new("chown").arg("postgres").arg(&key).status().unwrap();
+            assert!(status.success(), "chown the key to postgres");
+        }
+        pg.settings = vec![
+            "ssl=on".into(),
+            format!("ssl_cert_file={}", dir.join("server.pem").display()),
+            format!("ssl_key_file={}", key.display()),
+        ];
+        pg.run();
+        (pg, ca)
     }
 
     /// Starts the server on the cluster (again, after [`Postgres::stop`]).
@@ -83,6 +182,7 @@ impl Postgres {
             .args(["-p", &self.port.to_string(), "-c", "listen_addresses=127.0.0.1"])
             .args(["-c", &format!("unix_socket_directories={}", self.data.display())])
             .args(["-c", "fsync=off", "-c", "max_connections=200"])
+            .args(self.settings.iter().flat_map(|s| ["-c", s.as_str()]))
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()

@@ -54,14 +54,15 @@ async function init() {
 }
 
 // The header's view of the deployment: the processes running jobs, alive or not, and their
-// threads (hover for each one's models).
+// threads and what each runs now (hover for each one's models).
 async function showCluster() {
   let workers;
   try { workers = await api('/api/workers'); } catch (_) { return; }
   const alive = workers.filter(w => w.alive);
   const el = $('#cluster');
   el.textContent = `${alive.length} of ${workers.length} worker${workers.length === 1 ? '' : 's'} alive: `
-    + alive.map(w => `${w.host} (${w.threads} thread${w.threads === 1 ? '' : 's'})`).join(', ');
+    + alive.map(w => `${w.host} (${w.threads} thread${w.threads === 1 ? '' : 's'}`
+      + `${w.running.length ? ': ' + w.running.join(', ') : ', idle'})`).join(', ');
   el.title = workers.map(w => `${w.host} pid ${w.pid}${w.alive ? '' : ' (not seen lately)'}: ${w.models.join(', ')}`).join('\n');
   el.dataset.alive = String(alive.length);
 }

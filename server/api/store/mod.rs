@@ -17,7 +17,7 @@ use super::jobs::{JobKind, JobStatus};
 mod postgres;
 mod sqlite;
 
-pub use postgres::{Claimed, PgBackend, ShardRow, WorkerRow};
+pub use postgres::{ArtifactFile, Claimed, PgBackend, ShardRow, WorkerRow};
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct JobRow {
@@ -42,6 +42,24 @@ pub enum StoreError {
     Postgres(#[from] ::postgres::Error),
     #[error("{0}")]
     Data(String),
+}
+
+impl StoreError {
+    /// Whether the database could not be reached (down, restarting, the network away)
+    /// rather than refusing the call: the request may succeed once it is back.
+    pub fn is_unavailable(&self) -> bool {
+        match self {
+            StoreError::Postgres(e) => {
+                use ::postgres::error::SqlState;
+                e.is_closed()
+                    || match e.code() {
+                        None => true,
+                        Some(code) => [SqlState::ADMIN_SHUTDOWN, SqlState::CANNOT_CONNECT_NOW, SqlState::CRASH_SHUTDOWN].contains(code),
+                    }
+            }
+            StoreError::Sqlite(_) | StoreError::Data(_) => false,
+        }
+    }
 }
 
 pub type StoreResult<T> = Result<T, StoreError>;
@@ -100,6 +118,8 @@ pub trait Backend: Send + Sync {
     /// Whether an unfinished training's request has `field` (a fixed key) equal to `value`.
     fn unfinished_training_with(&self, field: &'static str, value: &str) -> StoreResult<bool>;
     fn insert_dataset(&self, name: &str, summary: &serde_json::Value) -> StoreResult<()>;
+    /// A dataset's summary after it grew.
+    fn update_dataset(&self, name: &str, summary: &serde_json::Value) -> StoreResult<()>;
     /// Uploaded datasets, oldest first: (name, summary, created).
     fn datasets(&self) -> StoreResult<Vec<(String, serde_json::Value, f64)>>;
     fn has_dataset(&self, name: &str) -> bool;

@@ -229,6 +229,12 @@ impl Backend for SqliteBackend {
         Ok(())
     }
 
+    fn update_dataset(&self, name: &str, summary: &serde_json::Value) -> StoreResult<()> {
+        self.conn()
+            .execute("UPDATE datasets SET summary=?2 WHERE name=?1", params![name, summary.to_string()])?;
+        Ok(())
+    }
+
     /// Uploaded datasets, oldest first: (name, summary, created).
     fn datasets(&self) -> StoreResult<Vec<(String, serde_json::Value, f64)>> {
         let conn = self.conn();

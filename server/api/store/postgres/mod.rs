@@ -10,16 +10,19 @@
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use postgres::{Client, NoTls, Row};
+use postgres::{Client, Row};
 
+mod artifacts;
 mod shards;
+mod tls;
 mod workers;
 
+pub use artifacts::ArtifactFile;
 pub use shards::ShardRow;
 pub use workers::WorkerRow;
 
 use super::{Backend, JobRow, StoreError, StoreResult, now};
-use crate::api::jobs::{INTERRUPTED, JobKind, JobStatus};
+use crate::api::jobs::{JobKind, JobStatus};
 
 const MIGRATIONS: &[(&str, &str)] = &[
     ("shared store", include_str!("../../migrations/postgres/0001_shared_store.sql")),
@@ -28,6 +31,7 @@ const MIGRATIONS: &[(&str, &str)] = &[
         "recording chunks",
         include_str!("../../migrations/postgres/0003_recording_chunks.sql"),
     ),
+    ("artifacts", include_str!("../../migrations/postgres/0004_artifacts.sql")),
 ];
 
 /// Connections one process keeps open.
@@ -42,6 +46,7 @@ const DB_NOW: &str = "extract(epoch from clock_timestamp())::float8";
 
 pub struct PgBackend {
     config: postgres::Config,
+    tls: tls::Tls,
     pool: Vec<Mutex<Option<Client>>>,
     next: AtomicUsize,
 }
@@ -122,28 +127,29 @@ pub fn migrate(client: &mut Client) -> anyhow::Result<usize> {
 }
 
 impl PgBackend {
-    /// Connects, migrates, and queues again the trainings the last API process left (they
-    /// run on an API node, from its data folder).
+    /// Connects (with TLS when the URL's `sslmode` asks for it) and migrates.
     pub fn open(url: &str) -> anyhow::Result<Self> {
-        let mut config: postgres::Config = url.parse()?;
+        let (mut config, tls) = tls::parse_url(url)?;
         if config.get_connect_timeout().is_none() {
             // A database host that went away answers nothing: don't wait on it for ever.
             config.connect_timeout(CONNECT_TIMEOUT);
         }
-        let mut client = config.connect(NoTls)?;
+        let mut client = tls.connect(&config)?;
         migrate(&mut client)?;
-        client.execute(
-            &format!("UPDATE jobs SET status='failed', error=$2, updated=$1 WHERE kind = 'training' AND {UNFINISHED}"),
-            &[&now(), &INTERRUPTED],
-        )?;
         let pool = std::iter::once(Mutex::new(Some(client)))
             .chain((1..POOL).map(|_| Mutex::new(None)))
             .collect();
         Ok(Self {
             config,
+            tls,
             pool,
             next: AtomicUsize::new(0),
         })
+    }
+
+    /// Whether the connections are encrypted (`sslmode` require or verify-*).
+    pub fn encrypted(&self) -> bool {
+        self.tls.encrypts()
     }
 
     /// Runs `f` on a free connection of the pool (opened again if it was lost).
@@ -154,7 +160,7 @@ impl PgBackend {
             .unwrap_or_else(|| self.pool[start % POOL].lock().unwrap_or_else(|p| p.into_inner()));
         let mut slot = slot;
         if slot.as_ref().is_none_or(|c| c.is_closed()) {
-            *slot = Some(self.config.connect(NoTls)?);
+            *slot = Some(self.tls.connect(&self.config)?);
         }
         let client = slot.as_mut().expect("connected above");
         let out = f(client);
@@ -164,17 +170,18 @@ impl PgBackend {
         Ok(out?)
     }
 
-    /// The oldest mission this worker can run (it holds every model it needs) that is
-    /// queued or whose worker's lease ran out, now leased to `owner` for `lease_s`.
-    pub fn claim_mission(&self, owner: &str, models: &[String], lease_s: f64) -> StoreResult<Option<Claimed>> {
+    /// The oldest mission or training (`kind`) this worker can run (it holds every model
+    /// it needs) that is queued or whose worker's lease ran out, now leased to `owner` for
+    /// `lease_s`.
+    pub fn claim_job(&self, kind: JobKind, owner: &str, models: &[String], lease_s: f64) -> StoreResult<Option<Claimed>> {
         let sql = format!(
             "UPDATE jobs SET status='running', lease_owner=$1, lease_until={DB_NOW} + $2, updated=$4
-             WHERE id = (SELECT id FROM jobs WHERE kind='mission' AND needs <@ $3
+             WHERE id = (SELECT id FROM jobs WHERE kind=$5 AND needs <@ $3
                            AND (status='queued' OR (status='running' AND lease_until < {DB_NOW}))
                          ORDER BY created LIMIT 1 FOR UPDATE SKIP LOCKED)
              RETURNING id, request, cancel"
         );
-        let row = self.with(|c| c.query_opt(&sql, &[&owner, &lease_s, &models, &now()]))?;
+        let row = self.with(|c| c.query_opt(&sql, &[&owner, &lease_s, &models, &now(), &kind.as_str()]))?;
         Ok(row.map(|r| Claimed {
             id: r.get(0),
             request: json(r.get(1)),
@@ -182,7 +189,7 @@ impl PgBackend {
         }))
     }
 
-    /// Renews a mission's lease and stores its progress; `None` when `owner` lost it (the
+    /// Renews a mission's or training's lease and stores its progress; `None` when `owner` lost it (the
     /// job was taken over, deleted or cancelled while queued), else whether it is cancelled.
     pub fn heartbeat_job(&self, id: &str, owner: &str, lease_s: f64, progress: f64, steps: usize) -> StoreResult<Option<bool>> {
         let sql = format!(
@@ -459,19 +466,10 @@ impl Backend for PgBackend {
         Ok(rows.into_iter().map(|r| r.get(0)).collect())
     }
 
+    /// None: a training whose worker stopped or was lost is claimed again under its lease,
+    /// and resumes from its checkpoint in the store.
     fn requeue_interrupted_trainings(&self) -> StoreResult<Vec<JobRow>> {
-        let rows = self.with(|c| {
-            c.query(
-                &format!(
-                    "UPDATE jobs SET status='queued', error=NULL, updated=$2
-                     WHERE kind = 'training' AND status = 'failed' AND error = $1 RETURNING {COLUMNS}"
-                ),
-                &[&INTERRUPTED, &now()],
-            )
-        })?;
-        let mut jobs: Vec<JobRow> = rows.iter().map(row_to_job).collect::<StoreResult<_>>()?;
-        jobs.sort_by(|a, b| a.created.total_cmp(&b.created));
-        Ok(jobs)
+        Ok(vec![])
     }
 
     fn unfinished_training_with(&self, field: &'static str, value: &str) -> StoreResult<bool> {
@@ -489,6 +487,11 @@ impl Backend for PgBackend {
         Ok(())
     }
 
+    fn update_dataset(&self, name: &str, summary: &serde_json::Value) -> StoreResult<()> {
+        self.with(|c| c.execute("UPDATE datasets SET summary=$2 WHERE name=$1", &[&name, &summary.to_string()]))?;
+        Ok(())
+    }
+
     fn datasets(&self) -> StoreResult<Vec<(String, serde_json::Value, f64)>> {
         let rows = self.with(|c| c.query("SELECT name, summary, created FROM datasets ORDER BY created ASC", &[]))?;
         Ok(rows.into_iter().map(|r| (r.get(0), json(r.get(1)), r.get(2))).collect())
@@ -502,7 +505,9 @@ impl Backend for PgBackend {
     }
 
     fn delete_dataset(&self, name: &str) -> StoreResult<bool> {
-        Ok(self.with(|c| c.execute("DELETE FROM datasets WHERE name = $1", &[&name]))? > 0)
+        let deleted = self.with(|c| c.execute("DELETE FROM datasets WHERE name = $1", &[&name]))? > 0;
+        self.set_files(&format!("dataset:{name}"), &[])?;
+        Ok(deleted)
     }
 
     /// Nothing: other nodes' jobs are theirs, and this one's were ended one by one.

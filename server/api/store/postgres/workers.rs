@@ -15,6 +15,10 @@ pub struct WorkerRow {
     /// The models it holds (it claims only jobs that need no other).
     pub models: Vec<String>,
     pub started: f64,
+    /// The jobs it runs now (a mission, a training, or an evaluation one of whose shards it
+    /// holds).
+    #[serde(default)]
+    pub running: Vec<String>,
     /// Seconds since its last heartbeat (the database's clock).
     pub seen_s_ago: f64,
     /// Whether it renewed within three leases; a lost one's rows go when it is seen again
@@ -50,7 +54,12 @@ impl PgBackend {
         let rows = self.with(|c| {
             c.execute(&format!("DELETE FROM workers WHERE seen < {DB_NOW} - 86400"), &[])?;
             c.query(
-                &format!("SELECT id, host, pid, threads, models, started, {DB_NOW} - seen FROM workers ORDER BY started, id"),
+                &format!(
+                    "SELECT w.id, w.host, w.pid, w.threads, w.models, w.started, {DB_NOW} - w.seen,
+                        ARRAY(SELECT j.id FROM jobs j WHERE j.status = 'running' AND j.lease_owner LIKE w.host || '-' || w.pid::text || '-%'
+                              UNION SELECT s.job FROM shards s WHERE s.status = 'running' AND s.lease_owner LIKE w.host || '-' || w.pid::text || '-%')
+                     FROM workers w ORDER BY w.started, w.id"
+                ),
                 &[],
             )
         })?;
@@ -65,6 +74,7 @@ impl PgBackend {
                     threads: r.get::<_, i32>(3).max(0) as usize,
                     models: r.get(4),
                     started: r.get(5),
+                    running: r.get(7),
                     seen_s_ago: ago.max(0.0),
                     alive: ago <= 3.0 * lease_s,
                 }
