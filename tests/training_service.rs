@@ -305,7 +305,12 @@ fn a_dataset_grows_by_parts_of_the_same_classes_and_a_zip_over_the_configured_li
     let again = get_json(&s, "/api/datasets");
     let mine = again.as_array().unwrap().iter().find(|d| d["name"] == "grown").unwrap();
     assert_eq!((mine["train"].as_u64(), mine["test"].as_u64()), (Some(72), Some(18)), "unchanged");
-    let (code, body) = common::raw_post(&s, "/api/datasets?name=nothing&append=true", "application/zip", &zip_of(&part(5, 0)));
+    let (code, body) = common::raw_post(
+        &s,
+        "/api/datasets?name=nothing&append=true",
+        "application/zip",
+        &zip_of(&part(5, 0)),
+    );
     assert_eq!(code, 404, "{body}");
 
     // Past --dataset-zip-mb (here 256 KiB): 413, naming the limit and the way round it.

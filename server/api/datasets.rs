@@ -152,13 +152,14 @@ impl From<UploadError> for ApiError {
 }
 
 #[utoipa::path(post, path = "/api/datasets", tag = "datasets", params(UploadQuery),
-    request_body(description = "a zip of `<class>/*.png|jpg` (or `train/<class>/…` and `test/<class>/…`), at least two classes, at most 64 MiB",
+    request_body(description = "a zip of `<class>/*.png|jpg` (or `train/<class>/…` and `test/<class>/…`), at least two classes, at most `--dataset-zip-mb` (64 MiB)",
         content((Vec<u8> = "application/zip"), (Vec<u8> = "application/octet-stream"))),
     responses(
         (status = 201, body = UploadedDataset),
         (status = 400, description = "no `name` in the query, or an empty body", body = ErrorBody),
         (status = 401, body = ErrorBody),
-        (status = 409, description = "a dataset of that name exists", body = ErrorBody),
+        (status = 404, description = "append=true, and no uploaded dataset of that name", body = ErrorBody),
+        (status = 409, description = "a dataset of that name exists (or, appending, a training reads it)", body = ErrorBody),
         (status = 413, body = ErrorBody),
         (status = 415, body = ErrorBody),
         (status = 422, description = "the zip failed a check; nothing was kept", body = ErrorBody),

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use sha2::{Digest, Sha256};
 
-use super::{PgBackend, read_full};
+use super::{PgBackend, insert_chunks, read_full};
 use crate::api::store::{StoreError, StoreResult, now};
 
 /// A file of an owner: its path inside the owner (`checkpoint/model.bpk`) and its blob.
@@ -45,6 +45,17 @@ pub fn file_hash(path: &Path) -> StoreResult<String> {
     Ok(format!("{:x}", hasher.finalize()))
 }
 
+/// Names `files` as `owner`'s.
+fn name_files(tx: &mut postgres::Transaction, owner: &str, files: &[ArtifactFile]) -> Result<(), postgres::Error> {
+    for f in files {
+        tx.execute(
+            "INSERT INTO artifact_files(owner, path, hash) VALUES ($1, $2, $3)",
+            &[&owner, &f.path, &f.hash],
+        )?;
+    }
+    Ok(())
+}
+
 impl PgBackend {
     /// Stores the file at `path` as its blob unless the store has it: its hash.
     pub fn put_blob(&self, path: &Path, chunk_bytes: usize) -> StoreResult<String> {
@@ -68,20 +79,13 @@ impl PgBackend {
                 return tx.rollback();
             }
             let insert = tx.prepare("INSERT INTO blob_chunks(hash, k, bytes) VALUES ($1, $2, $3)")?;
-            for k in 0i32.. {
-                let n = match read_full(&mut file, &mut buf) {
-                    Ok(n) => n,
-                    Err(e) => {
-                        read_error = Some(e);
-                        return tx.rollback();
-                    }
-                };
-                if n == 0 {
-                    break;
+            match insert_chunks(&mut tx, &insert, &hash, &mut file, &mut buf)? {
+                Ok(_) => tx.commit(),
+                Err(e) => {
+                    read_error = Some(e);
+                    tx.rollback()
                 }
-                tx.execute(&insert, &[&hash, &k, &&buf[..n]])?;
             }
-            tx.commit()
         })?;
         match read_error {
             Some(e) => Err(io(path, e)),
@@ -117,12 +121,7 @@ impl PgBackend {
         self.with(|c| {
             let mut tx = c.transaction()?;
             tx.execute("DELETE FROM artifact_files WHERE owner=$1", &[&owner])?;
-            for f in files {
-                tx.execute(
-                    "INSERT INTO artifact_files(owner, path, hash) VALUES ($1, $2, $3)",
-                    &[&owner, &f.path, &f.hash],
-                )?;
-            }
+            name_files(&mut tx, owner, files)?;
             tx.commit()
         })?;
         self.drop_unowned_blobs()
@@ -132,12 +131,7 @@ impl PgBackend {
     pub fn add_files(&self, owner: &str, files: &[ArtifactFile]) -> StoreResult<()> {
         self.with(|c| {
             let mut tx = c.transaction()?;
-            for f in files {
-                tx.execute(
-                    "INSERT INTO artifact_files(owner, path, hash) VALUES ($1, $2, $3)",
-                    &[&owner, &f.path, &f.hash],
-                )?;
-            }
+            name_files(&mut tx, owner, files)?;
             tx.commit()
         })
     }
@@ -177,12 +171,7 @@ impl PgBackend {
                 &[&name, &card.to_string(), &origin, &now()],
             )?;
             if n == 1 {
-                for f in files {
-                    tx.execute(
-                        "INSERT INTO artifact_files(owner, path, hash) VALUES ($1, $2, $3)",
-                        &[&owner, &f.path, &f.hash],
-                    )?;
-                }
+                name_files(&mut tx, &owner, files)?;
             }
             tx.commit()?;
             Ok(n == 1)

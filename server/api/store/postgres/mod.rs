@@ -72,6 +72,31 @@ fn read_full(file: &mut std::fs::File, buf: &mut [u8]) -> std::io::Result<usize>
     Ok(n)
 }
 
+/// Inserts `file` as rows of `insert` (`$1` the key, `$2` the chunk's index, `$3` its
+/// bytes), a chunk of at most `buf.len()` bytes each: the bytes stored, or the read error
+/// (the caller rolls back).
+fn insert_chunks(
+    tx: &mut postgres::Transaction,
+    insert: &postgres::Statement,
+    key: &str,
+    file: &mut std::fs::File,
+    buf: &mut [u8],
+) -> Result<std::io::Result<u64>, postgres::Error> {
+    let mut total = 0u64;
+    for k in 0i32.. {
+        let n = match read_full(file, buf) {
+            Ok(n) => n,
+            Err(e) => return Ok(Err(e)),
+        };
+        if n == 0 {
+            break;
+        }
+        tx.execute(insert, &[&key, &k, &&buf[..n]])?;
+        total += n as u64;
+    }
+    Ok(Ok(total))
+}
+
 fn parse<T: std::str::FromStr<Err = String>>(text: &str) -> StoreResult<T> {
     text.parse().map_err(StoreError::Data)
 }
@@ -290,21 +315,16 @@ impl PgBackend {
             let mut tx = c.transaction()?;
             tx.execute("DELETE FROM recording_chunks WHERE job=$1", &[&id])?;
             let insert = tx.prepare("INSERT INTO recording_chunks(job, k, bytes) VALUES ($1, $2, $3)")?;
-            for k in 0i32.. {
-                let n = match read_full(&mut file, &mut buf) {
-                    Ok(n) => n,
-                    Err(e) => {
-                        read_error = Some(e);
-                        return tx.rollback();
-                    }
-                };
-                if n == 0 {
-                    break;
+            match insert_chunks(&mut tx, &insert, id, &mut file, &mut buf)? {
+                Ok(n) => {
+                    total = n;
+                    tx.commit()
                 }
-                tx.execute(&insert, &[&id, &k, &&buf[..n]])?;
-                total += n as u64;
+                Err(e) => {
+                    read_error = Some(e);
+                    tx.rollback()
+                }
             }
-            tx.commit()
         })?;
         match read_error {
             Some(e) => Err(StoreError::Data(format!("reading {}: {e}", path.display()))),
