@@ -12,8 +12,10 @@ pub mod assets;
 pub mod bench;
 pub mod brain;
 pub mod eval;
+pub mod jobs;
 pub mod mission;
 pub mod record;
+pub mod store;
 pub mod train;
 pub mod world;
 

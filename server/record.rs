@@ -170,12 +170,29 @@ impl Recorder {
         let file = rerun::sink::FileSink::new(path).with_context(|| format!("creating {}", path.display()))?;
         let builder = rerun::RecordingStreamBuilder::new("mapswarm").recording_id(header.id.as_str());
         let rec = match live {
-            Some(url) => {
-                let uri: re_uri::ProxyUri = url.parse().with_context(|| format!("the live proxy URL {url}"))?;
-                builder.set_sinks((file, rerun::sink::GrpcSink::new(uri)))?
-            }
+            Some(url) => builder.set_sinks((file, rerun::sink::GrpcSink::new(proxy_uri(url)?)))?,
             None => builder.set_sinks((file,))?,
         };
+        Self::begin(rec, header, map, truth, live.is_some())
+    }
+
+    /// A recording streamed to the live proxy at `url` only: another machine's mission,
+    /// relayed from its steps in the shared store (its file is that machine's).
+    pub fn relay(url: &str, header: &MissionHeader, map: &MapImage, truth: Option<usize>) -> anyhow::Result<Self> {
+        let rec = rerun::RecordingStreamBuilder::new("mapswarm")
+            .recording_id(header.id.as_str())
+            .set_sinks((rerun::sink::GrpcSink::new(proxy_uri(url)?),))?;
+        Self::begin(rec, header, map, truth, true)
+    }
+
+    /// The recording's first messages: the layout, its name and settings, the map.
+    fn begin(
+        rec: rerun::RecordingStream,
+        header: &MissionHeader,
+        map: &MapImage,
+        truth: Option<usize>,
+        live: bool,
+    ) -> anyhow::Result<Self> {
         for msg in blueprint_messages()? {
             rec.record_msg(msg.clone());
         }
@@ -191,7 +208,7 @@ impl Recorder {
         )?;
         Ok(Self {
             rec,
-            live: live.is_some(),
+            live,
             trails: Vec::new(),
             truth,
         })
@@ -328,6 +345,10 @@ impl Recorder {
             Ok(()) => Ok(()),
         }
     }
+}
+
+fn proxy_uri(url: &str) -> anyhow::Result<re_uri::ProxyUri> {
+    url.parse().with_context(|| format!("the live proxy URL {url}"))
 }
 
 /// What a recording holds, read back with Rerun's decoder.

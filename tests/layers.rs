@@ -1,6 +1,6 @@
 //! The house's floors, read from the source: every module of `server/` imports only from
-//! floors below its own (world → brain → mission → eval, record → train → bench → api →
-//! the command line), and no two modules under one parent import each other, directly or
+//! floors below its own (world → brain → mission → eval, record → train → bench → store →
+//! jobs → api → the command line), and no two modules under one parent import each other, directly or
 //! round a longer circle. A module may use its ancestors' items (a parent's re-exports) and
 //! its own children. Paths are read as written in code (`crate::…`, `super::…`,
 //! `mapswarm::…`), comments left out.
@@ -10,13 +10,15 @@ use std::path::{Path, PathBuf};
 
 /// The library's top-level modules, lowest floor first; a module may import from its own
 /// floor's index or below. `cli` is the binary's.
-const FLOORS: [&[&str]; 8] = [
+const FLOORS: [&[&str]; 10] = [
     &["assets", "world"],
     &["brain"],
     &["mission"],
     &["eval", "record"],
     &["train"],
     &["bench"],
+    &["store"],
+    &["jobs"],
     &["api"],
     &["cli"],
 ];

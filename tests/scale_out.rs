@@ -676,3 +676,47 @@ fn sslmode_verify_full_connects_encrypted_and_require_is_refused_by_a_server_wit
     let said = refused_start(&format!("{}?sslmode=require", plain.database("plain")));
     assert!(said.to_lowercase().contains("tls") || said.to_lowercase().contains("ssl"), "{said}");
 }
+
+#[test]
+fn a_mission_a_worker_flies_is_live_on_the_api_nodes_rerun_proxy() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let pg = Postgres::start();
+    let url = pg.database("live");
+    let api_data = tempfile::tempdir().unwrap();
+    let mut args = cluster_args(&url, "100");
+    args.extend(["--workers", "0"]);
+    let api = ServeProcess::start(api_data.path(), &args);
+    let w_data = tempfile::tempdir().unwrap();
+    let _worker = Worker::start(w_data.path(), &url, "100");
+    let proxy = get_url(&api.url("/api/health"))["rerun_proxy"].as_str().unwrap().to_string();
+    let (code, m) = post_url(&api.url("/api/missions"), &json!({"robots": 80, "horizon": 1000, "index": 4}));
+    assert_eq!(code, 202, "{m}");
+    let id = m["id"].as_str().unwrap().to_string();
+
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let handle = re_async::AsyncRuntimeHandle::new_native(rt.handle().clone());
+    let rx = re_grpc_client::stream(&handle, proxy.parse().unwrap());
+    let mut summary = mapswarm::record::RrdSummary::default();
+    let started = Instant::now();
+    while summary.steps.len() < 3 || !summary.entities.contains(mapswarm::record::entity::ROBOTS) {
+        assert!(
+            started.elapsed() < Duration::from_secs(90),
+            "only {:?} from the proxy",
+            summary.steps
+        );
+        let Ok(msg) = rx.recv_timeout(Duration::from_secs(5)) else {
+            continue;
+        };
+        if let Some(re_log_channel::DataSourceMessage::LogMsg(log)) = msg.data()
+            && log.store_id().recording_id().as_str() == id
+        {
+            mapswarm::record::summarize(&mut summary, log).unwrap();
+        }
+    }
+    let mission = get_url(&api.url(&format!("/api/missions/{id}")));
+    assert_eq!(mission["status"], "running", "read while the worker flies it");
+    let (code, _) = post_url(&api.url(&format!("/api/missions/{id}/cancel")), &json!({}));
+    assert_eq!(code, 200);
+    drop(rx);
+    drop(rt);
+}

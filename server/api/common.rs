@@ -3,7 +3,6 @@
 //! async threads.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -11,28 +10,14 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::error::{ApiError, ApiResult};
-use super::jobs::{CancelReason, Job, JobKind, JobStatus, LiveJob};
 use super::state::AppState;
-use super::store::JobRow;
 use crate::brain::{LoadedModel, ModelKind};
+pub use crate::jobs::new_id;
+use crate::jobs::{CancelReason, Job, JobKind, JobStatus, LiveJob};
+use crate::store::JobRow;
 
 /// Largest seed the API takes: every seed a browser's numbers hold exactly (2^53 − 1).
 pub const MAX_SEED: u64 = (1 << 53) - 1;
-
-static COUNTER: AtomicU64 = AtomicU64::new(1);
-
-/// A fresh id: prefix, then 12 hex digits.
-pub fn new_id(prefix: &str) -> String {
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0);
-    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    format!(
-        "{prefix}-{:012x}",
-        crate::mix_seed(nanos, n ^ std::process::id() as u64) & 0xFFFF_FFFF_FFFF
-    )
-}
 
 /// Ids reach file paths: only `[a-z0-9-]` is an id at all.
 pub fn checked_id(id: &str) -> ApiResult<&str> {
@@ -72,7 +57,7 @@ pub fn find_model(s: &AppState, name: Option<&str>, field: &str) -> ApiResult<Ar
     if let (Some(n), Some(pg)) = (name, s.store.shared())
         && s.model(n).is_none()
     {
-        super::artifacts::sync_models(s, pg)?;
+        crate::jobs::sync_models(s, pg)?;
     }
     match name {
         Some(n) => s.model(n).ok_or_else(|| {
@@ -185,18 +170,6 @@ pub fn job_progress(row: &JobRow, live: Option<&LiveJob>) -> f64 {
         (Some(l), _) => l.progress(),
         _ => row.progress,
     }
-}
-
-/// Cuts a job's step log to its last whole line (a crash may have cut the last one) and
-/// returns what is left.
-pub fn whole_lines(path: &std::path::Path) -> std::io::Result<Vec<u8>> {
-    let mut text = std::fs::read(path)?;
-    let whole = text.iter().rposition(|&b| b == b'\n').map(|k| k + 1).unwrap_or(0);
-    if whole < text.len() {
-        text.truncate(whole);
-        std::fs::write(path, &text)?;
-    }
-    Ok(text)
 }
 
 /// What cancelling a job answers.

@@ -1,5 +1,5 @@
 //! `/api/datasets`: the built-in datasets and the uploaded ones (ImageFolder zips, checked
-//! whole before anything is kept — see `dataset_upload`), any of their maps as a PNG, and
+//! whole before anything is kept — see `world::upload`), any of their maps as a PNG, and
 //! deleting an uploaded one.
 
 use axum::body::Bytes;
@@ -12,11 +12,11 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::common::{checked_name, json_bytes, png};
-use super::dataset_upload::{DatasetSummary, UploadError, unpack_dataset};
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiPath, ApiQuery, content_type};
 use super::params::{DatasetName, SplitName};
 use super::state::AppState;
+use crate::world::upload::{DatasetSummary, UploadError, unpack_dataset};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -228,8 +228,8 @@ fn keep_part(s: &AppState, name: &str, k: usize, zip: &[u8]) -> ApiResult<()> {
     std::fs::write(&tmp, zip)?;
     let hash = pg.put_blob(&tmp, s.store_chunk_bytes);
     let _ = std::fs::remove_file(&tmp);
-    let part = super::store::ArtifactFile {
-        path: super::artifacts::dataset_part(k),
+    let part = crate::store::ArtifactFile {
+        path: crate::jobs::dataset_part(k),
         hash: hash?,
     };
     pg.add_files(&format!("dataset:{name}"), &[part])?;
@@ -238,7 +238,7 @@ fn keep_part(s: &AppState, name: &str, k: usize, zip: &[u8]) -> ApiResult<()> {
         .iter()
         .map(|p| format!("{}\n", p.hash))
         .collect();
-    std::fs::write(s.store.dataset_dir(name).join(super::artifacts::PARTS_STAMP), stamp)?;
+    std::fs::write(s.store.dataset_dir(name).join(crate::jobs::PARTS_STAMP), stamp)?;
     Ok(())
 }
 
@@ -257,7 +257,7 @@ fn grow_dataset(s: &AppState, name: &str, zip: &[u8]) -> ApiResult<UploadedDatas
     s.sync_dataset(name).map_err(|e| ApiError::Internal(e.into()))?;
     let part = summary["parts"].as_u64().unwrap_or(1) as usize;
     let dest = s.store.dataset_dir(name);
-    let added = super::dataset_upload::unpack_part(zip, &dest, part, &s.limits.dataset_upload)?;
+    let added = crate::world::upload::unpack_part(zip, &dest, part, &s.limits.dataset_upload)?;
     let used = s.disk_used.fetch_add(added.bytes, std::sync::atomic::Ordering::SeqCst) + added.bytes;
     if used > s.limits.disk_quota_bytes {
         s.release_disk(added.bytes);

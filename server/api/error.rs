@@ -50,7 +50,7 @@ pub enum ApiError {
     #[error("{0}")]
     InsufficientStorage(String),
     #[error("database: {0}")]
-    Database(super::store::StoreError),
+    Database(crate::store::StoreError),
     #[error("I/O: {0}")]
     Io(#[from] std::io::Error),
     #[error("a background task failed: {0}")]
@@ -59,9 +59,9 @@ pub enum ApiError {
     Internal(anyhow::Error),
 }
 
-impl From<super::store::StoreError> for ApiError {
+impl From<crate::store::StoreError> for ApiError {
     /// A database that does not answer is a 503 (retry), not the server's fault.
-    fn from(e: super::store::StoreError) -> Self {
+    fn from(e: crate::store::StoreError) -> Self {
         if e.is_unavailable() {
             ApiError::StoreUnavailable(e.to_string())
         } else {
@@ -72,7 +72,7 @@ impl From<super::store::StoreError> for ApiError {
 
 impl From<anyhow::Error> for ApiError {
     fn from(e: anyhow::Error) -> Self {
-        match e.downcast::<super::store::StoreError>() {
+        match e.downcast::<crate::store::StoreError>() {
             Ok(store) => store.into(),
             Err(e) => ApiError::Internal(e),
         }

@@ -18,12 +18,12 @@ use super::common::{
 };
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
-use super::jobs::{EvalSpec, Job, JobKind, JobStatus};
 use super::params::{ExperimentName, PolicyName, SplitName};
 use super::state::AppState;
-use super::store::JobRow;
 use crate::brain::{FusionKind, LoadedModel, ModelKind};
 use crate::eval::{EvalRequest, Experiment, Report};
+use crate::jobs::{EvalSpec, Job, JobKind, JobStatus};
+use crate::store::JobRow;
 use crate::world::Split;
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -224,7 +224,7 @@ pub fn validate_evaluation(s: &AppState, r: &EvaluationRequest) -> ApiResult<(Ev
             robots.iter().map(|&n| n as u64).sum()
         };
     let work = rows_per_map * samples as u64 * horizon as u64 * seeds.len() as u64;
-    s.limits.check_job_size("samples", work)?;
+    super::state::check_job_size(&s.limits, "samples", work)?;
     let request = EvalRequest {
         experiment,
         dataset: dataset.clone(),

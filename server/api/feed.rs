@@ -12,8 +12,8 @@ use tokio::io::AsyncBufReadExt;
 
 use super::common::job_row;
 use super::error::{ApiError, ApiResult};
-use super::jobs::{JobKind, JobStatus, LiveJob, end_event};
 use super::state::AppState;
+use crate::jobs::{JobKind, JobStatus, LiveJob, end_event};
 
 type StepLines = tokio::io::Lines<tokio::io::BufReader<tokio::fs::File>>;
 

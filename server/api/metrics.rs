@@ -13,15 +13,14 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use prometheus_client::encoding::EncodeLabelSet;
 use prometheus_client::encoding::text::encode;
-use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 
 use super::error::{ApiError, ApiResult};
-use super::jobs::JobKind;
 use super::state::AppState;
+use crate::jobs::metrics::KindLabel;
 
 /// Finished jobs the duration histogram is built from, newest first.
 const DURATIONS_KEPT: usize = 10_000;
@@ -30,32 +29,6 @@ const DURATIONS_KEPT: usize = 10_000;
 struct JobLabels {
     kind: String,
     status: String,
-}
-
-#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
-pub struct KindLabel {
-    kind: String,
-}
-
-/// What this process counts as it runs (the rest is read from the store at each scrape).
-#[derive(Default)]
-pub struct ProcessMetrics {
-    store_errors: Counter,
-    robot_steps: Family<KindLabel, Counter>,
-}
-
-impl ProcessMetrics {
-    pub fn store_error(&self) {
-        self.store_errors.inc();
-    }
-
-    pub fn robot_steps(&self, kind: JobKind, steps: u64) {
-        self.robot_steps
-            .get_or_create(&KindLabel {
-                kind: kind.as_str().into(),
-            })
-            .inc_by(steps);
-    }
 }
 
 pub fn router() -> Router<AppState> {

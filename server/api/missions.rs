@@ -23,13 +23,13 @@ use super::common::{
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::feed::job_events;
-use super::jobs::{Job, JobKind, JobStatus, MissionSpec};
 use super::params::{PolicyName, SplitName};
 use super::state::AppState;
-use super::store::JobRow;
-use super::workers::mission_map;
 use crate::brain::{LoadedModel, ModelKind};
+use crate::jobs::mission_map;
+use crate::jobs::{Job, JobKind, JobStatus, MissionSpec};
 use crate::mission::{Comm, MissionSettings, Policy, Removal};
+use crate::store::JobRow;
 use crate::world::Split;
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -174,7 +174,7 @@ pub fn validate_mission(s: &AppState, r: &MissionRequest) -> ApiResult<(MissionS
     let team = &model.card.team;
     let robots = in_range("robots", r.robots, team.robots, 1, 1000)?;
     let horizon = in_range("horizon", r.horizon, team.horizon, 1, 1000)?;
-    s.limits.check_job_size("horizon", (robots * horizon) as u64)?;
+    super::state::check_job_size(&s.limits, "horizon", (robots * horizon) as u64)?;
     let delta = in_range("delta", r.delta, team.delta, 1, team.delta.max(1))?;
     let range = positive("range", r.range, team.range)?;
     let speed = positive("speed", r.speed, team.speed)?;
@@ -323,7 +323,7 @@ pub async fn mission_map_png(State(s): State<AppState>, ApiPath(id): ApiPath<Str
     s.blocking(move |s| {
         let row = job_row(s, &id, JobKind::Mission)?;
         let spec: MissionSpec = serde_json::from_value(row.request).map_err(anyhow::Error::from)?;
-        let (map, _) = mission_map(s, &spec).map_err(|e| ApiError::NotFound(format!("{e:#}")))?;
+        let (map, _) = mission_map(&s.engine, &spec).map_err(|e| ApiError::NotFound(format!("{e:#}")))?;
         Ok(png(map.to_png()))
     })
     .await

@@ -1,23 +1,19 @@
 //! The service: an axum router over the REST API (`/api`), one module per resource (its
 //! types, validation, handlers and `router()`), merged here with the OpenAPI document that
-//! the same handler annotations produce; the embedded dashboard (`/`); jobs on two bounded
-//! pools of worker threads (`workers`); Server-Sent Events of a mission's steps; Rerun
-//! recordings and a SQLite store. [`app`]`(state)` is a plain router, so tests drive it
-//! in-process (`oneshot`) or over a real `TcpListener`.
+//! the same handler annotations produce; the embedded dashboard (`/`); Server-Sent Events
+//! of a job's lines (`feed`); Rerun's viewer and the live proxy's readers. Jobs are the
+//! engine's (`crate::jobs`), rows the store's (`crate::store`). [`app`]`(state)` is a plain
+//! router, so tests drive it in-process (`oneshot`) or over a real `TcpListener`.
 //!
 //! The API never runs models, SQLite or large serialisation on the async threads.
 
-mod artifacts;
-mod cluster;
 mod common;
-mod dataset_upload;
 mod datasets;
 mod error;
 mod evaluations;
 mod extract;
 mod feed;
 mod health;
-mod jobs;
 mod listener;
 mod live;
 mod maps;
@@ -31,22 +27,18 @@ mod reports;
 mod security;
 mod sessions;
 mod state;
-mod store;
-mod training_runs;
 mod trainings;
 mod viewer;
-mod workers;
 
-pub use dataset_upload::{DatasetSummary, UploadError, UploadLimits, unpack_dataset};
+pub use crate::jobs::{CancelReason, EvalSpec, JobKind, JobStatus, Limits, MissionOutcome, MissionSpec, TrainingSpec};
+pub use crate::store::{DatabaseUrl, JobRow, Store};
+pub use crate::world::upload::{DatasetSummary, UploadError, UploadLimits, unpack_dataset};
 pub use error::{ApiError, ErrorBody};
 pub use extract::MAX_BODY_BYTES;
-pub use jobs::{CancelReason, EvalSpec, JobKind, JobStatus, MissionOutcome, MissionSpec, TrainingSpec};
 pub use listener::ConnectionLimits;
 pub use live::LiveOptions;
 pub use maps::MAX_MAP_SIDE;
-pub use state::{AppState, Limits, Security, StateOptions};
-pub use store::{DatabaseUrl, JobRow, Store};
-pub use workers::start;
+pub use state::{AppState, Security, StateOptions, start};
 
 use std::sync::Arc;
 use std::time::Duration;

@@ -11,7 +11,7 @@ use utoipa_axum::routes;
 use super::common::json_bytes;
 use super::error::{ApiResult, ErrorBody};
 use super::state::AppState;
-use super::store::WorkerRow;
+use crate::store::WorkerRow;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(list_workers))

@@ -21,10 +21,10 @@ use super::common::{
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::feed::job_events;
-use super::jobs::{Job, JobKind, JobStatus, TrainingSpec};
 use super::state::AppState;
-use super::store::JobRow;
 use crate::brain::FusionKind;
+use crate::jobs::{Job, JobKind, JobStatus, TrainingSpec};
+use crate::store::JobRow;
 use crate::train::{TrainingConfig, TrainingSettings};
 use crate::world::{DatasetSpec, Split};
 
@@ -150,7 +150,7 @@ pub fn validate_training(s: &AppState, r: &TrainingRequest, id: &str) -> ApiResu
     } else {
         epochs as u64 * maps as u64 * widest * horizon as u64
     };
-    s.limits.check_job_size("epochs", robot_steps)?;
+    super::state::check_job_size(&s.limits, "epochs", robot_steps)?;
     let name = match &r.name {
         Some(n) => checked_name("name", n)?.to_string(),
         None => format!("{dataset}-{id}"),

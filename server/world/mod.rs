@@ -12,6 +12,7 @@ mod graph;
 mod image;
 mod mnist;
 mod robots;
+pub mod upload;
 
 pub use campus::{CAMPUS_HEIGHT, CAMPUS_WIDTH, CampusDataset, Season, cloud_cover, render_campus};
 pub use dataset::{Dataset, DatasetSpec, Sample, Split, WorldError, load_maps_with, open_dataset};

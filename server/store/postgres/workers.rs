@@ -2,7 +2,7 @@
 //! runs, and removes its entry when it stops.
 
 use super::{DB_NOW, PgBackend};
-use crate::api::store::StoreResult;
+use crate::store::StoreResult;
 
 /// A process claiming jobs, as the registry knows it.
 #[derive(Clone, Debug, serde::Serialize, utoipa::ToSchema)]

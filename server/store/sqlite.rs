@@ -10,7 +10,7 @@ use std::sync::Mutex;
 use rusqlite::{Connection, OptionalExtension, params};
 
 use super::{Backend, JobRow, StoreResult, now};
-use crate::api::jobs::{INTERRUPTED, JobKind, JobStatus};
+use crate::store::{INTERRUPTED, JobKind, JobStatus};
 
 pub struct SqliteBackend {
     conn: Mutex<Connection>,
@@ -43,8 +43,8 @@ fn row_to_job(r: &rusqlite::Row) -> rusqlite::Result<JobRow> {
 /// k − 1 to k. A database's version is its `PRAGMA user_version`; each migration runs in
 /// one transaction with the version bump, so a crash leaves the old version or the new.
 const MIGRATIONS: &[(&str, &str)] = &[
-    ("jobs, maps, settings", include_str!("../migrations/0001_jobs_maps_settings.sql")),
-    ("datasets", include_str!("../migrations/0002_datasets.sql")),
+    ("jobs, maps, settings", include_str!("migrations/0001_jobs_maps_settings.sql")),
+    ("datasets", include_str!("migrations/0002_datasets.sql")),
 ];
 
 /// Applies the migrations a database has not had; refuses one newer than this binary.

@@ -22,16 +22,13 @@ pub use shards::ShardRow;
 pub use workers::WorkerRow;
 
 use super::{Backend, JobRow, StoreError, StoreResult, now};
-use crate::api::jobs::{JobKind, JobStatus};
+use crate::store::{JobKind, JobStatus};
 
 const MIGRATIONS: &[(&str, &str)] = &[
-    ("shared store", include_str!("../../migrations/postgres/0001_shared_store.sql")),
-    ("workers", include_str!("../../migrations/postgres/0002_workers.sql")),
-    (
-        "recording chunks",
-        include_str!("../../migrations/postgres/0003_recording_chunks.sql"),
-    ),
-    ("artifacts", include_str!("../../migrations/postgres/0004_artifacts.sql")),
+    ("shared store", include_str!("../migrations/postgres/0001_shared_store.sql")),
+    ("workers", include_str!("../migrations/postgres/0002_workers.sql")),
+    ("recording chunks", include_str!("../migrations/postgres/0003_recording_chunks.sql")),
+    ("artifacts", include_str!("../migrations/postgres/0004_artifacts.sql")),
 ];
 
 /// Connections one process keeps open.
@@ -291,6 +288,17 @@ impl PgBackend {
             )
         })?;
         Ok(())
+    }
+
+    /// The missions running now, with their requests and lease owners.
+    pub fn running_missions(&self) -> StoreResult<Vec<(String, serde_json::Value, Option<String>)>> {
+        let rows = self.with(|c| {
+            c.query(
+                "SELECT id, request, lease_owner FROM jobs WHERE kind='mission' AND status='running' ORDER BY created",
+                &[],
+            )
+        })?;
+        Ok(rows.into_iter().map(|r| (r.get(0), json(r.get(1)), r.get(2))).collect())
     }
 
     /// A mission's step lines from step `from` on, at most `limit`, in order.

@@ -9,7 +9,7 @@ use std::path::Path;
 use sha2::{Digest, Sha256};
 
 use super::{PgBackend, insert_chunks, read_full};
-use crate::api::store::{StoreError, StoreResult, now};
+use crate::store::{StoreError, StoreResult, now};
 
 /// A file of an owner: its path inside the owner (`checkpoint/model.bpk`) and its blob.
 #[derive(Clone, Debug, PartialEq, Eq)]

@@ -1,5 +1,5 @@
-//! The worker pool: plain threads (models never run on the async runtime), one set each for
-//! missions, evaluations and trainings (`training_runs.rs`), each taking from its own
+//! The worker pools of one machine: plain threads (models never run on the async runtime),
+//! one set each for missions, evaluations and trainings (`training.rs`), each taking from its own
 //! bounded queue so that a long evaluation or training never holds up a mission. A mission is the one mission loop
 //! ([`crate::mission::run_one`]) with two consumers on its step stream: the step file
 //! (which live event streams and replays both read) and the Rerun recorder. Also here:
@@ -13,22 +13,22 @@ use std::time::Duration;
 
 use anyhow::Context;
 
-use super::jobs::{CancelReason, EvalSpec, INTERRUPTED, Job, JobKind, JobStatus, LiveJob, MissionOutcome, MissionSpec, end_event};
-use super::state::{AppState, StateOptions};
+use super::mission::{fly_mission, mission_header, mission_map};
+use super::{CancelReason, EvalSpec, INTERRUPTED, Job, JobKind, JobStatus, LiveJob, MissionSpec, end_event};
+use super::{Engine, EngineInner, EngineOptions, QueueReceivers};
 use crate::brain::LoadedModel;
 use crate::eval::{EvalControl, run_eval};
-use crate::mission::{Step, run_one};
-use crate::record::{MissionHeader, Recorder};
-use crate::world::MapImage;
+use crate::mission::Step;
+use crate::record::Recorder;
 
 /// How long shutdown waits for running jobs to reach their next step.
 const SHUTDOWN_JOIN: Duration = Duration::from_secs(6);
 
-/// A server's state with its workers running and what a crash left behind repaired.
-pub fn start(opts: &StateOptions) -> anyhow::Result<AppState> {
-    let (state, receivers) = AppState::new(opts)?;
+/// Starts the engine's threads — claiming ones on a shared store, else a pool per kind —
+/// after repairing what a crash left behind.
+pub fn start(state: &Engine, opts: &EngineOptions, receivers: QueueReceivers) -> anyhow::Result<()> {
     for id in state.store.take_interrupted_missions() {
-        repair_interrupted_mission(&state, &id);
+        repair_interrupted_mission(state, &id);
     }
     // With a shared store every job is claimed from it (`cluster`), by `--workers` threads
     // (none at `--workers 0`); on one machine each kind has its own pool.
@@ -40,9 +40,12 @@ pub fn start(opts: &StateOptions) -> anyhow::Result<AppState> {
         ("evaluation", local(state.evaluations.workers), receivers.evaluations),
         ("training", local(state.trainings.workers), receivers.trainings),
     ];
-    let mut handles = super::cluster::spawn(&state, claiming)?;
+    let mut handles = super::cluster::spawn(state, claiming)?;
     if shared {
-        handles.push(super::artifacts::spawn_catalogue(&state)?);
+        handles.push(super::artifacts::spawn_catalogue(state)?);
+        if let Some(url) = state.live_url.clone() {
+            handles.push(super::relay::spawn_relay(state, url)?);
+        }
     }
     for (name, count, rx) in pools {
         let rx = Arc::new(Mutex::new(rx));
@@ -57,12 +60,12 @@ pub fn start(opts: &StateOptions) -> anyhow::Result<AppState> {
     }
     *state.workers.lock().unwrap_or_else(|p| p.into_inner()) = handles;
     if !shared {
-        super::training_runs::resume_interrupted(&state);
+        super::training::resume_interrupted(state);
     }
-    Ok(state)
+    Ok(())
 }
 
-fn worker(state: AppState, rx: Arc<Mutex<Receiver<Job>>>) {
+fn worker(state: Engine, rx: Arc<Mutex<Receiver<Job>>>) {
     while !state.is_stopping() {
         let job = rx
             .lock()
@@ -86,7 +89,7 @@ fn worker(state: AppState, rx: Arc<Mutex<Receiver<Job>>>) {
 }
 
 /// Ends a job: its row, its live event streams, and its live state (dropped).
-fn finish_job(state: &AppState, id: &str, live: &LiveJob, status: JobStatus, result: Option<&serde_json::Value>, error: Option<&str>) {
+fn finish_job(state: &EngineInner, id: &str, live: &LiveJob, status: JobStatus, result: Option<&serde_json::Value>, error: Option<&str>) {
     if let Err(e) = state.store.finish(id, status, result, error, live.steps()) {
         tracing::error!(job = id, "could not store the job's end: {e}");
     }
@@ -96,7 +99,7 @@ fn finish_job(state: &AppState, id: &str, live: &LiveJob, status: JobStatus, res
     crate::release_freed_memory();
 }
 
-fn run_job(state: &AppState, job: Job) {
+fn run_job(state: &EngineInner, job: Job) {
     let id = job.id().to_string();
     let live = state.live_job(&id).unwrap_or_default();
     if live.cancelled() {
@@ -116,7 +119,7 @@ fn run_job(state: &AppState, job: Job) {
             central,
             ..
         } => run_evaluation(state, spec, model, compare, central.as_deref(), &live),
-        Job::Training { spec, .. } => super::training_runs::run_training(state, &id, spec, &live),
+        Job::Training { spec, .. } => super::training::run_training(state, &id, spec, &live),
     };
     let reason = live.cancel_reason();
     match outcome {
@@ -140,28 +143,15 @@ fn run_job(state: &AppState, job: Job) {
     }
 }
 
-/// The map a mission flies over, at the model's map size, and its truth if known.
-pub fn mission_map(state: &AppState, spec: &MissionSpec) -> anyhow::Result<(MapImage, Option<usize>)> {
-    let [w, h] = spec.map_size;
-    if let Some(map_id) = &spec.map_id {
-        let bytes = state.store.map_png(map_id).context("reading the uploaded map")?;
-        let channels = state
-            .models()
-            .get(&spec.model)
-            .and_then(|m| m.card.brain.as_ref().map(|b| b.channels))
-            .unwrap_or(3);
-        let img = MapImage::decode(&bytes, channels)?;
-        Ok((img.resized(w, h), None))
-    } else {
-        let ds = state.dataset(&spec.dataset, spec.split)?;
-        let sample = ds.get(spec.index.unwrap_or(0))?;
-        Ok((sample.image, Some(sample.label)))
-    }
-}
-
 /// A mission of this node's queue: its steps to the step file, its files counted against
 /// the disk quota.
-fn run_mission(state: &AppState, id: &str, spec: &MissionSpec, model: &LoadedModel, live: &LiveJob) -> anyhow::Result<serde_json::Value> {
+fn run_mission(
+    state: &EngineInner,
+    id: &str,
+    spec: &MissionSpec,
+    model: &LoadedModel,
+    live: &LiveJob,
+) -> anyhow::Result<serde_json::Value> {
     let mut steps_file = std::io::BufWriter::new(std::fs::File::create(state.store.steps_path(id))?);
     let mut to_file = |_: &Step, json: &str| -> anyhow::Result<()> {
         writeln!(steps_file, "{json}")?;
@@ -172,80 +162,8 @@ fn run_mission(state: &AppState, id: &str, spec: &MissionSpec, model: &LoadedMod
     outcome
 }
 
-/// Where a mission's step lines go (the step file, or the shared store's rows).
-pub type StepSink<'a> = dyn FnMut(&Step, &str) -> anyhow::Result<()> + 'a;
-
-/// The one mission loop with its two consumers: each step's JSON line to `sink` (a step is
-/// counted once it is there: the event streams read it from there) and the recording
-/// (`recordings/<id>.rrd`, streamed live to `proxy` too).
-pub fn fly_mission(
-    state: &AppState,
-    id: &str,
-    spec: &MissionSpec,
-    model: &LoadedModel,
-    live: &LiveJob,
-    proxy: Option<&str>,
-    sink: &mut StepSink,
-) -> anyhow::Result<serde_json::Value> {
-    let brain = model.host().context("not a team model")?;
-    let grid = model.card.brain.as_ref().context("team model card")?.goal_grid;
-    let (map, truth) = mission_map(state, spec)?;
-    let mut recorder = Recorder::create(&state.store.recording_path(id), &mission_header(id, spec), &map, truth, proxy)?;
-    let horizon = spec.settings.horizon.max(1);
-    let mut io_error: Option<anyhow::Error> = None;
-    let result = run_one(
-        brain,
-        grid,
-        &map,
-        truth,
-        spec.map_key(),
-        &spec.settings,
-        &state.device,
-        &mut |step| {
-            let written = serde_json::to_string(step)
-                .map_err(anyhow::Error::from)
-                .and_then(|json| sink(step, &json))
-                .and_then(|_| recorder.step(step));
-            state.metrics.robot_steps(JobKind::Mission, spec.settings.robots as u64);
-            match written {
-                Ok(()) => live.step_written(),
-                Err(e) => {
-                    io_error.get_or_insert(e);
-                }
-            }
-            live.set_progress((step.t + 1) as f64 / horizon as f64);
-            !live.cancelled() && io_error.is_none()
-        },
-    );
-    recorder.finish()?;
-    if let Some(e) = io_error {
-        return Err(e.context("writing the mission's recording"));
-    }
-    let name = |k: usize| spec.class_names.get(k).cloned().unwrap_or_else(|| k.to_string());
-    let outcome = MissionOutcome {
-        prediction_name: name(result.prediction),
-        truth_name: truth.map(name),
-        result,
-    };
-    Ok(serde_json::to_value(&outcome)?)
-}
-
-/// What a mission's recording says about it.
-pub fn mission_header(id: &str, spec: &MissionSpec) -> MissionHeader {
-    let map = match (&spec.map_id, spec.index) {
-        (Some(map_id), _) => format!("uploaded map {map_id}"),
-        (None, index) => format!("{} {} #{}", spec.dataset, spec.split, index.unwrap_or(0)),
-    };
-    MissionHeader {
-        id: id.to_string(),
-        model: spec.model.clone(),
-        map,
-        settings: spec.settings.clone(),
-    }
-}
-
 fn run_evaluation(
-    state: &AppState,
+    state: &EngineInner,
     spec: &EvalSpec,
     model: &LoadedModel,
     compare: &[Arc<LoadedModel>],
@@ -271,7 +189,7 @@ fn file_len(path: &std::path::Path) -> u64 {
 
 /// Counts a finished mission's files against the disk quota, then evicts the oldest
 /// finished missions' recordings and step logs (never this one's) until it is met.
-fn account_files(state: &AppState, id: &str) {
+fn account_files(state: &EngineInner, id: &str) {
     let bytes = file_len(&state.store.recording_path(id)) + file_len(&state.store.steps_path(id));
     let used = state.disk_used.fetch_add(bytes, Ordering::SeqCst) + bytes;
     if used <= state.limits.disk_quota_bytes {
@@ -305,7 +223,7 @@ const REPAIR_MAX_BYTES: u64 = 256 << 20;
 /// step count to the lines left, and rebuilds its recording from them, so it is a valid
 /// `.rrd` with the same steps as the replay. If that cannot be done, the recording is
 /// removed (the API answers 410) rather than served truncated.
-fn repair_interrupted_mission(state: &AppState, id: &str) {
+fn repair_interrupted_mission(state: &EngineInner, id: &str) {
     let recording = state.store.recording_path(id);
     match rebuild_from_steps(state, id) {
         Ok(steps) => {
@@ -320,10 +238,10 @@ fn repair_interrupted_mission(state: &AppState, id: &str) {
     }
 }
 
-fn rebuild_from_steps(state: &AppState, id: &str) -> anyhow::Result<usize> {
+fn rebuild_from_steps(state: &EngineInner, id: &str) -> anyhow::Result<usize> {
     let steps_path = state.store.steps_path(id);
     anyhow::ensure!(file_len(&steps_path) <= REPAIR_MAX_BYTES, "its step log is too large to replay");
-    let text = super::common::whole_lines(&steps_path).context("no step log")?;
+    let text = super::whole_lines(&steps_path).context("no step log")?;
     let steps: Vec<Step> = text
         .split(|&b| b == b'\n')
         .filter(|l| !l.is_empty())
@@ -341,7 +259,7 @@ fn rebuild_from_steps(state: &AppState, id: &str) -> anyhow::Result<usize> {
     Ok(steps.len())
 }
 
-impl AppState {
+impl EngineInner {
     /// Stops taking jobs, asks running ones to stop at their next step (their recordings
     /// are finished), waits a few seconds for the workers, then ends every job still
     /// queued — so every event stream ends — and marks whatever did not finish interrupted.
@@ -371,9 +289,6 @@ impl AppState {
         }
         if let Err(e) = self.store.interrupt_unfinished() {
             tracing::warn!("could not mark unfinished jobs: {e}");
-        }
-        if let Some(mut proxy) = self.live_proxy.lock().unwrap_or_else(|p| p.into_inner()).take() {
-            proxy.stop();
         }
     }
 }

@@ -1,8 +1,26 @@
-//! What a job is, as data: its kind (mission, evaluation, training), its status, why it was stopped, the validated specs
-//! stored in the `request` column, and the live view of a job while it is queued or
-//! running. The workers that run jobs are in `workers.rs`; the store keeps the rows.
+//! The job engine, below the HTTP API and above the store: what a job is, as data (the
+//! validated specs stored in the `request` column, why one was stopped, the live view of
+//! one queued or running), the engine's state (`engine`), the pools of one machine
+//! (`pools`), the claims of a deployment past one (`cluster`), trainings (`training`),
+//! artifacts in the shared store (`artifacts`), the live relay (`relay`) and what the
+//! process counts (`metrics`). Its kind and status are the store's (`store::job`).
 
-use std::str::FromStr;
+mod artifacts;
+mod cluster;
+mod engine;
+pub mod metrics;
+mod mission;
+mod pools;
+mod relay;
+mod training;
+
+pub use crate::store::{INTERRUPTED, JobKind, JobStatus};
+pub use artifacts::{PARTS_STAMP, dataset_part, sync_models};
+pub use engine::{Engine, EngineInner, EngineOptions, JobQueue, Limits, QueueReceivers, load_models};
+pub use mission::{StepSink, fly_mission, mission_header, mission_map};
+pub use pools::start;
+pub use training::{LineSink, OnCheckpoint};
+
 use std::sync::Arc;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, AtomicUsize, Ordering};
@@ -13,93 +31,6 @@ use crate::brain::LoadedModel;
 use crate::eval::EvalRequest;
 use crate::mission::MissionSettings;
 use crate::world::Split;
-
-/// The kinds of job, each with its own queue and workers so none waits for another.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum JobKind {
-    Mission,
-    Evaluation,
-    Training,
-}
-
-impl JobKind {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            JobKind::Mission => "mission",
-            JobKind::Evaluation => "evaluation",
-            JobKind::Training => "training",
-        }
-    }
-    /// The API collection of this kind's jobs (`/api/<collection>/<id>`).
-    pub fn collection(self) -> &'static str {
-        match self {
-            JobKind::Mission => "missions",
-            JobKind::Evaluation => "evaluations",
-            JobKind::Training => "trainings",
-        }
-    }
-    /// The id prefix of this kind's jobs.
-    pub fn id_prefix(self) -> &'static str {
-        match self {
-            JobKind::Mission => "m",
-            JobKind::Evaluation => "e",
-            JobKind::Training => "t",
-        }
-    }
-}
-
-impl FromStr for JobKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "mission" => Ok(JobKind::Mission),
-            "evaluation" => Ok(JobKind::Evaluation),
-            "training" => Ok(JobKind::Training),
-            other => Err(format!("unknown job kind '{other}'")),
-        }
-    }
-}
-
-/// Where a job is in its life: queued → running → done, failed or cancelled.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum JobStatus {
-    Queued,
-    Running,
-    Done,
-    Failed,
-    Cancelled,
-}
-
-impl JobStatus {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            JobStatus::Queued => "queued",
-            JobStatus::Running => "running",
-            JobStatus::Done => "done",
-            JobStatus::Failed => "failed",
-            JobStatus::Cancelled => "cancelled",
-        }
-    }
-    pub fn is_finished(self) -> bool {
-        !matches!(self, JobStatus::Queued | JobStatus::Running)
-    }
-}
-
-impl FromStr for JobStatus {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Ok(match s {
-            "queued" => JobStatus::Queued,
-            "running" => JobStatus::Running,
-            "done" => JobStatus::Done,
-            "failed" => JobStatus::Failed,
-            "cancelled" => JobStatus::Cancelled,
-            other => return Err(format!("unknown job status '{other}'")),
-        })
-    }
-}
 
 /// Why a job was asked to stop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -130,9 +61,6 @@ impl CancelReason {
         }
     }
 }
-
-/// The error of a job that the server stopped (or lost, after a crash) before it finished.
-pub const INTERRUPTED: &str = "interrupted";
 
 /// A validated mission, as stored in the `request` column.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -321,5 +249,44 @@ impl LiveJob {
 impl Default for LiveJob {
     fn default() -> Self {
         Self::new()
+    }
+}
+
+static COUNTER: AtomicU64 = AtomicU64::new(1);
+
+/// A fresh id: prefix, then 12 hex digits.
+pub fn new_id(prefix: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    format!(
+        "{prefix}-{:012x}",
+        crate::mix_seed(nanos, n ^ std::process::id() as u64) & 0xFFFF_FFFF_FFFF
+    )
+}
+
+/// Cuts a job's step log to its last whole line (a crash may have cut the last one) and
+/// returns what is left.
+pub fn whole_lines(path: &std::path::Path) -> std::io::Result<Vec<u8>> {
+    let mut text = std::fs::read(path)?;
+    let whole = text.iter().rposition(|&b| b == b'\n').map(|k| k + 1).unwrap_or(0);
+    if whole < text.len() {
+        text.truncate(whole);
+        std::fs::write(path, &text)?;
+    }
+    Ok(text)
+}
+
+/// This machine's name (`gethostname`), for the registry and the lease owners.
+pub fn host_name() -> String {
+    let mut buf = [0u8; 256];
+    // SAFETY: the buffer is writable for its length; gethostname NUL-terminates within it.
+    let ok = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) } == 0;
+    let end = buf.iter().position(|&b| b == 0).unwrap_or(0);
+    match std::str::from_utf8(&buf[..end]) {
+        Ok(name) if ok && !name.is_empty() => name.to_string(),
+        _ => "host".into(),
     }
 }

@@ -9,9 +9,9 @@ use std::sync::Mutex;
 
 use anyhow::Context;
 
-use super::state::AppState;
-use super::store::{ArtifactFile, PgBackend};
+use super::{Engine, EngineInner};
 use crate::brain::load_model;
+use crate::store::{ArtifactFile, PgBackend};
 
 /// Blobs fetched from the shared store, under a byte budget.
 pub struct ArtifactCache {
@@ -124,14 +124,14 @@ pub fn publish_dir(pg: &PgBackend, dir: &Path, skip: &[&str], chunk_bytes: usize
 
 /// Enters a model folder in the shared store (its files but any checkpoint); false when
 /// the store has a model of that name already.
-pub fn publish_model(state: &AppState, pg: &PgBackend, name: &str, dir: &Path) -> anyhow::Result<bool> {
+pub fn publish_model(state: &EngineInner, pg: &PgBackend, name: &str, dir: &Path) -> anyhow::Result<bool> {
     let card: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("config.json"))?)?;
     let files = publish_dir(pg, dir, &["checkpoint"], state.store_chunk_bytes)?;
-    Ok(pg.add_model(name, &card, &super::cluster::host_name(), &files)?)
+    Ok(pg.add_model(name, &card, &super::host_name(), &files)?)
 }
 
 /// Enters every model this node holds that the store lacks.
-pub fn publish_models(state: &AppState, pg: &PgBackend) -> anyhow::Result<usize> {
+pub fn publish_models(state: &EngineInner, pg: &PgBackend) -> anyhow::Result<usize> {
     let stored: std::collections::HashSet<String> = pg.stored_models()?.into_iter().map(|m| m.name).collect();
     let mut added = 0;
     for (name, model) in state.models() {
@@ -143,7 +143,7 @@ pub fn publish_models(state: &AppState, pg: &PgBackend) -> anyhow::Result<usize>
 }
 
 /// Loads every model of the store this node lacks (fetched into `cache/models/NAME`).
-pub fn sync_models(state: &AppState, pg: &PgBackend) -> anyhow::Result<usize> {
+pub fn sync_models(state: &EngineInner, pg: &PgBackend) -> anyhow::Result<usize> {
     let mut loaded = 0;
     for stored in pg.stored_models()? {
         if state.model(&stored.name).is_some() {
@@ -168,7 +168,7 @@ pub fn dataset_part(k: usize) -> String {
 
 /// Makes `dest` hold the uploaded dataset `name` as the store has it (every part, unpacked
 /// in order), unless it does already: whether it changed.
-pub fn sync_dataset(state: &AppState, pg: &PgBackend, name: &str, dest: &Path) -> anyhow::Result<bool> {
+pub fn sync_dataset(state: &EngineInner, pg: &PgBackend, name: &str, dest: &Path) -> anyhow::Result<bool> {
     let parts = pg.files(&format!("dataset:{name}"))?;
     anyhow::ensure!(!parts.is_empty(), "the store has no files of dataset '{name}'");
     let stamp: String = parts.iter().map(|p| format!("{}\n", p.hash)).collect();
@@ -182,7 +182,7 @@ pub fn sync_dataset(state: &AppState, pg: &PgBackend, name: &str, dest: &Path) -
     let _ = std::fs::remove_dir_all(dest);
     for (k, part) in parts.iter().enumerate() {
         let bytes = std::fs::read(zips.join(&part.path))?;
-        super::dataset_upload::unpack_part(&bytes, dest, k, &state.limits.dataset_upload)
+        crate::world::upload::unpack_part(&bytes, dest, k, &state.limits.dataset_upload)
             .with_context(|| format!("unpacking part {k} of dataset '{name}'"))?;
     }
     let _ = std::fs::remove_dir_all(&zips);
@@ -198,7 +198,7 @@ const CATALOGUE_EVERY: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// Publishes this node's models, then keeps its table holding every model of the store,
 /// until the node stops.
-pub fn spawn_catalogue(state: &AppState) -> std::io::Result<std::thread::JoinHandle<()>> {
+pub fn spawn_catalogue(state: &Engine) -> std::io::Result<std::thread::JoinHandle<()>> {
     let state = state.clone();
     std::thread::Builder::new().name("mapswarm-catalogue".into()).spawn(move || {
         let pg = state.store.shared().expect("a catalogue needs a shared store");

@@ -12,10 +12,10 @@ use serde_json::json;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use super::jobs::{CancelReason, Job, LiveJob, TrainingSpec};
-use super::state::AppState;
-use super::store::{Claimed, PgBackend};
+use super::EngineInner;
+use super::{CancelReason, Job, LiveJob, TrainingSpec};
 use crate::brain::{ModelCard, load_model, save_card};
+use crate::store::{Claimed, PgBackend};
 use crate::train::{EpochStats, TrainOptions, TrainProgress, train};
 
 /// Progress lines an epoch writes at most, besides its own line.
@@ -80,7 +80,7 @@ impl TrainProgress for JobProgress<'_> {
     }
 }
 
-fn train_options(state: &AppState, id: &str, spec: &TrainingSpec) -> anyhow::Result<TrainOptions> {
+fn train_options(state: &EngineInner, id: &str, spec: &TrainingSpec) -> anyhow::Result<TrainOptions> {
     let out = state.store.training_dir(id);
     state.sync_dataset(&spec.dataset)?;
     Ok(TrainOptions {
@@ -99,9 +99,9 @@ fn train_options(state: &AppState, id: &str, spec: &TrainingSpec) -> anyhow::Res
 
 /// A training of this node's queue: progress lines appended to its step file, resumed from
 /// the checkpoint in its training folder.
-pub fn run_training(state: &AppState, id: &str, spec: &TrainingSpec, live: &LiveJob) -> anyhow::Result<serde_json::Value> {
+pub fn run_training(state: &EngineInner, id: &str, spec: &TrainingSpec, live: &LiveJob) -> anyhow::Result<serde_json::Value> {
     let steps_path = state.store.steps_path(id);
-    let done = match super::common::whole_lines(&steps_path) {
+    let done = match super::whole_lines(&steps_path) {
         Ok(text) => text.iter().filter(|&&b| b == b'\n').count(),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
         Err(e) => return Err(e.into()),
@@ -119,7 +119,7 @@ pub fn run_training(state: &AppState, id: &str, spec: &TrainingSpec, live: &Live
 /// The one training run of both engines: `train` on the job's settings into its training
 /// folder, `lines` progress lines already written.
 pub fn train_with<'a>(
-    state: &AppState,
+    state: &EngineInner,
     id: &str,
     spec: &TrainingSpec,
     live: &'a LiveJob,
@@ -150,7 +150,7 @@ pub fn train_with<'a>(
 /// each epoch's checkpoint put back in the store, so that a worker lost at any point
 /// costs at most one epoch.
 pub fn train_claimed(
-    state: &AppState,
+    state: &EngineInner,
     pg: &PgBackend,
     claimed: &Claimed,
     live: &LiveJob,
@@ -189,7 +189,7 @@ pub fn train_claimed(
 
 /// Moves the finished model to `models/<name>/` (without its checkpoint), writes its
 /// validation report, and serves it.
-pub fn install_model(state: &AppState, id: &str, spec: &TrainingSpec, mut card: ModelCard) -> anyhow::Result<serde_json::Value> {
+pub fn install_model(state: &EngineInner, id: &str, spec: &TrainingSpec, mut card: ModelCard) -> anyhow::Result<serde_json::Value> {
     let out = state.store.training_dir(id);
     let dest = state.store.trained_models_dir().join(&spec.name);
     anyhow::ensure!(
@@ -234,7 +234,7 @@ pub fn install_model(state: &AppState, id: &str, spec: &TrainingSpec, mut card: 
 }
 
 /// Queues again the trainings the last process stopped, to resume from their checkpoints.
-pub fn resume_interrupted(state: &AppState) {
+pub fn resume_interrupted(state: &EngineInner) {
     let rows = match state.store.requeue_interrupted_trainings() {
         Ok(rows) => rows,
         Err(e) => {
@@ -248,7 +248,7 @@ pub fn resume_interrupted(state: &AppState) {
             Err(e) => {
                 let _ = state.store.finish(
                     &row.id,
-                    super::jobs::JobStatus::Failed,
+                    super::JobStatus::Failed,
                     None,
                     Some(&format!("unreadable request: {e}")),
                     0,
@@ -265,7 +265,7 @@ pub fn resume_interrupted(state: &AppState) {
             state.remove_live(&row.id);
             let _ = state
                 .store
-                .finish(&row.id, super::jobs::JobStatus::Failed, None, Some(super::jobs::INTERRUPTED), 0);
+                .finish(&row.id, super::JobStatus::Failed, None, Some(super::INTERRUPTED), 0);
         } else {
             tracing::info!(
                 training = row.id,

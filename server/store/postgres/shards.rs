@@ -2,8 +2,8 @@
 //! evaluation, claimed under leases like missions, and summed by the one that ends last.
 
 use super::{DB_NOW, PgBackend, json};
-use crate::api::jobs::JobStatus;
-use crate::api::store::{StoreResult, now};
+use crate::store::JobStatus;
+use crate::store::{StoreResult, now};
 
 /// Splits an evaluation (id, request) into its shards' specs, or says why it cannot run.
 pub type PlanShards<'a> = dyn FnMut(&str, &serde_json::Value) -> Result<Vec<String>, String> + 'a;

@@ -5,18 +5,18 @@
 //! uploaded datasets and settings, and both apply numbered migrations (`migrations/`,
 //! `migrations/postgres/`) at open. With SQLite, recordings, step logs and uploaded maps are
 //! files beside the database; with PostgreSQL they are rows too (`PgBackend`), so any node
-//! serves any of them, and its jobs are claimed by workers on any machine (`api::cluster`).
+//! serves any of them, and its jobs are claimed by workers on any machine (`jobs::cluster`).
 //! Every call blocks: handlers make them through `AppState::blocking`, off the async threads.
 
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::jobs::{JobKind, JobStatus};
-
+mod job;
 mod postgres;
 mod sqlite;
 
+pub use job::{INTERRUPTED, JobKind, JobStatus};
 pub use postgres::{ArtifactFile, Claimed, PgBackend, ShardRow, WorkerRow};
 
 #[derive(Clone, Debug, Serialize, PartialEq)]

@@ -12,14 +12,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
-use super::jobs::{CancelReason, EvalSpec, JobKind, JobStatus, LiveJob, MissionSpec};
-use super::state::AppState;
-use super::store::{Backend, Claimed, PgBackend, ShardRow, WorkerRow};
-use super::workers::fly_mission;
+use super::mission::fly_mission;
+use super::{CancelReason, EvalSpec, JobKind, JobStatus, LiveJob, MissionSpec};
+use super::{Engine, EngineInner};
 use crate::brain::LoadedModel;
 use crate::eval::{
     EvalControl, EvalModels, EvalTallies, Shard, ShardResult, add_shard, assemble_report, eval_shards, plan_eval, run_shard,
 };
+use crate::store::{Backend, Claimed, PgBackend, ShardRow, WorkerRow};
 
 /// How long an idle worker waits before it looks at the queue again.
 const IDLE: Duration = Duration::from_millis(200);
@@ -27,16 +27,16 @@ const IDLE: Duration = Duration::from_millis(200);
 /// Starts `count` claiming threads.
 /// Starts `count` claiming threads, and (with any) this process's entry in the registry
 /// of workers, renewed while it runs and removed when it stops.
-pub fn spawn(state: &AppState, count: usize) -> anyhow::Result<Vec<std::thread::JoinHandle<()>>> {
+pub fn spawn(state: &Engine, count: usize) -> anyhow::Result<Vec<std::thread::JoinHandle<()>>> {
     if count == 0 {
         return Ok(vec![]);
     }
-    let host = host_name();
-    let process = format!("{host}-{}-{}", std::process::id(), super::common::new_id("w"));
+    let host = super::host_name();
+    let process = format!("{host}-{}-{}", std::process::id(), super::new_id("w"));
     let mut handles: Vec<std::thread::JoinHandle<()>> = (0..count)
         .map(|k| {
             let state = state.clone();
-            let owner = format!("{host}-{}-{k}-{}", std::process::id(), super::common::new_id("w"));
+            let owner = format!("{host}-{}-{k}-{}", std::process::id(), super::new_id("w"));
             std::thread::Builder::new()
                 .name(format!("mapswarm-cluster-{k}"))
                 .spawn(move || claim_loop(state, owner))
@@ -48,7 +48,7 @@ pub fn spawn(state: &AppState, count: usize) -> anyhow::Result<Vec<std::thread::
         pid: std::process::id(),
         threads: count,
         models: state.models().keys().cloned().collect(),
-        started: super::store::now(),
+        started: crate::store::now(),
         running: vec![],
         seen_s_ago: 0.0,
         alive: true,
@@ -63,7 +63,7 @@ pub fn spawn(state: &AppState, count: usize) -> anyhow::Result<Vec<std::thread::
 }
 
 /// Keeps this process in the registry of workers until it stops.
-fn stay_registered(state: AppState, entry: WorkerRow) {
+fn stay_registered(state: Engine, entry: WorkerRow) {
     let pg = state.store.shared().expect("cluster workers need a shared store");
     let every = Duration::from_secs_f64(state.lease_s / 3.0);
     let mut registered = false;
@@ -83,19 +83,7 @@ fn stay_registered(state: AppState, entry: WorkerRow) {
     let _ = pg.remove_worker(&entry.id);
 }
 
-/// This machine's name (`gethostname`), for the registry and the lease owners.
-pub fn host_name() -> String {
-    let mut buf = [0u8; 256];
-    // SAFETY: the buffer is writable for its length; gethostname NUL-terminates within it.
-    let ok = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) } == 0;
-    let end = buf.iter().position(|&b| b == 0).unwrap_or(0);
-    match std::str::from_utf8(&buf[..end]) {
-        Ok(name) if ok && !name.is_empty() => name.to_string(),
-        _ => "host".into(),
-    }
-}
-
-fn claim_loop(state: AppState, owner: String) {
+fn claim_loop(state: Engine, owner: String) {
     tracing::info!(worker = owner, "claiming jobs from the shared store");
     while !state.is_stopping() {
         let pg = state.store.shared().expect("cluster workers need a shared store");
@@ -111,7 +99,7 @@ fn claim_loop(state: AppState, owner: String) {
 }
 
 /// One unit of work, missions first (someone may be watching): whether there was one.
-fn claim_and_run(state: &AppState, pg: &PgBackend, owner: &str) -> anyhow::Result<bool> {
+fn claim_and_run(state: &EngineInner, pg: &PgBackend, owner: &str) -> anyhow::Result<bool> {
     let models: Vec<String> = state.models().keys().cloned().collect();
     let lease = state.lease_s;
     if let Some(claimed) = pg.claim_job(JobKind::Mission, owner, &models, lease)? {
@@ -129,7 +117,7 @@ fn claim_and_run(state: &AppState, pg: &PgBackend, owner: &str) -> anyhow::Resul
         return Ok(true);
     }
     if let Some(claimed) = pg.claim_job(JobKind::Training, owner, &models, lease)? {
-        run_claimed(state, pg, owner, claimed, &super::training_runs::train_claimed)?;
+        run_claimed(state, pg, owner, claimed, &super::training::train_claimed)?;
         return Ok(true);
     }
     Ok(false)
@@ -170,12 +158,12 @@ impl Drop for SetOnDrop<'_> {
 
 /// What a claimed job runs: its result, given the claim, its live view, and whether its
 /// lease was lost.
-pub type ClaimedWork = dyn Fn(&AppState, &PgBackend, &Claimed, &LiveJob, &AtomicBool) -> anyhow::Result<serde_json::Value> + Sync;
+pub type ClaimedWork = dyn Fn(&EngineInner, &PgBackend, &Claimed, &LiveJob, &AtomicBool) -> anyhow::Result<serde_json::Value> + Sync;
 
 /// Runs a claimed mission or training under its lease's heartbeat and ends its row. A
 /// panic fails that job (as on a single node), not this thread: left running, it would be
 /// claimed again and again.
-fn run_claimed(state: &AppState, pg: &PgBackend, owner: &str, claimed: Claimed, work: &ClaimedWork) -> anyhow::Result<()> {
+fn run_claimed(state: &EngineInner, pg: &PgBackend, owner: &str, claimed: Claimed, work: &ClaimedWork) -> anyhow::Result<()> {
     let id = claimed.id.clone();
     let run = std::panic::AssertUnwindSafe(|| run_owned(state, pg, owner, claimed, work));
     if std::panic::catch_unwind(run).is_err() {
@@ -185,7 +173,7 @@ fn run_claimed(state: &AppState, pg: &PgBackend, owner: &str, claimed: Claimed, 
     Ok(())
 }
 
-fn run_owned(state: &AppState, pg: &PgBackend, owner: &str, claimed: Claimed, work: &ClaimedWork) {
+fn run_owned(state: &EngineInner, pg: &PgBackend, owner: &str, claimed: Claimed, work: &ClaimedWork) {
     let id = claimed.id.as_str();
     let live = LiveJob::new();
     let lost = AtomicBool::new(false);
@@ -237,7 +225,7 @@ fn run_owned(state: &AppState, pg: &PgBackend, owner: &str, claimed: Claimed, wo
 
 /// A claimed mission: its steps to the store's rows, then its recording.
 fn fly_claimed_mission(
-    state: &AppState,
+    state: &EngineInner,
     pg: &PgBackend,
     claimed: &Claimed,
     live: &LiveJob,
@@ -266,7 +254,7 @@ fn fly_claimed_mission(
 
 /// Moves a finished recording from this machine's disk into the shared store, in chunks;
 /// the local copy goes only once the store has it all.
-fn store_recording(state: &AppState, pg: &PgBackend, id: &str) -> anyhow::Result<()> {
+fn store_recording(state: &EngineInner, pg: &PgBackend, id: &str) -> anyhow::Result<()> {
     let path = state.store.recording_path(id);
     if !path.exists() {
         tracing::warn!(mission = id, "no recording to store");
@@ -285,7 +273,7 @@ fn store_recording(state: &AppState, pg: &PgBackend, id: &str) -> anyhow::Result
 
 /// The database's recordings and step logs under `--disk-quota-mb`: past it, the oldest
 /// finished missions' (never `id`'s) are dropped, as a single node drops their files.
-fn keep_quota(state: &AppState, pg: &PgBackend, id: &str) -> anyhow::Result<()> {
+fn keep_quota(state: &EngineInner, pg: &PgBackend, id: &str) -> anyhow::Result<()> {
     let used = |pg: &PgBackend| -> anyhow::Result<u64> {
         let (rrd, steps) = pg.mission_bytes()?;
         Ok((rrd + steps).max(0) as u64)
@@ -311,7 +299,7 @@ struct Models {
 }
 
 impl Models {
-    fn of(state: &AppState, spec: &EvalSpec) -> anyhow::Result<Self> {
+    fn of(state: &EngineInner, spec: &EvalSpec) -> anyhow::Result<Self> {
         let get = |name: &str| state.model(name).with_context(|| format!("no model '{name}' on this worker"));
         Ok(Self {
             model: get(&spec.model)?,
@@ -333,7 +321,7 @@ impl Models {
 }
 
 /// An evaluation's shards (as JSON), from its request: the same plan on every worker.
-fn plan_shards(state: &AppState, request: &serde_json::Value) -> anyhow::Result<Vec<String>> {
+fn plan_shards(state: &EngineInner, request: &serde_json::Value) -> anyhow::Result<Vec<String>> {
     let spec: EvalSpec = serde_json::from_value(request.clone()).context("the evaluation's request")?;
     let models = Models::of(state, &spec)?;
     let ds = state.dataset(&spec.request.dataset, spec.request.split)?;
@@ -342,7 +330,7 @@ fn plan_shards(state: &AppState, request: &serde_json::Value) -> anyhow::Result<
     shards.iter().map(|s| Ok(serde_json::to_string(s)?)).collect()
 }
 
-fn run_claimed_shard(state: &AppState, pg: &PgBackend, owner: &str, row: ShardRow) {
+fn run_claimed_shard(state: &EngineInner, pg: &PgBackend, owner: &str, row: ShardRow) {
     let started = Instant::now();
     let lost = AtomicBool::new(false);
     let renew = || pg.heartbeat_shard(&row.job, row.k, owner, state.lease_s).unwrap_or(true);
@@ -394,7 +382,7 @@ fn run_claimed_shard(state: &AppState, pg: &PgBackend, owner: &str, row: ShardRo
 /// The report of an evaluation whose shards are all done: their counts summed, then the
 /// same assembly as in one process.
 fn merge_report(
-    state: &AppState,
+    state: &EngineInner,
     spec: &EvalSpec,
     models: &Models,
     parts: &[(String, String)],
@@ -408,7 +396,7 @@ fn merge_report(
         let result: ShardResult = serde_json::from_str(result)?;
         add_shard(&mut tallies, &shard, &result)?;
     }
-    let elapsed = (super::store::now() - started).max(0.0);
+    let elapsed = (crate::store::now() - started).max(0.0);
     let report = assemble_report(models.eval(), ds.map_size(), &spec.request, &plan, &tallies, elapsed)?;
     Ok(serde_json::to_value(&report)?)
 }
