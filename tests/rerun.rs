@@ -121,26 +121,7 @@ fn a_running_missions_steps_are_read_from_the_live_proxy_before_it_ends() {
     let (code, v) = post_url(&server.url("/api/missions"), &json!({"robots": 300, "horizon": 1000, "index": 5}));
     assert_eq!(code, 202, "{v}");
     let id = v["id"].as_str().unwrap().to_string();
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    let handle = re_async::AsyncRuntimeHandle::new_native(rt.handle().clone());
-    let rx = re_grpc_client::stream(&handle, proxy.parse().unwrap());
-    let mut summary = mapswarm::record::RrdSummary::default();
-    let started = Instant::now();
-    while summary.steps.len() < 3 || !summary.entities.contains(mapswarm::record::entity::ROBOTS) {
-        assert!(
-            started.elapsed() < Duration::from_secs(90),
-            "only {:?} from the proxy",
-            summary.steps
-        );
-        let Ok(msg) = rx.recv_timeout(Duration::from_secs(5)) else {
-            continue;
-        };
-        if let Some(re_log_channel::DataSourceMessage::LogMsg(log)) = msg.data()
-            && log.store_id().recording_id().as_str() == id
-        {
-            mapswarm::record::summarize(&mut summary, log).unwrap();
-        }
-    }
+    let summary = read_live(&proxy, &id);
     let mission = get_url(&server.url(&format!("/api/missions/{id}")));
     assert_eq!(mission["status"], "running", "read before the mission ended");
     assert!(
@@ -150,8 +131,6 @@ fn a_running_missions_steps_are_read_from_the_live_proxy_before_it_ends() {
     );
     let (code, _) = post_url(&server.url(&format!("/api/missions/{id}/cancel")), &json!({}));
     assert_eq!(code, 200);
-    drop(rx);
-    drop(rt);
 }
 
 /// Counts pixels close to one of the first robots' colours.

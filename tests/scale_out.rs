@@ -693,30 +693,9 @@ fn a_mission_a_worker_flies_is_live_on_the_api_nodes_rerun_proxy() {
     assert_eq!(code, 202, "{m}");
     let id = m["id"].as_str().unwrap().to_string();
 
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    let handle = re_async::AsyncRuntimeHandle::new_native(rt.handle().clone());
-    let rx = re_grpc_client::stream(&handle, proxy.parse().unwrap());
-    let mut summary = mapswarm::record::RrdSummary::default();
-    let started = Instant::now();
-    while summary.steps.len() < 3 || !summary.entities.contains(mapswarm::record::entity::ROBOTS) {
-        assert!(
-            started.elapsed() < Duration::from_secs(90),
-            "only {:?} from the proxy",
-            summary.steps
-        );
-        let Ok(msg) = rx.recv_timeout(Duration::from_secs(5)) else {
-            continue;
-        };
-        if let Some(re_log_channel::DataSourceMessage::LogMsg(log)) = msg.data()
-            && log.store_id().recording_id().as_str() == id
-        {
-            mapswarm::record::summarize(&mut summary, log).unwrap();
-        }
-    }
+    common::read_live(&proxy, &id);
     let mission = get_url(&api.url(&format!("/api/missions/{id}")));
     assert_eq!(mission["status"], "running", "read while the worker flies it");
     let (code, _) = post_url(&api.url(&format!("/api/missions/{id}/cancel")), &json!({}));
     assert_eq!(code, 200);
-    drop(rx);
-    drop(rt);
 }

@@ -330,3 +330,29 @@ pub fn wait_until(url: &str, limit: Duration, done: impl Fn(&serde_json::Value) 
         std::thread::sleep(Duration::from_millis(50));
     }
 }
+
+/// Reads mission `id` from the live Rerun proxy at `proxy` with Rerun's own client until it
+/// has three steps and the robots (90 s at most): what it read.
+pub fn read_live(proxy: &str, id: &str) -> mapswarm::record::RrdSummary {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let handle = re_async::AsyncRuntimeHandle::new_native(rt.handle().clone());
+    let rx = re_grpc_client::stream(&handle, proxy.parse().unwrap());
+    let mut summary = mapswarm::record::RrdSummary::default();
+    let started = Instant::now();
+    while summary.steps.len() < 3 || !summary.entities.contains(mapswarm::record::entity::ROBOTS) {
+        assert!(
+            started.elapsed() < Duration::from_secs(90),
+            "only {:?} from the proxy",
+            summary.steps
+        );
+        let Ok(msg) = rx.recv_timeout(Duration::from_secs(5)) else {
+            continue;
+        };
+        if let Some(re_log_channel::DataSourceMessage::LogMsg(log)) = msg.data()
+            && log.store_id().recording_id().as_str() == id
+        {
+            mapswarm::record::summarize(&mut summary, log).unwrap();
+        }
+    }
+    summary
+}
