@@ -15,12 +15,17 @@ fn a_mission_streams_records_and_survives_a_restart() {
     let health = get_json(&s, "/api/health");
     assert_eq!(health["status"], "ok");
     assert_eq!(health["database"], "sqlite");
-    // One machine: its own pools are the only worker (2 mission threads, 1 evaluation).
+    // One machine: this process is the only worker, its claiming threads a lane per kind
+    // (2 for missions, 1 for evaluation shards, 1 for trainings).
     let workers = get_json(&s, "/api/workers");
     assert_eq!(workers.as_array().unwrap().len(), 1, "{workers}");
     assert_eq!(
-        (workers[0]["id"].as_str(), workers[0]["threads"].as_u64()),
-        (Some("local"), Some(3))
+        (
+            workers[0]["pid"].as_u64(),
+            workers[0]["threads"].as_u64(),
+            workers[0]["alive"].as_bool()
+        ),
+        (Some(std::process::id() as u64), Some(4), Some(true))
     );
     let models = get_json(&s, "/api/models");
     let names: Vec<&str> = models.as_array().unwrap().iter().map(|m| m["name"].as_str().unwrap()).collect();
@@ -266,7 +271,9 @@ fn bad_inputs_get_a_clear_error_and_change_nothing() {
     // Nothing was stored by any of them.
     assert_eq!(get_json(&s, "/api/missions").as_array().unwrap().len(), 0);
     assert_eq!(get_json(&s, "/api/evaluations").as_array().unwrap().len(), 0);
-    assert_eq!(std::fs::read_dir(data.path().join("maps")).unwrap().count(), 0);
+    let db = rusqlite::Connection::open(data.path().join("mapswarm.db")).unwrap();
+    let maps: i64 = db.query_row("SELECT count(*) FROM maps", [], |r| r.get(0)).unwrap();
+    assert_eq!(maps, 0, "no map was stored");
     let (code, text) = upload(&png);
     assert_eq!(code, 201, "{text}");
     let map: serde_json::Value = serde_json::from_str(&text).unwrap();
@@ -325,8 +332,7 @@ fn a_full_queue_answers_429_and_a_cancelled_mission_stops() {
     let m2 = wait_job(&s, &format!("/api/missions/{second}"), Duration::from_secs(60));
     assert_eq!(m2["status"], "cancelled");
     // The cancelled mission's recording was still finished and is readable.
-    let rrd = data.path().join("recordings").join(format!("{first}.rrd"));
-    let summary = mapswarm::record::read_rrd(&rrd).unwrap();
+    let summary = stored_recording(&s.base, &first);
     assert!(summary.entities.contains("world/robots"));
     s.stop();
 }
@@ -398,8 +404,7 @@ fn an_80_robot_15_step_recording_stays_under_5_mb() {
         wait_job(&s, &format!("/api/missions/{id}"), Duration::from_secs(60))["status"],
         "done"
     );
-    let path = data.path().join("recordings").join(format!("{id}.rrd"));
-    let summary = mapswarm::record::read_rrd(&path).unwrap();
+    let summary = stored_recording(&s.base, id);
     eprintln!("80 robots × 15 steps: {} bytes, {} chunks", summary.bytes, summary.chunks);
     assert!(summary.bytes < 5_000_000, "{} bytes", summary.bytes);
     assert!(summary.entities.contains("beliefs/robots"));
@@ -440,7 +445,7 @@ fn a_campus_model_mission_runs_in_the_service() {
     std::io::Read::read_to_end(&mut resp.into_reader(), &mut png).unwrap();
     let img = image::load_from_memory(&png).unwrap();
     assert_eq!((img.width(), img.height()), (1024, 768));
-    let summary = mapswarm::record::read_rrd(&data.path().join("recordings").join(format!("{id}.rrd"))).unwrap();
+    let summary = stored_recording(&s.base, id);
     assert!(summary.entities.contains("world/robots/footprints"));
 
     let (code, acc) = post_json(

@@ -1,6 +1,6 @@
 //! The Docker image's CMD, run as a process here (no Docker engine on these machines):
 //! the binary with the Dockerfile's own arguments serves health; SIGTERM stops it cleanly,
-//! finishing the recording of a running mission and marking it interrupted.
+//! giving a running mission back to the queue, and the restarted server runs it again.
 
 mod common;
 
@@ -78,11 +78,8 @@ fn the_docker_cmd_serves_health_and_sigterm_stops_it_cleanly() {
     };
     assert!(status.success(), "exit status {status}");
     let log = log.join().unwrap();
-    // The interrupted mission's recording is complete enough to decode.
-    let summary = mapswarm::record::read_rrd(&data.path().join("recordings").join(format!("{id}.rrd"))).unwrap();
-    assert!(summary.entities.contains("world/robots"));
 
-    // Restart: the mission is reported as interrupted, and its stored steps replay.
+    // Restart: the mission was given back to the queue, not lost, and runs again.
     let mut child = Command::new(env!("CARGO_BIN_EXE_mapswarm"))
         .args(&args)
         .env("MAPSWARM_ASSETS", concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
@@ -91,18 +88,31 @@ fn the_docker_cmd_serves_health_and_sigterm_stops_it_cleanly() {
         .spawn()
         .unwrap();
     wait_health(&base);
-    let (code, text) = call(agent().get(&format!("{base}/api/missions/{id}")), None);
+    let mission = |base: &str| {
+        let (code, text) = call(agent().get(&format!("{base}/api/missions/{id}")), None);
+        assert_eq!(code, 200, "{text}");
+        serde_json::from_str::<serde_json::Value>(&text).unwrap()
+    };
+    let start = Instant::now();
+    while mission(&base)["steps"].as_u64().unwrap_or(0) < 1 || mission(&base)["status"] != "running" {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "not running again: {}; before SIGTERM: {}\nserver log:\n{log}",
+            mission(&base),
+            before.chars().take(300).collect::<String>()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(mission(&base)["error"].is_null());
+    let (code, _) = call(agent().post(&format!("{base}/api/missions/{id}/cancel")), Some("{}"));
     assert_eq!(code, 200);
-    let m: serde_json::Value = serde_json::from_str(&text).unwrap();
-    assert_eq!(m["status"], "failed");
-    assert_eq!(m["error"], "interrupted");
+    while mission(&base)["status"] != "cancelled" {
+        assert!(start.elapsed() < Duration::from_secs(90), "not cancelled: {}", mission(&base));
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let (_, events) = call(agent().get(&format!("{base}/api/missions/{id}/events")), None);
     let events = sse_events(&events);
-    assert!(
-        events.iter().any(|(e, _)| e == "step"),
-        "no steps replayed; before SIGTERM: {}\nserver log:\n{log}",
-        before.chars().take(300).collect::<String>()
-    );
+    assert!(events.iter().any(|(e, _)| e == "step"), "no steps replayed");
     assert_eq!(events.last().unwrap().0, "end");
     let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
     let _ = child.wait();

@@ -141,7 +141,7 @@ fn memory_no_longer_grows_with_each_finished_missions_step_log() {
 }
 
 #[test]
-fn sigterm_no_longer_hangs_on_a_queued_missions_event_stream_or_an_evaluation() {
+fn sigterm_ends_every_event_stream_and_the_restart_runs_what_was_accepted() {
     let data = tempfile::tempdir().unwrap();
     let mut server = ServeProcess::start(data.path(), &["--workers", "1", "--eval-workers", "1"]);
     let long = json!({"robots": 1000, "horizon": 1000, "index": 1});
@@ -182,49 +182,57 @@ fn sigterm_no_longer_hangs_on_a_queued_missions_event_stream_or_an_evaluation() 
             "the stream ended with its end event"
         );
     }
-    // After the restart: the running mission's recording was finished and agrees with its replay.
+    // After the restart nothing accepted was lost: the interrupted mission and evaluation
+    // and the queued mission were given back to the queue, and run again.
     server.restart();
+    for (path, id) in [("missions", &running), ("evaluations", &eval), ("missions", &queued)] {
+        let job = get_url(&server.url(&format!("/api/{path}/{id}")));
+        assert!(["queued", "running"].contains(&job["status"].as_str().unwrap()), "{job}");
+        assert!(job["error"].is_null(), "{job}");
+    }
+    let again = wait_until(&server.url(&format!("/api/missions/{running}")), Duration::from_secs(60), |m| {
+        m["status"] == "running" && m["steps"].as_u64().unwrap_or(0) >= 2
+    });
+    eprintln!("running again after the restart: {}", again["steps"]);
+    for (path, id) in [("missions", &running), ("evaluations", &eval), ("missions", &queued)] {
+        let (code, _) = post_url(&server.url(&format!("/api/{path}/{id}/cancel")), &json!({}));
+        assert_eq!(code, 200);
+        let ended = wait_until(&server.url(&format!("/api/{path}/{id}")), Duration::from_secs(30), |j| {
+            j["status"] == "cancelled"
+        });
+        assert_eq!(ended["status"], "cancelled");
+    }
+    // The cancelled mission's recording was finished and agrees with its replay.
     let m = get_url(&server.url(&format!("/api/missions/{running}")));
-    assert_eq!((m["status"].as_str(), m["error"].as_str()), (Some("failed"), Some("interrupted")));
     let steps = m["steps"].as_u64().unwrap() as usize;
-    assert!(steps >= 2, "{m}");
     let replay = sse_events(&sse_body(&server.url(&format!("/api/missions/{running}/events"))));
     assert_eq!(replay.iter().filter(|(e, _)| e == "step").count(), steps);
-    let rrd = data.path().join("recordings").join(format!("{running}.rrd"));
-    let summary = mapswarm::record::read_rrd(&rrd).unwrap();
-    assert_eq!(summary.steps.len(), steps);
-    let e = get_url(&server.url(&format!("/api/evaluations/{eval}")));
-    assert_eq!((e["status"].as_str(), e["error"].as_str()), (Some("failed"), Some("interrupted")));
-    let q = get_url(&server.url(&format!("/api/missions/{queued}")));
-    assert_eq!(q["status"], "failed");
+    assert_eq!(stored_recording(&server.base, &running).steps.len(), steps);
     server.sigterm(Duration::from_secs(10));
 }
 
 #[test]
-fn a_recording_cut_by_kill_9_is_rebuilt_on_restart_not_served_truncated() {
+fn a_mission_cut_by_kill_9_runs_again_after_the_restart_with_a_whole_recording() {
     let data = tempfile::tempdir().unwrap();
     let mut server = ServeProcess::start(data.path(), &["--workers", "1"]);
     let (_, v) = post_url(&server.url("/api/missions"), &json!({"robots": 500, "horizon": 1000, "index": 4}));
     let id = id_of(&v);
-    wait_until(&server.url(&format!("/api/missions/{id}")), Duration::from_secs(60), |m| {
-        m["steps"].as_u64().unwrap_or(0) >= 3
-    });
+    let url = server.url(&format!("/api/missions/{id}"));
+    wait_until(&url, Duration::from_secs(60), |m| m["steps"].as_u64().unwrap_or(0) >= 3);
     server.kill9();
+    // The dead process's claim is given back at the start, not after its lease.
+    let restarted = Instant::now();
     server.restart();
-    let m = get_url(&server.url(&format!("/api/missions/{id}")));
-    assert_eq!((m["status"].as_str(), m["error"].as_str()), (Some("failed"), Some("interrupted")));
+    wait_until(&url, Duration::from_secs(20), |m| {
+        m["status"] == "running" && m["steps"].as_u64().unwrap_or(0) >= 1
+    });
+    eprintln!("running again {:?} after the restart", restarted.elapsed());
+    let (code, _) = post_url(&format!("{url}/cancel"), &json!({}));
+    assert_eq!(code, 200);
+    let m = wait_until(&url, Duration::from_secs(30), |m| m["status"] == "cancelled");
     let steps = m["steps"].as_u64().unwrap() as usize;
-    assert!(steps >= 3, "{m}");
-    let resp = agent()
-        .get(&server.url(&format!("/api/missions/{id}/recording.rrd")))
-        .call()
-        .unwrap();
-    assert_eq!(resp.status(), 200);
-    let mut bytes = Vec::new();
-    resp.into_reader().read_to_end(&mut bytes).unwrap();
-    let rrd = data.path().join("downloaded.rrd");
-    std::fs::write(&rrd, &bytes).unwrap();
-    let summary = mapswarm::record::read_rrd(&rrd).expect("a valid recording (with its footer)");
+    assert!(steps >= 1, "{m}");
+    let summary = stored_recording(&server.base, &id);
     assert_eq!(summary.steps.len(), steps, "the recording has the steps the mission reports");
     let replay = sse_events(&sse_body(&server.url(&format!("/api/missions/{id}/events"))));
     assert_eq!(replay.iter().filter(|(e, _)| e == "step").count(), steps);
@@ -394,17 +402,25 @@ fn health_stays_fast_while_40_large_list_calls_run() {
     let data = tempfile::tempdir().unwrap();
     let s = Server::start(data.path(), 1, 4, None);
     // 500 finished missions with a large result each (~40 KB): each list call is ~20 MB.
+    // They need a model the server lacks, so only this test claims and ends them.
     let result = json!({"final_beliefs": vec![vec![0.123_456_79f32; 10]; 400]});
+    let only_here = vec!["a-model-only-this-test-has".to_string()];
     for k in 0..500 {
         let id = format!("m-{k:012x}");
-        s.state
-            .store
-            .insert_job(&id, mapswarm::api::JobKind::Mission, &json!({"k": k}), &[])
+        let store = &s.state.store;
+        store
+            .insert_job(&id, mapswarm::api::JobKind::Mission, &json!({"k": k}), &only_here)
             .unwrap();
-        s.state
-            .store
-            .finish(&id, mapswarm::api::JobStatus::Done, Some(&result), None, 12)
+        let claimed = store
+            .claim_job(mapswarm::api::JobKind::Mission, "test-0-0", &only_here, 60.0)
+            .unwrap()
             .unwrap();
+        assert_eq!(claimed.id, id);
+        assert!(
+            store
+                .finish_owned(&id, "test-0-0", mapswarm::api::JobStatus::Done, Some(&result), None, 12)
+                .unwrap()
+        );
     }
     let lists: Vec<_> = (0..40)
         .map(|_| {
@@ -462,7 +478,9 @@ fn uploads_over_the_disk_quota_answer_507_and_store_nothing() {
     let (code, text) = raw_post(&s, "/api/maps", "image/png", &png);
     assert_eq!(code, 507, "{text}");
     assert!(text.contains("insufficient_storage"), "{text}");
-    assert_eq!(std::fs::read_dir(data.path().join("maps")).unwrap().count(), 0);
+    let db = rusqlite::Connection::open(data.path().join("mapswarm.db")).unwrap();
+    let maps: i64 = db.query_row("SELECT count(*) FROM maps", [], |r| r.get(0)).unwrap();
+    assert_eq!(maps, 0, "no map was stored");
     s.stop();
 }
 
@@ -478,6 +496,11 @@ fn a_finished_mission_can_be_deleted_and_is_then_gone() {
     let (code, text) = call(agent().get(&s.url(&path)), None);
     assert_eq!(code, 404, "{text}");
     assert_eq!(std::fs::read_dir(data.path().join("recordings")).unwrap().count(), 0);
+    assert_eq!(
+        s.state.store.mission_bytes().unwrap(),
+        (0, 0),
+        "its recording and steps went with it"
+    );
     s.stop();
 }
 

@@ -32,7 +32,7 @@ fn everything_a_recording_draws_is_in_the_maps_2d_space_with_a_layout() {
         wait_job(&s, &format!("/api/missions/{id}"), Duration::from_secs(60))["status"],
         "done"
     );
-    let summary = mapswarm::record::read_rrd(&data.path().join("recordings").join(format!("{id}.rrd"))).unwrap();
+    let summary = stored_recording(&s.base, id);
     use mapswarm::record::entity;
     for drawn in [
         entity::MAP,

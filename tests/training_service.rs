@@ -251,9 +251,8 @@ fn a_cancelled_training_ends_cancelled_and_serves_no_model() {
     let (code, accepted) = post_json(&s, "/api/trainings", &request);
     assert_eq!(code, 202, "{accepted}");
     let id = accepted["id"].as_str().unwrap().to_string();
-    let steps = data.path().join(format!("steps/{id}.jsonl"));
     let started = std::time::Instant::now();
-    while std::fs::read_to_string(&steps).map(|t| t.lines().count()).unwrap_or(0) < 3 {
+    while s.state.store.steps_from(&id, 0, 3).unwrap().len() < 3 {
         assert!(started.elapsed() < Duration::from_secs(120), "no progress");
         std::thread::sleep(Duration::from_millis(20));
     }

@@ -13,7 +13,7 @@ use super::error::{ApiError, ApiResult};
 use super::state::AppState;
 use crate::brain::{LoadedModel, ModelKind};
 pub use crate::jobs::new_id;
-use crate::jobs::{CancelReason, Job, JobKind, JobStatus, LiveJob};
+use crate::jobs::{CancelReason, JobKind, JobStatus, LiveJob};
 use crate::store::JobRow;
 
 /// Largest seed the API takes: every seed a browser's numbers hold exactly (2^53 − 1).
@@ -54,10 +54,11 @@ pub fn checked_name<'a>(field: &str, name: &'a str) -> ApiResult<&'a str> {
 /// A model by name, or the default team model. With a shared store, a name this node
 /// does not know yet is looked for there first (another node may have added it just now).
 pub fn find_model(s: &AppState, name: Option<&str>, field: &str) -> ApiResult<Arc<LoadedModel>> {
-    if let (Some(n), Some(pg)) = (name, s.store.shared())
+    if let Some(n) = name
+        && s.store.is_shared()
         && s.model(n).is_none()
     {
-        crate::jobs::sync_models(s, pg)?;
+        crate::jobs::sync_models(s, &*s.store)?;
     }
     match name {
         Some(n) => s.model(n).ok_or_else(|| {
@@ -107,51 +108,32 @@ pub struct Accepted {
     pub url: String,
 }
 
-/// Stores and queues a job under a fresh id; a full queue answers 429 and stores nothing.
-pub fn queue_job(s: &AppState, kind: JobKind, request: &serde_json::Value, job: impl FnOnce(String) -> Job) -> ApiResult<Accepted> {
-    queue_job_as(s, new_id(kind.id_prefix()), kind, request, job)
+/// Stores a job under a fresh id: the jobs table is the queue, and any thread of any
+/// process that holds the models it `needs` takes it. A full queue answers 429 and stores
+/// nothing.
+pub fn queue_job(s: &AppState, kind: JobKind, request: &serde_json::Value, needs: &[String]) -> ApiResult<Accepted> {
+    queue_job_as(s, new_id(kind.id_prefix()), kind, request, needs)
 }
 
 /// [`queue_job`] under an id drawn beforehand.
-pub fn queue_job_as(
-    s: &AppState,
-    id: String,
-    kind: JobKind,
-    request: &serde_json::Value,
-    job: impl FnOnce(String) -> Job,
-) -> ApiResult<Accepted> {
+pub fn queue_job_as(s: &AppState, id: String, kind: JobKind, request: &serde_json::Value, needs: &[String]) -> ApiResult<Accepted> {
     if s.is_stopping() {
         return Err(ApiError::Stopping);
     }
-    let job = job(id.clone());
-    let accepted = Accepted {
-        url: format!("/api/{}/{id}", kind.collection()),
-        id: id.clone(),
-        status: JobStatus::Queued,
-    };
-    if s.store.shared().is_some() {
-        // The shared queue is the jobs table: any worker that holds the models takes it.
-        let capacity = s.queue(kind).capacity;
-        if s.store.queued(kind)? >= capacity {
-            return Err(ApiError::QueueFull {
-                kind: kind.as_str(),
-                capacity,
-            });
-        }
-        s.store.insert_job(&id, kind, request, &job.needs())?;
-        return Ok(accepted);
-    }
-    s.store.insert_job(&id, kind, request, &[])?;
-    s.insert_live(&id);
-    if s.enqueue(job).is_err() {
-        s.remove_live(&id);
-        s.store.delete_job(&id)?;
+    let capacity = s.queue(kind).capacity;
+    if s.store.queued(kind)? >= capacity {
         return Err(ApiError::QueueFull {
             kind: kind.as_str(),
-            capacity: s.queue(kind).capacity,
+            capacity,
         });
     }
-    Ok(accepted)
+    s.store.insert_job(&id, kind, request, needs)?;
+    s.post_work();
+    Ok(Accepted {
+        url: format!("/api/{}/{id}", kind.collection()),
+        id,
+        status: JobStatus::Queued,
+    })
 }
 
 /// The row of job `id` of `kind`, or 404.
@@ -182,34 +164,25 @@ pub struct Cancelled {
 }
 
 /// Asks an unfinished job to stop (it ends `cancelled`); a finished one is left as it is.
+/// The store carries the request to whichever process runs the job (at its next
+/// heartbeat); if this one does, it stops at its next step.
 pub fn cancel_job(s: &AppState, id: &str, kind: JobKind) -> ApiResult<Cancelled> {
     let row = job_row(s, id, kind)?;
-    if let Some(pg) = s.store.shared() {
-        let (status, message) = match pg.cancel(&row.id)? {
-            Some(status) => (status, "cancelling: it stops at its next step"),
-            None => (row.status, "already finished"),
-        };
-        return Ok(Cancelled {
-            id: row.id,
-            status,
-            message: message.into(),
-        });
-    }
-    let message = match s.live_job(&row.id) {
-        Some(live) if !row.status.is_finished() => {
-            live.cancel(CancelReason::User);
-            "cancelling: it stops at its next step"
-        }
-        _ => "already finished",
+    let (status, message) = match s.store.cancel(&row.id)? {
+        Some(status) => (status, "cancelling: it stops at its next step"),
+        None => (row.status, "already finished"),
     };
+    if let Some(live) = s.live_job(&row.id) {
+        live.cancel(CancelReason::User);
+    }
     Ok(Cancelled {
         id: row.id,
-        status: row.status,
+        status,
         message: message.into(),
     })
 }
 
-/// Deletes a finished job and its files; an unfinished one must be cancelled first (409).
+/// Deletes a finished job and its rows; an unfinished one must be cancelled first (409).
 pub fn delete_job(s: &AppState, id: &str, kind: JobKind) -> ApiResult<()> {
     let row = job_row(s, id, kind)?;
     if !row.status.is_finished() {
@@ -220,13 +193,8 @@ pub fn delete_job(s: &AppState, id: &str, kind: JobKind) -> ApiResult<()> {
         )));
     }
     s.store.delete_job(&row.id)?;
-    for path in [s.store.recording_path(&row.id), s.store.steps_path(&row.id)] {
-        if let Ok(meta) = std::fs::metadata(&path)
-            && std::fs::remove_file(&path).is_ok()
-        {
-            s.release_disk(meta.len());
-        }
-    }
+    // Its rows went with it; a recording the store could not take is still a file.
+    let _ = std::fs::remove_file(s.store.recording_path(&row.id));
     Ok(())
 }
 

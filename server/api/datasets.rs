@@ -223,17 +223,20 @@ fn store_dataset(s: &AppState, name: &str, zip: &[u8]) -> ApiResult<UploadedData
 /// With a shared store: the upload's zip as part `k` of the dataset's files, so every node
 /// unpacks the same folder (`artifacts::sync_dataset`).
 fn keep_part(s: &AppState, name: &str, k: usize, zip: &[u8]) -> ApiResult<()> {
-    let Some(pg) = s.store.shared() else { return Ok(()) };
+    if !s.store.is_shared() {
+        return Ok(());
+    }
+    let store = &*s.store;
     let tmp = s.store.dir.join("datasets").join(format!(".zip-{}", super::common::new_id("u")));
     std::fs::write(&tmp, zip)?;
-    let hash = pg.put_blob(&tmp, s.store_chunk_bytes);
+    let hash = store.put_blob(&tmp, s.store_chunk_bytes);
     let _ = std::fs::remove_file(&tmp);
     let part = crate::store::ArtifactFile {
         path: crate::jobs::dataset_part(k),
         hash: hash?,
     };
-    pg.add_files(&format!("dataset:{name}"), &[part])?;
-    let stamp: String = pg
+    store.add_files(&format!("dataset:{name}"), &[part])?;
+    let stamp: String = store
         .files(&format!("dataset:{name}"))?
         .iter()
         .map(|p| format!("{}\n", p.hash))

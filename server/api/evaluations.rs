@@ -22,7 +22,7 @@ use super::params::{ExperimentName, PolicyName, SplitName};
 use super::state::AppState;
 use crate::brain::{FusionKind, LoadedModel, ModelKind};
 use crate::eval::{EvalRequest, Experiment, Report};
-use crate::jobs::{EvalSpec, Job, JobKind, JobStatus};
+use crate::jobs::{EvalSpec, JobKind, JobStatus};
 use crate::store::JobRow;
 use crate::world::Split;
 
@@ -187,7 +187,8 @@ fn checked_removal(r: &EvaluationRequest, experiment: Experiment, robots: &[usiz
     Ok(removed)
 }
 
-pub fn validate_evaluation(s: &AppState, r: &EvaluationRequest) -> ApiResult<(EvalSpec, Job)> {
+/// An evaluation checked, and the models a worker must hold to run it.
+pub fn validate_evaluation(s: &AppState, r: &EvaluationRequest) -> ApiResult<(EvalSpec, Vec<String>)> {
     let model = find_model(s, r.model.as_deref(), "model")?;
     if model.card.kind != ModelKind::Team {
         return Err(ApiError::field(
@@ -248,14 +249,12 @@ pub fn validate_evaluation(s: &AppState, r: &EvaluationRequest) -> ApiResult<(Ev
         central: central.as_ref().map(|m| m.name.clone()),
         request,
     };
-    let job = Job::Evaluation {
-        id: String::new(),
-        spec: spec.clone(),
-        model,
-        compare,
-        central,
-    };
-    Ok((spec, job))
+    let needs = std::iter::once(&model)
+        .chain(&compare)
+        .chain(&central)
+        .map(|m| m.name.clone())
+        .collect();
+    Ok((spec, needs))
 }
 
 #[utoipa::path(post, path = "/api/evaluations", tag = "evaluations", request_body = EvaluationRequest,
@@ -274,24 +273,9 @@ pub async fn start_evaluation(
 ) -> ApiResult<(StatusCode, axum::Json<Accepted>)> {
     let accepted = s
         .blocking(move |s| {
-            let (spec, job) = validate_evaluation(s, &req)?;
+            let (spec, needs) = validate_evaluation(s, &req)?;
             let request = serde_json::to_value(&spec).map_err(anyhow::Error::from)?;
-            queue_job(s, JobKind::Evaluation, &request, |id| match job {
-                Job::Evaluation {
-                    spec,
-                    model,
-                    compare,
-                    central,
-                    ..
-                } => Job::Evaluation {
-                    id,
-                    spec,
-                    model,
-                    compare,
-                    central,
-                },
-                other => other,
-            })
+            queue_job(s, JobKind::Evaluation, &request, &needs)
         })
         .await?;
     Ok((StatusCode::ACCEPTED, axum::Json(accepted)))

@@ -61,7 +61,7 @@ pub struct Health {
     pub queue_capacity: usize,
     pub missions: QueueHealth,
     pub evaluations: QueueHealth,
-    /// Jobs queued or running now.
+    /// Jobs this process runs now.
     pub unfinished_jobs: usize,
     /// Whether `/api` (but this route and the OpenAPI document) needs a bearer token.
     pub token_required: bool,
@@ -75,7 +75,7 @@ pub struct Health {
     /// The Rerun web viewer served here (`/viewer/?url=<recording URL>`).
     pub viewer: String,
     /// SQLite, or PostgreSQL shared past this machine (then `workers` are this node's
-    /// claiming threads, and `unfinished_jobs` counts its trainings only).
+    /// claiming threads, each taking any kind).
     pub database: StoreKind,
 }
 
@@ -123,7 +123,7 @@ pub async fn health(State(s): State<AppState>, headers: HeaderMap) -> Result<Jso
         max_job_robot_steps: s.limits.max_job_robot_steps,
         rerun_proxy: (s.live_streaming && super::security::caller_authorized(&s, &headers)).then(|| proxy_url(&headers)),
         viewer: "/viewer/".into(),
-        database: if s.store.shared().is_some() {
+        database: if s.store.is_shared() {
             StoreKind::Postgres
         } else {
             StoreKind::Sqlite

@@ -89,9 +89,6 @@ pub async fn upload_map(State(s): State<AppState>, ImageBody(bytes): ImageBody) 
                 )));
             }
             let id = new_id("map");
-            if s.store.shared().is_none() {
-                std::fs::write(s.store.map_path(&id), &png_bytes)?;
-            }
             s.disk_used.fetch_add(len, Ordering::SeqCst);
             s.store.insert_map(&id, decoded.width, decoded.height, &png_bytes)?;
             Ok(MapUploaded {

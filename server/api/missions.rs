@@ -27,7 +27,7 @@ use super::params::{PolicyName, SplitName};
 use super::state::AppState;
 use crate::brain::{LoadedModel, ModelKind};
 use crate::jobs::mission_map;
-use crate::jobs::{Job, JobKind, JobStatus, MissionSpec};
+use crate::jobs::{JobKind, JobStatus, MissionSpec};
 use crate::mission::{Comm, MissionSettings, Policy, Removal};
 use crate::store::JobRow;
 use crate::world::Split;
@@ -226,7 +226,7 @@ pub async fn start_mission(
         .blocking(move |s| {
             let (spec, model) = validate_mission(s, &req)?;
             let request = serde_json::to_value(&spec).map_err(anyhow::Error::from)?;
-            queue_job(s, JobKind::Mission, &request, |id| Job::Mission { id, spec, model })
+            queue_job(s, JobKind::Mission, &request, std::slice::from_ref(&model.name))
         })
         .await?;
     Ok((StatusCode::ACCEPTED, axum::Json(accepted)))
@@ -341,9 +341,10 @@ pub async fn mission_recording(State(s): State<AppState>, ApiPath(id): ApiPath<S
         .blocking(move |s| {
             let row = job_row(s, &id, JobKind::Mission)?;
             let path = s.store.recording_path(&row.id);
-            let chunks = match s.store.shared() {
-                Some(pg) if row.status.is_finished() => Some(pg.recording_chunks(&row.id)?),
-                _ => None,
+            let chunks = if row.status.is_finished() {
+                s.store.recording_chunks(&row.id)?
+            } else {
+                0
             };
             Ok((row, path, chunks))
         })
@@ -356,12 +357,13 @@ pub async fn mission_recording(State(s): State<AppState>, ApiPath(id): ApiPath<S
     let gone = || ApiError::Gone("this mission's recording is gone (evicted by the disk quota, or never finished)".into());
     // Streamed, a chunk (or a file buffer) at a time: a recording is never held whole.
     let body = match chunks {
-        Some(0) => return Err(gone()),
-        Some(n) => axum::body::Body::from_stream(stored_chunks(s.clone(), row.id.clone(), n)),
-        None => {
+        // Not in the store: the store could not take it when it ended, or it was written
+        // before recordings were rows; its file, if there is one.
+        0 => {
             let file = tokio::fs::File::open(&path).await.map_err(|_| gone())?;
             axum::body::Body::from_stream(tokio_util::io::ReaderStream::with_capacity(file, 256 << 10))
         }
+        n => axum::body::Body::from_stream(stored_chunks(s.clone(), row.id.clone(), n)),
     };
     Ok((
         [
@@ -382,12 +384,11 @@ fn stored_chunks(s: AppState, id: String, n: usize) -> impl Stream<Item = Result
             if k >= n {
                 return None;
             }
-            let chunk = tokio::task::spawn_blocking(move || s.store.shared().map(|pg| pg.recording_chunk(&id, k))).await;
+            let chunk = tokio::task::spawn_blocking(move || s.store.recording_chunk(&id, k)).await;
             let item = match chunk {
-                Ok(Some(Ok(Some(bytes)))) => Ok(axum::body::Bytes::from(bytes)),
-                Ok(Some(Ok(None))) => Err(std::io::Error::other(format!("chunk {k} of the recording is gone"))),
-                Ok(Some(Err(e))) => Err(std::io::Error::other(e.to_string())),
-                Ok(None) => Err(std::io::Error::other("no shared store")),
+                Ok(Ok(Some(bytes))) => Ok(axum::body::Bytes::from(bytes)),
+                Ok(Ok(None)) => Err(std::io::Error::other(format!("chunk {k} of the recording is gone"))),
+                Ok(Err(e)) => Err(std::io::Error::other(e.to_string())),
                 Err(e) => Err(std::io::Error::other(e.to_string())),
             };
             // After an error the stream ends (the client sees a short body).

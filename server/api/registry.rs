@@ -1,7 +1,7 @@
-//! `/api/workers`: the processes that run this deployment's jobs. With PostgreSQL, every
-//! `mapswarm worker` and every server with claiming threads is entered in the `workers`
-//! table and renews its entry while it runs (alive: renewed within three leases), so an
-//! operator sees a machine join or die. With SQLite, the one entry is this server's own pools.
+//! `/api/workers`: the processes that run this deployment's jobs. Every process with
+//! claiming threads — a server, or a `mapswarm worker` on a shared store — is entered in
+//! the store's registry and renews its entry while it runs (alive: renewed within three
+//! leases), so an operator sees a machine join or die.
 
 use axum::extract::State;
 use axum::response::Response;
@@ -24,21 +24,7 @@ pub async fn list_workers(State(s): State<AppState>) -> ApiResult<Response> {
     s.blocking(|s| json_bytes(&workers(s)?)).await
 }
 
-/// The processes running this deployment's jobs: the store's entries, or this server's own
-/// pools on SQLite.
+/// The processes running this deployment's jobs, as the store's registry has them.
 pub fn workers(s: &AppState) -> ApiResult<Vec<WorkerRow>> {
-    Ok(match s.store.shared() {
-        Some(pg) => pg.workers(s.lease_s)?,
-        None => vec![WorkerRow {
-            id: "local".into(),
-            host: "this server".into(),
-            pid: std::process::id(),
-            threads: s.missions.workers + s.evaluations.workers,
-            models: s.models().keys().cloned().collect(),
-            started: s.started,
-            running: s.live.lock().unwrap_or_else(|p| p.into_inner()).keys().cloned().collect(),
-            seen_s_ago: 0.0,
-            alive: !s.is_stopping(),
-        }],
-    })
+    Ok(s.store.workers(s.lease_s)?)
 }

@@ -86,9 +86,9 @@ impl std::ops::Deref for AppState {
 }
 
 impl AppState {
-    /// The live proxy started (when asked for), then the engine streaming into it; the
-    /// engine's queues' receiving ends, for `jobs::start`.
-    pub fn new(opts: &StateOptions) -> anyhow::Result<(Self, crate::jobs::QueueReceivers)> {
+    /// The live proxy started (when asked for), then the engine streaming into it (its
+    /// threads not yet started: `jobs::start`).
+    pub fn new(opts: &StateOptions) -> anyhow::Result<Self> {
         let live_proxy = opts.live.as_ref().and_then(|o| match LiveProxy::start(o) {
             Ok(p) => {
                 tracing::info!("missions stream live to {}", p.sdk_url);
@@ -99,7 +99,7 @@ impl AppState {
                 None
             }
         });
-        let (engine, receivers) = Engine::new(&opts.engine, live_proxy.as_ref().map(|p| p.sdk_url.clone()))?;
+        let engine = Engine::new(&opts.engine, live_proxy.as_ref().map(|p| p.sdk_url.clone()))?;
         let inner = Inner {
             engine,
             security: opts.security.clone(),
@@ -107,7 +107,7 @@ impl AppState {
             live_streaming: live_proxy.is_some(),
             live_proxy: Mutex::new(live_proxy),
         };
-        Ok((Self(Arc::new(inner)), receivers))
+        Ok(Self(Arc::new(inner)))
     }
 
     /// Stops the engine (`EngineInner::shutdown`), then the live proxy.
@@ -147,9 +147,9 @@ pub fn check_job_size(limits: &Limits, field: &str, work: u64) -> ApiResult<()> 
     Ok(())
 }
 
-/// A server's state with its workers running and what a crash left behind repaired.
+/// A server's state with its threads claiming jobs.
 pub fn start(opts: &StateOptions) -> anyhow::Result<AppState> {
-    let (state, receivers) = AppState::new(opts)?;
-    crate::jobs::start(&state.engine, &opts.engine, receivers)?;
+    let state = AppState::new(opts)?;
+    crate::jobs::start(&state.engine)?;
     Ok(state)
 }

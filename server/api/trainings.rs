@@ -23,7 +23,7 @@ use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::feed::job_events;
 use super::state::AppState;
 use crate::brain::FusionKind;
-use crate::jobs::{Job, JobKind, JobStatus, TrainingSpec};
+use crate::jobs::{JobKind, JobStatus, TrainingSpec};
 use crate::store::JobRow;
 use crate::train::{TrainingConfig, TrainingSettings};
 use crate::world::{DatasetSpec, Split};
@@ -202,7 +202,7 @@ pub async fn start_training(
             let id = new_id(JobKind::Training.id_prefix());
             let spec = validate_training(s, &req, &id)?;
             let request = serde_json::to_value(&spec).map_err(anyhow::Error::from)?;
-            queue_job_as(s, id, JobKind::Training, &request, |id| Job::Training { id, spec: Box::new(spec) })
+            queue_job_as(s, id, JobKind::Training, &request, &[])
         })
         .await?;
     Ok((StatusCode::ACCEPTED, axum::Json(accepted)))

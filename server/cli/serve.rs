@@ -10,15 +10,15 @@ use mapswarm::train::TrainingDevice;
 /// What a deployment's nodes share.
 #[derive(Args)]
 pub struct ClusterArgs {
-    /// How long a worker's claim on a mission or shard lasts without a heartbeat before
-    /// another worker may take it over (seconds).
+    /// How long a claim on a job or shard lasts without a heartbeat before another thread
+    /// or worker may take it over (seconds).
     #[arg(long, default_value_t = 30.0)]
     pub lease_s: f64,
-    /// Maps per evaluation shard (with a shared store).
+    /// Maps per evaluation shard (the unit a thread claims).
     #[arg(long, default_value_t = 1000)]
     pub shard_maps: usize,
-    /// KiB a recording is stored in a shared store in, a row each (so no recording is ever
-    /// one message or one buffer).
+    /// KiB a recording or artifact is stored in, a row each (so none is ever one message
+    /// or one buffer).
     #[arg(long, default_value_t = 8192, value_parser = clap::value_parser!(u32).range(1..=262_144))]
     pub store_chunk_kb: u32,
     /// MiB of models, datasets and checkpoints fetched from a shared store this node keeps
@@ -31,8 +31,8 @@ pub struct ClusterArgs {
 pub struct ServeArgs {
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub bind: String,
-    /// Where the SQLite database and recordings live (with PostgreSQL: trainings, their
-    /// models, uploaded datasets, scratch).
+    /// Where the SQLite database lives, and this node's files (trainings between
+    /// checkpoints, their models, uploaded datasets, recordings while written, the cache).
     #[arg(long, default_value = "mapswarm-data")]
     pub data: PathBuf,
     /// The store: sqlite://PATH (default: DATA/mapswarm.db) or postgres://USER@HOST/DB,

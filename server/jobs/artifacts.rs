@@ -11,7 +11,7 @@ use anyhow::Context;
 
 use super::{Engine, EngineInner};
 use crate::brain::load_model;
-use crate::store::{ArtifactFile, PgBackend};
+use crate::store::{ArtifactFile, Backend};
 
 /// Blobs fetched from the shared store, under a byte budget.
 pub struct ArtifactCache {
@@ -31,7 +31,7 @@ impl ArtifactCache {
     }
 
     /// Copies each of `files` to `dest/<path>`, through the cache.
-    pub fn materialise(&self, pg: &PgBackend, files: &[ArtifactFile], dest: &Path) -> anyhow::Result<()> {
+    pub fn materialise(&self, store: &dyn Backend, files: &[ArtifactFile], dest: &Path) -> anyhow::Result<()> {
         let _one = self.lock.lock().unwrap_or_else(|p| p.into_inner());
         std::fs::create_dir_all(&self.dir)?;
         for f in files {
@@ -44,7 +44,7 @@ impl ArtifactCache {
                     .open(&blob)
                     .and_then(|file| file.set_modified(std::time::SystemTime::now()));
             } else {
-                pg.fetch_blob(&f.hash, &blob)?;
+                store.fetch_blob(&f.hash, &blob)?;
             }
             let target = dest.join(&f.path);
             if let Some(parent) = target.parent() {
@@ -98,7 +98,7 @@ fn safe_relative(path: &str) -> bool {
 
 /// Stores every regular file under `dir` (but those under a top folder in `skip`) as a
 /// blob: the owner's file list.
-pub fn publish_dir(pg: &PgBackend, dir: &Path, skip: &[&str], chunk_bytes: usize) -> anyhow::Result<Vec<ArtifactFile>> {
+pub fn publish_dir(store: &dyn Backend, dir: &Path, skip: &[&str], chunk_bytes: usize) -> anyhow::Result<Vec<ArtifactFile>> {
     let mut files = Vec::new();
     let mut stack = vec![PathBuf::new()];
     while let Some(rel) = stack.pop() {
@@ -110,7 +110,7 @@ pub fn publish_dir(pg: &PgBackend, dir: &Path, skip: &[&str], chunk_bytes: usize
             if kind.is_dir() && !(rel.as_os_str().is_empty() && skip.contains(&name.as_str())) {
                 stack.push(path);
             } else if kind.is_file() {
-                let hash = pg.put_blob(&entry.path(), chunk_bytes)?;
+                let hash = store.put_blob(&entry.path(), chunk_bytes)?;
                 files.push(ArtifactFile {
                     path: path.to_string_lossy().to_string(),
                     hash,
@@ -124,18 +124,18 @@ pub fn publish_dir(pg: &PgBackend, dir: &Path, skip: &[&str], chunk_bytes: usize
 
 /// Enters a model folder in the shared store (its files but any checkpoint); false when
 /// the store has a model of that name already.
-pub fn publish_model(state: &EngineInner, pg: &PgBackend, name: &str, dir: &Path) -> anyhow::Result<bool> {
+pub fn publish_model(state: &EngineInner, store: &dyn Backend, name: &str, dir: &Path) -> anyhow::Result<bool> {
     let card: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("config.json"))?)?;
-    let files = publish_dir(pg, dir, &["checkpoint"], state.store_chunk_bytes)?;
-    Ok(pg.add_model(name, &card, &super::host_name(), &files)?)
+    let files = publish_dir(store, dir, &["checkpoint"], state.store_chunk_bytes)?;
+    Ok(store.add_model(name, &card, &super::host_name(), &files)?)
 }
 
 /// Enters every model this node holds that the store lacks.
-pub fn publish_models(state: &EngineInner, pg: &PgBackend) -> anyhow::Result<usize> {
-    let stored: std::collections::HashSet<String> = pg.stored_models()?.into_iter().map(|m| m.name).collect();
+pub fn publish_models(state: &EngineInner, store: &dyn Backend) -> anyhow::Result<usize> {
+    let stored: std::collections::HashSet<String> = store.stored_models()?.into_iter().map(|m| m.name).collect();
     let mut added = 0;
     for (name, model) in state.models() {
-        if !stored.contains(&name) && publish_model(state, pg, &name, &model.dir)? {
+        if !stored.contains(&name) && publish_model(state, store, &name, &model.dir)? {
             added += 1;
         }
     }
@@ -143,16 +143,16 @@ pub fn publish_models(state: &EngineInner, pg: &PgBackend) -> anyhow::Result<usi
 }
 
 /// Loads every model of the store this node lacks (fetched into `cache/models/NAME`).
-pub fn sync_models(state: &EngineInner, pg: &PgBackend) -> anyhow::Result<usize> {
+pub fn sync_models(state: &EngineInner, store: &dyn Backend) -> anyhow::Result<usize> {
     let mut loaded = 0;
-    for stored in pg.stored_models()? {
+    for stored in store.stored_models()? {
         if state.model(&stored.name).is_some() {
             continue;
         }
         let dir = state.store.dir.join("cache").join("models").join(&stored.name);
         let _ = std::fs::remove_dir_all(&dir);
-        let files = pg.files(&format!("model:{}", stored.name))?;
-        state.artifacts.materialise(pg, &files, &dir)?;
+        let files = store.files(&format!("model:{}", stored.name))?;
+        state.artifacts.materialise(store, &files, &dir)?;
         let model = load_model(&dir, &state.device).with_context(|| format!("loading model '{}' from the store", stored.name))?;
         state.add_model(model);
         loaded += 1;
@@ -168,8 +168,8 @@ pub fn dataset_part(k: usize) -> String {
 
 /// Makes `dest` hold the uploaded dataset `name` as the store has it (every part, unpacked
 /// in order), unless it does already: whether it changed.
-pub fn sync_dataset(state: &EngineInner, pg: &PgBackend, name: &str, dest: &Path) -> anyhow::Result<bool> {
-    let parts = pg.files(&format!("dataset:{name}"))?;
+pub fn sync_dataset(state: &EngineInner, store: &dyn Backend, name: &str, dest: &Path) -> anyhow::Result<bool> {
+    let parts = store.files(&format!("dataset:{name}"))?;
     anyhow::ensure!(!parts.is_empty(), "the store has no files of dataset '{name}'");
     let stamp: String = parts.iter().map(|p| format!("{}\n", p.hash)).collect();
     let stamp_file = dest.join(PARTS_STAMP);
@@ -178,7 +178,7 @@ pub fn sync_dataset(state: &EngineInner, pg: &PgBackend, name: &str, dest: &Path
     }
     let zips = state.store.dir.join("cache").join("uploads").join(name);
     let _ = std::fs::remove_dir_all(&zips);
-    state.artifacts.materialise(pg, &parts, &zips)?;
+    state.artifacts.materialise(store, &parts, &zips)?;
     let _ = std::fs::remove_dir_all(dest);
     for (k, part) in parts.iter().enumerate() {
         let bytes = std::fs::read(zips.join(&part.path))?;
@@ -201,11 +201,11 @@ const CATALOGUE_EVERY: std::time::Duration = std::time::Duration::from_secs(2);
 pub fn spawn_catalogue(state: &Engine) -> std::io::Result<std::thread::JoinHandle<()>> {
     let state = state.clone();
     std::thread::Builder::new().name("mapswarm-catalogue".into()).spawn(move || {
-        let pg = state.store.shared().expect("a catalogue needs a shared store");
+        let store: &dyn Backend = &*state.store;
         let mut published = false;
         while !state.is_stopping() {
             if !published {
-                match publish_models(&state, pg) {
+                match publish_models(&state, store) {
                     Ok(n) => {
                         published = true;
                         tracing::info!(models = n, "models entered in the shared store");
@@ -213,7 +213,7 @@ pub fn spawn_catalogue(state: &Engine) -> std::io::Result<std::thread::JoinHandl
                     Err(e) => tracing::warn!("publishing this node's models: {e:#}"),
                 }
             }
-            if let Err(e) = sync_models(&state, pg) {
+            if let Err(e) = sync_models(&state, store) {
                 tracing::warn!("fetching the store's models: {e:#}");
             }
             let start = std::time::Instant::now();

@@ -1,11 +1,12 @@
-//! Workers of a deployment past one machine: threads of `mapswarm worker` (or of a
-//! server, unless `--workers 0`) that claim missions, evaluation shards and trainings from
-//! the shared PostgreSQL store, each under a lease a heartbeat renews. A worker killed
-//! with -9 stops renewing: its lease runs out and another worker takes the job over — a
-//! mission runs again from step 0 (the same steps, since a mission is deterministic), a
-//! shard again whole, a training from its last checkpoint in the store. One that is
-//! stopped (SIGTERM) gives its work back to the queue at once. Every thread runs one job
-//! at a time on one core, so `--threads K` is K jobs at once.
+//! The one way a job runs, on every deployment: a thread (of `mapswarm serve` over SQLite
+//! or PostgreSQL, or of `mapswarm worker`) claims a mission, an evaluation shard or a
+//! training from the store under a lease that a heartbeat renews, runs it, and ends its
+//! row. A process killed with -9 stops renewing: its lease runs out and the next claimant
+//! takes the job over — a mission runs again from step 0 (the same steps, since a mission
+//! is deterministic), a shard again whole, a training from its last checkpoint in the
+//! store. One that is stopped (SIGTERM) gives its work back to the queue at once. A
+//! mission's steps are the store's rows and its recording goes there in chunks when it
+//! ends, so any node streams and serves it.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -13,33 +14,37 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 
 use super::mission::fly_mission;
+use super::pools::Lane;
 use super::{CancelReason, EvalSpec, JobKind, JobStatus, LiveJob, MissionSpec};
 use super::{Engine, EngineInner};
 use crate::brain::LoadedModel;
 use crate::eval::{
     EvalControl, EvalModels, EvalTallies, Shard, ShardResult, add_shard, assemble_report, eval_shards, plan_eval, run_shard,
 };
-use crate::store::{Backend, Claimed, PgBackend, ShardRow, WorkerRow};
+use crate::store::{Backend, Claimed, ShardRow, WorkerRow};
 
-/// How long an idle worker waits before it looks at the queue again.
+/// How long an idle thread waits before it looks at the queue again (a submission to
+/// this process wakes it at once).
 const IDLE: Duration = Duration::from_millis(200);
 
-/// Starts `count` claiming threads.
-/// Starts `count` claiming threads, and (with any) this process's entry in the registry
+/// Starts a claiming thread per lane, and (with any) this process's entry in the registry
 /// of workers, renewed while it runs and removed when it stops.
-pub fn spawn(state: &Engine, count: usize) -> anyhow::Result<Vec<std::thread::JoinHandle<()>>> {
+pub fn spawn(state: &Engine, lanes: &[Lane]) -> anyhow::Result<Vec<std::thread::JoinHandle<()>>> {
+    let count = lanes.len();
     if count == 0 {
         return Ok(vec![]);
     }
     let host = super::host_name();
     let process = format!("{host}-{}-{}", std::process::id(), super::new_id("w"));
-    let mut handles: Vec<std::thread::JoinHandle<()>> = (0..count)
-        .map(|k| {
+    let mut handles: Vec<std::thread::JoinHandle<()>> = lanes
+        .iter()
+        .enumerate()
+        .map(|(k, &lane)| {
             let state = state.clone();
             let owner = format!("{host}-{}-{k}-{}", std::process::id(), super::new_id("w"));
             std::thread::Builder::new()
-                .name(format!("mapswarm-cluster-{k}"))
-                .spawn(move || claim_loop(state, owner))
+                .name(format!("mapswarm-claim-{k}"))
+                .spawn(move || claim_loop(state, owner, lane))
         })
         .collect::<std::io::Result<_>>()?;
     let entry = WorkerRow {
@@ -64,7 +69,7 @@ pub fn spawn(state: &Engine, count: usize) -> anyhow::Result<Vec<std::thread::Jo
 
 /// Keeps this process in the registry of workers until it stops.
 fn stay_registered(state: Engine, entry: WorkerRow) {
-    let pg = state.store.shared().expect("cluster workers need a shared store");
+    let store: &dyn Backend = &*state.store;
     let every = Duration::from_secs_f64(state.lease_s / 3.0);
     let mut registered = false;
     let mut last: Option<Instant> = None;
@@ -72,55 +77,66 @@ fn stay_registered(state: Engine, entry: WorkerRow) {
         if last.is_none_or(|t| t.elapsed() >= every) {
             last = Some(Instant::now());
             let renewed = if registered {
-                pg.worker_seen(&entry.id)
+                store.worker_seen(&entry.id)
             } else {
-                pg.register_worker(&entry).map(|()| true)
+                store.register_worker(&entry).map(|()| true)
             };
             registered = matches!(renewed, Ok(true));
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    let _ = pg.remove_worker(&entry.id);
+    let _ = store.remove_worker(&entry.id);
 }
 
-fn claim_loop(state: Engine, owner: String) {
-    tracing::info!(worker = owner, "claiming jobs from the shared store");
+fn claim_loop(state: Engine, owner: String, lane: Lane) {
+    tracing::debug!(worker = owner, ?lane, "claiming jobs");
     while !state.is_stopping() {
-        let pg = state.store.shared().expect("cluster workers need a shared store");
-        match claim_and_run(&state, pg, &owner) {
+        let store: &dyn Backend = &*state.store;
+        let claimed = lane.iter().try_fold(false, |ran, &kind| match ran {
+            true => Ok(true),
+            false => claim_and_run(&state, store, &owner, kind),
+        });
+        match claimed {
             Ok(true) => {}
-            Ok(false) => std::thread::sleep(IDLE),
+            Ok(false) => state.wait_for_work(IDLE),
             Err(e) => {
-                tracing::warn!(worker = owner, "shared store: {e:#}");
+                tracing::warn!(worker = owner, "store: {e:#}");
                 std::thread::sleep(IDLE * 5);
             }
         }
     }
 }
 
-/// One unit of work, missions first (someone may be watching): whether there was one.
-fn claim_and_run(state: &EngineInner, pg: &PgBackend, owner: &str) -> anyhow::Result<bool> {
+/// One unit of work of `kind`: whether there was one.
+fn claim_and_run(state: &EngineInner, store: &dyn Backend, owner: &str, kind: JobKind) -> anyhow::Result<bool> {
     let models: Vec<String> = state.models().keys().cloned().collect();
     let lease = state.lease_s;
-    if let Some(claimed) = pg.claim_job(JobKind::Mission, owner, &models, lease)? {
-        run_claimed(state, pg, owner, claimed, &fly_claimed_mission)?;
-        return Ok(true);
-    }
-    if pg.plan_evaluation(&models, &mut |_, request| plan_shards(state, request).map_err(|e| format!("{e:#}")))? {
-        return Ok(true);
-    }
-    if let Some(shard) = pg.claim_shard(owner, &models, lease)? {
-        let job = shard.job.clone();
-        if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_claimed_shard(state, pg, owner, shard))).is_err() {
-            pg.fail_job(&job, "internal error (panic) while running a shard")?;
+    match kind {
+        JobKind::Mission | JobKind::Training => {
+            let Some(claimed) = store.claim_job(kind, owner, &models, lease)? else {
+                return Ok(false);
+            };
+            let work: &ClaimedWork = match kind {
+                JobKind::Mission => &fly_claimed_mission,
+                _ => &super::training::train_claimed,
+            };
+            run_claimed(state, store, owner, claimed, work)?;
+            Ok(true)
         }
-        return Ok(true);
+        JobKind::Evaluation => {
+            if store.plan_evaluation(&models, &mut |_, request| plan_shards(state, request).map_err(|e| format!("{e:#}")))? {
+                return Ok(true);
+            }
+            let Some(shard) = store.claim_shard(owner, &models, lease)? else {
+                return Ok(false);
+            };
+            let job = shard.job.clone();
+            if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_claimed_shard(state, store, owner, shard))).is_err() {
+                store.fail_job(&job, "internal error (panic) while running a shard")?;
+            }
+            Ok(true)
+        }
     }
-    if let Some(claimed) = pg.claim_job(JobKind::Training, owner, &models, lease)? {
-        run_claimed(state, pg, owner, claimed, &super::training::train_claimed)?;
-        return Ok(true);
-    }
-    Ok(false)
 }
 
 /// Renews a lease every third of it while `work` runs; `renew` answers false once the
@@ -150,6 +166,15 @@ fn with_heartbeat<R>(lease_s: f64, lost: &AtomicBool, renew: impl Fn() -> bool +
 
 struct SetOnDrop<'a>(&'a AtomicBool);
 
+/// Drops a job from this process's live view when it ends, however it ends.
+struct RemoveLive<'a>(&'a EngineInner, &'a str);
+
+impl Drop for RemoveLive<'_> {
+    fn drop(&mut self) {
+        self.0.remove_live(self.1);
+    }
+}
+
 impl Drop for SetOnDrop<'_> {
     fn drop(&mut self) {
         self.0.store(true, Ordering::SeqCst);
@@ -158,30 +183,33 @@ impl Drop for SetOnDrop<'_> {
 
 /// What a claimed job runs: its result, given the claim, its live view, and whether its
 /// lease was lost.
-pub type ClaimedWork = dyn Fn(&EngineInner, &PgBackend, &Claimed, &LiveJob, &AtomicBool) -> anyhow::Result<serde_json::Value> + Sync;
+pub type ClaimedWork = dyn Fn(&EngineInner, &dyn Backend, &Claimed, &LiveJob, &AtomicBool) -> anyhow::Result<serde_json::Value> + Sync;
 
 /// Runs a claimed mission or training under its lease's heartbeat and ends its row. A
 /// panic fails that job (as on a single node), not this thread: left running, it would be
 /// claimed again and again.
-fn run_claimed(state: &EngineInner, pg: &PgBackend, owner: &str, claimed: Claimed, work: &ClaimedWork) -> anyhow::Result<()> {
+fn run_claimed(state: &EngineInner, store: &dyn Backend, owner: &str, claimed: Claimed, work: &ClaimedWork) -> anyhow::Result<()> {
     let id = claimed.id.clone();
-    let run = std::panic::AssertUnwindSafe(|| run_owned(state, pg, owner, claimed, work));
+    let run = std::panic::AssertUnwindSafe(|| run_owned(state, store, owner, claimed, work));
     if std::panic::catch_unwind(run).is_err() {
         let error = Some("internal error (panic) while running the job");
-        pg.finish_owned(&id, owner, JobStatus::Failed, None, error, 0)?;
+        store.finish_owned(&id, owner, JobStatus::Failed, None, error, 0)?;
     }
     Ok(())
 }
 
-fn run_owned(state: &EngineInner, pg: &PgBackend, owner: &str, claimed: Claimed, work: &ClaimedWork) {
+fn run_owned(state: &EngineInner, store: &dyn Backend, owner: &str, claimed: Claimed, work: &ClaimedWork) {
     let id = claimed.id.as_str();
-    let live = LiveJob::new();
+    // Seen by this process's API: its progress, its steps, a cancel without waiting for a
+    // heartbeat.
+    let live = state.insert_live(id);
+    let _gone = RemoveLive(state, id);
     let lost = AtomicBool::new(false);
     let renew = || {
         if state.is_stopping() {
             live.cancel(CancelReason::Shutdown);
         }
-        match pg.heartbeat_job(id, owner, state.lease_s, live.progress(), live.steps()) {
+        match store.heartbeat_job(id, owner, state.lease_s, live.progress(), live.steps()) {
             Ok(Some(false)) => true,
             Ok(Some(true)) => {
                 live.cancel(CancelReason::User);
@@ -198,7 +226,7 @@ fn run_owned(state: &EngineInner, pg: &PgBackend, owner: &str, claimed: Claimed,
     let outcome = if claimed.cancel {
         Err(anyhow::anyhow!("cancelled"))
     } else {
-        with_heartbeat(state.lease_s, &lost, renew, || work(state, pg, &claimed, &live, &lost))
+        with_heartbeat(state.lease_s, &lost, renew, || work(state, store, &claimed, &live, &lost))
     };
     if lost.load(Ordering::SeqCst) {
         tracing::warn!(job = id, "lost its lease: another worker has it");
@@ -207,7 +235,7 @@ fn run_owned(state: &EngineInner, pg: &PgBackend, owner: &str, claimed: Claimed,
     let reason = if claimed.cancel { CancelReason::User } else { live.cancel_reason() };
     let (status, result, error) = match (outcome, reason) {
         (_, CancelReason::Shutdown) => {
-            let _ = pg.release_job(id, owner);
+            let _ = store.release_job(id, owner);
             return;
         }
         (Ok(value), reason) => {
@@ -217,7 +245,7 @@ fn run_owned(state: &EngineInner, pg: &PgBackend, owner: &str, claimed: Claimed,
         (Err(_), CancelReason::User) => (JobStatus::Cancelled, None, Some("cancelled".to_string())),
         (Err(e), CancelReason::None) => (JobStatus::Failed, None, Some(format!("{e:#}"))),
     };
-    if let Err(e) = pg.finish_owned(id, owner, status, result.as_ref(), error.as_deref(), live.steps()) {
+    if let Err(e) = store.finish_owned(id, owner, status, result.as_ref(), error.as_deref(), live.steps()) {
         tracing::error!(job = id, "could not store the job's end: {e}");
     }
     crate::release_freed_memory();
@@ -226,7 +254,7 @@ fn run_owned(state: &EngineInner, pg: &PgBackend, owner: &str, claimed: Claimed,
 /// A claimed mission: its steps to the store's rows, then its recording.
 fn fly_claimed_mission(
     state: &EngineInner,
-    pg: &PgBackend,
+    store: &dyn Backend,
     claimed: &Claimed,
     live: &LiveJob,
     lost: &AtomicBool,
@@ -236,6 +264,8 @@ fn fly_claimed_mission(
     let model = state
         .model(&spec.model)
         .with_context(|| format!("no model '{}' on this worker", spec.model))?;
+    // Taken over from a lost claimant: it runs again from step 0 (the same steps).
+    store.truncate_steps(id, 0)?;
     let mut to_rows = |step: &crate::mission::Step, json: &str| -> anyhow::Result<()> {
         if state.is_stopping() {
             live.cancel(CancelReason::Shutdown);
@@ -244,28 +274,28 @@ fn fly_claimed_mission(
             live.cancel(CancelReason::Shutdown);
             anyhow::bail!("lost the lease");
         }
-        Ok(pg.add_step(id, step.t, json)?)
+        Ok(store.add_step(id, step.t, json)?)
     };
     let value = fly_mission(state, id, &spec, &model, live, state.live_url.as_deref(), &mut to_rows);
     // A mission whose recording cannot be kept has not delivered: it fails, saying why.
-    store_recording(state, pg, id)?;
+    store_recording(state, store, id)?;
     value
 }
 
 /// Moves a finished recording from this machine's disk into the shared store, in chunks;
 /// the local copy goes only once the store has it all.
-fn store_recording(state: &EngineInner, pg: &PgBackend, id: &str) -> anyhow::Result<()> {
+fn store_recording(state: &EngineInner, store: &dyn Backend, id: &str) -> anyhow::Result<()> {
     let path = state.store.recording_path(id);
     if !path.exists() {
         tracing::warn!(mission = id, "no recording to store");
         return Ok(());
     }
-    let stored = pg
+    let stored = store
         .put_recording_file(id, &path, state.store_chunk_bytes)
         .with_context(|| format!("the recording could not be stored (its local copy stays at {})", path.display()))?;
     tracing::debug!(mission = id, bytes = stored, "recording stored");
     let _ = std::fs::remove_file(&path);
-    if let Err(e) = keep_quota(state, pg, id) {
+    if let Err(e) = keep_quota(state, store, id) {
         tracing::warn!("disk quota: {e}");
     }
     Ok(())
@@ -273,18 +303,18 @@ fn store_recording(state: &EngineInner, pg: &PgBackend, id: &str) -> anyhow::Res
 
 /// The database's recordings and step logs under `--disk-quota-mb`: past it, the oldest
 /// finished missions' (never `id`'s) are dropped, as a single node drops their files.
-fn keep_quota(state: &EngineInner, pg: &PgBackend, id: &str) -> anyhow::Result<()> {
-    let used = |pg: &PgBackend| -> anyhow::Result<u64> {
-        let (rrd, steps) = pg.mission_bytes()?;
+fn keep_quota(state: &EngineInner, store: &dyn Backend, id: &str) -> anyhow::Result<()> {
+    let used = |store: &dyn Backend| -> anyhow::Result<u64> {
+        let (rrd, steps) = store.mission_bytes()?;
         Ok((rrd + steps).max(0) as u64)
     };
-    if used(pg)? <= state.limits.disk_quota_bytes {
+    if used(store)? <= state.limits.disk_quota_bytes {
         return Ok(());
     }
-    for old in pg.finished_missions_oldest_first()?.iter().filter(|o| *o != id) {
-        pg.evict_mission(old)?;
+    for old in store.finished_missions_oldest_first()?.iter().filter(|o| *o != id) {
+        store.evict_mission(old)?;
         tracing::info!(mission = old, "evicted its recording and step log to keep the disk quota");
-        if used(pg)? <= state.limits.disk_quota_bytes {
+        if used(store)? <= state.limits.disk_quota_bytes {
             break;
         }
     }
@@ -330,10 +360,10 @@ fn plan_shards(state: &EngineInner, request: &serde_json::Value) -> anyhow::Resu
     shards.iter().map(|s| Ok(serde_json::to_string(s)?)).collect()
 }
 
-fn run_claimed_shard(state: &EngineInner, pg: &PgBackend, owner: &str, row: ShardRow) {
+fn run_claimed_shard(state: &EngineInner, store: &dyn Backend, owner: &str, row: ShardRow) {
     let started = Instant::now();
     let lost = AtomicBool::new(false);
-    let renew = || pg.heartbeat_shard(&row.job, row.k, owner, state.lease_s).unwrap_or(true);
+    let renew = || store.heartbeat_shard(&row.job, row.k, owner, state.lease_s).unwrap_or(true);
     let computed = (|| -> anyhow::Result<(EvalSpec, Models, ShardResult)> {
         let spec: EvalSpec = serde_json::from_value(row.request.clone()).context("the evaluation's request")?;
         let shard: Shard = serde_json::from_str(&row.spec).context("the shard's spec")?;
@@ -346,7 +376,7 @@ fn run_claimed_shard(state: &EngineInner, pg: &PgBackend, owner: &str, row: Shar
             cancel: &cancel,
         };
         let result = with_heartbeat(state.lease_s, &lost, renew, || {
-            run_shard(models.eval(), ds.as_ref(), &spec.request, &plan, &shard, &ctl, 1)
+            run_shard(models.eval(), ds.as_ref(), &spec.request, &plan, &shard, &ctl, state.shard_threads)
         })?;
         Ok((spec, models, result))
     })();
@@ -354,20 +384,20 @@ fn run_claimed_shard(state: &EngineInner, pg: &PgBackend, owner: &str, row: Shar
         return;
     }
     if state.is_stopping() {
-        let _ = pg.release_shard(&row.job, row.k, owner);
+        let _ = store.release_shard(&row.job, row.k, owner);
         return;
     }
     let (spec, models, result) = match computed {
         Ok(c) => c,
         Err(e) => {
-            let _ = pg.fail_job(&row.job, &format!("{e:#}"));
+            let _ = store.fail_job(&row.job, &format!("{e:#}"));
             return;
         }
     };
     let ran_s = started.elapsed().as_secs_f64();
     let mut merge = |parts: &[(String, String)]| merge_report(state, &spec, &models, parts, row.created).map_err(|e| format!("{e:#}"));
     let text = serde_json::to_string(&result).unwrap_or_default();
-    if let Err(e) = pg.complete_shard(&row.job, row.k, owner, &text, &mut merge) {
+    if let Err(e) = store.complete_shard(&row.job, row.k, owner, &text, &mut merge) {
         tracing::error!(evaluation = row.job, "could not store a shard: {e}");
     }
     tracing::debug!(

@@ -1,18 +1,17 @@
 //! The job engine's state, as data: the models (the shipped ones and those trainings made,
-//! added while it runs), the datasets (built-in and uploaded, each opened once), the store,
-//! the three job queues of one machine, the live view of unfinished jobs, the limits and
-//! budgets. The threads that take from the queues are in `pools.rs`; nothing here runs a
-//! job.
+//! added while it runs), the datasets (built-in and uploaded, each opened once), the store
+//! (whose jobs table is the queue, on every deployment), the live view of the jobs this
+//! process runs, the limits and budgets. The threads that claim jobs are in `pools.rs` and
+//! `cluster.rs`; nothing here runs a job.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
-use std::sync::{Arc, Mutex, OnceLock, RwLock};
+use std::sync::{Arc, Condvar, Mutex, OnceLock, RwLock};
 
 use burn::prelude::Device;
 
-use super::{Job, JobKind, LiveJob};
+use super::{JobKind, LiveJob};
 use crate::brain::{LoadedModel, load_model};
 use crate::store::{DatabaseUrl, Store};
 use crate::train::TrainingDevice;
@@ -29,7 +28,7 @@ pub struct Limits {
     pub disk_quota_bytes: u64,
     /// Decoded pixels all concurrent uploads may hold at once.
     pub upload_pixel_budget: u32,
-    /// Jobs each queue may hold waiting; one more answers 429.
+    /// Jobs of each kind that may wait in the queue; one more answers 429.
     pub queue: usize,
     /// What an uploaded dataset may hold once inflated.
     pub dataset_upload: UploadLimits,
@@ -53,24 +52,28 @@ pub struct EngineOptions {
     pub data: PathBuf,
     pub models: PathBuf,
     pub assets: PathBuf,
-    /// Worker threads for missions.
+    /// Claiming threads: for missions on one machine (none at 0: the node runs no job of
+    /// any kind), for every kind on a shared store.
     pub workers: usize,
-    /// Worker threads for evaluations.
+    /// On one machine: threads for evaluation shards.
     pub eval_workers: usize,
-    /// Trainings run at the same time.
+    /// On one machine: trainings run at the same time.
     pub training_workers: usize,
+    /// On one machine: cores an evaluation shard runs on (on a shared store, one: every
+    /// claiming thread is a core).
+    pub shard_threads: usize,
     pub limits: Limits,
     /// Where the rows live: the data folder's SQLite file when `None`.
     pub database: Option<DatabaseUrl>,
     /// With a shared store: bytes of fetched artifacts (models, datasets, checkpoints) the
     /// local cache keeps.
     pub cache_bytes: u64,
-    /// With a shared store: how long a worker's claim on a mission or shard lasts without a
-    /// heartbeat before another worker may take it over.
+    /// How long a claim on a job or shard lasts without a heartbeat before another thread
+    /// or worker may take it over.
     pub lease_s: f64,
-    /// With a shared store: maps per evaluation shard.
+    /// Maps per evaluation shard.
     pub shard_maps: usize,
-    /// With a shared store: the bytes of one stored chunk of a recording.
+    /// The bytes of one stored chunk of a recording or artifact.
     pub store_chunk_bytes: usize,
     /// Where trainings' tensors live (`serve --training-device`).
     pub training_device: TrainingDevice,
@@ -86,6 +89,7 @@ impl EngineOptions {
             workers: 2,
             eval_workers: 1,
             training_workers: 1,
+            shard_threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
             limits: Limits::default(),
             database: None,
             cache_bytes: 2 << 30,
@@ -97,9 +101,9 @@ impl EngineOptions {
     }
 }
 
-/// A bounded queue of one kind of job.
+/// One kind of job's share of the queue: how many may wait, and this process's threads
+/// that claim it.
 pub struct JobQueue {
-    sender: SyncSender<Job>,
     pub capacity: usize,
     pub workers: usize,
 }
@@ -116,8 +120,10 @@ pub struct EngineInner {
     datasets: Mutex<HashMap<(String, Split), DatasetCell>>,
     /// Datasets actually opened (read from disk or generated) since the start.
     pub dataset_opens: AtomicUsize,
-    /// Jobs that are queued or running; a job leaves when it ends.
+    /// The jobs this process runs now; a job leaves when it ends.
     pub live: Mutex<HashMap<String, Arc<LiveJob>>>,
+    /// Counts submissions, to wake the claiming threads at once.
+    work_posted: (Mutex<u64>, Condvar),
     pub missions: JobQueue,
     pub evaluations: JobQueue,
     pub trainings: JobQueue,
@@ -128,13 +134,13 @@ pub struct EngineInner {
     pub disk_used: AtomicU64,
     /// Where missions stream live (the proxy's writers' URL on this machine).
     pub live_url: Option<String>,
-    /// With a shared store: the lease and shard size its workers use.
     pub lease_s: f64,
     /// When this process started (epoch seconds).
     pub started: f64,
     /// What `/metrics` counts in this process.
     pub metrics: super::metrics::ProcessMetrics,
     pub shard_maps: usize,
+    pub shard_threads: usize,
     pub store_chunk_bytes: usize,
     pub training_device: TrainingDevice,
     /// With a shared store: what this node fetched of its artifacts.
@@ -152,13 +158,6 @@ impl std::ops::Deref for Engine {
     fn deref(&self) -> &EngineInner {
         &self.0
     }
-}
-
-/// The receiving ends of the queues, for the workers.
-pub struct QueueReceivers {
-    pub missions: Receiver<Job>,
-    pub evaluations: Receiver<Job>,
-    pub trainings: Receiver<Job>,
 }
 
 /// Loads every model directory under `dir` (those with a config.json); a broken one is
@@ -186,9 +185,9 @@ pub fn load_models(dir: &std::path::Path, device: &Device) -> BTreeMap<String, A
 }
 
 impl Engine {
-    /// The engine and its queues' receiving ends (`pools::start` gives those to threads);
-    /// running missions stream live to `live_url`.
-    pub fn new(opts: &EngineOptions, live_url: Option<String>) -> anyhow::Result<(Self, QueueReceivers)> {
+    /// The engine (`pools::start` starts its threads); running missions stream live to
+    /// `live_url`.
+    pub fn new(opts: &EngineOptions, live_url: Option<String>) -> anyhow::Result<Self> {
         // A device this build lacks is refused here, not by a training job later.
         opts.training_device.device()?;
         let device = Device::flex();
@@ -199,16 +198,14 @@ impl Engine {
             models.entry(name).or_insert(m);
         }
         let capacity = opts.limits.queue.max(1);
-        // With a shared store, `workers` threads claim missions and evaluations alike.
-        let shared = store.shared().is_some();
-        let (mission_workers, eval_workers) = if shared {
-            (opts.workers, opts.workers)
-        } else {
-            (opts.workers.max(1), opts.eval_workers.max(1))
+        // With a shared store, `workers` threads claim every kind; on one machine each kind
+        // has its own, and `--workers 0` leaves none.
+        let store_shared = store.is_shared();
+        let (mission_workers, eval_workers, training_workers) = match (store_shared, opts.workers) {
+            (true, n) => (n, n, n),
+            (false, 0) => (0, 0, 0),
+            (false, n) => (n, opts.eval_workers.max(1), opts.training_workers.max(1)),
         };
-        let (mission_tx, mission_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
-        let (eval_tx, eval_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
-        let (training_tx, training_rx) = std::sync::mpsc::sync_channel::<Job>(capacity);
         let disk_used = AtomicU64::new(store.files_bytes());
         let inner = EngineInner {
             store,
@@ -219,20 +216,18 @@ impl Engine {
             datasets: Mutex::new(HashMap::new()),
             dataset_opens: AtomicUsize::new(0),
             live: Mutex::new(HashMap::new()),
+            work_posted: (Mutex::new(0), Condvar::new()),
             missions: JobQueue {
-                sender: mission_tx,
                 capacity,
                 workers: mission_workers,
             },
             evaluations: JobQueue {
-                sender: eval_tx,
                 capacity,
                 workers: eval_workers,
             },
             trainings: JobQueue {
-                sender: training_tx,
                 capacity,
-                workers: opts.training_workers.max(1),
+                workers: training_workers,
             },
             shutting_down: AtomicBool::new(false),
             shutdown_tx: tokio::sync::watch::channel(false).0,
@@ -243,17 +238,13 @@ impl Engine {
             started: crate::store::now(),
             metrics: Default::default(),
             shard_maps: opts.shard_maps.clamp(1, 1_000_000),
+            shard_threads: if store_shared { 1 } else { opts.shard_threads.clamp(1, 1024) },
             store_chunk_bytes: opts.store_chunk_bytes.clamp(1, 256 << 20),
             training_device: opts.training_device,
             artifacts: super::artifacts::ArtifactCache::new(opts.data.join("cache").join("blobs"), opts.cache_bytes),
             dataset_sync: Mutex::new(()),
         };
-        let receivers = QueueReceivers {
-            missions: mission_rx,
-            evaluations: eval_rx,
-            trainings: training_rx,
-        };
-        Ok((Self(Arc::new(inner)), receivers))
+        Ok(Self(Arc::new(inner)))
     }
 }
 
@@ -301,11 +292,12 @@ impl EngineInner {
     /// Brings an uploaded dataset's folder up to date with the shared store (another node
     /// took the upload, or it grew), forgetting its opened splits when it changed.
     pub fn sync_dataset(&self, name: &str) -> Result<(), WorldError> {
-        let (Some(pg), true) = (self.store.shared(), self.store.has_dataset(name)) else {
+        if !self.store.is_shared() || !self.store.has_dataset(name) {
             return Ok(());
-        };
+        }
+        let store: &dyn crate::store::Backend = &*self.store;
         let _one = self.dataset_sync.lock().unwrap_or_else(|p| p.into_inner());
-        let changed = super::artifacts::sync_dataset(self, pg, name, &self.store.dataset_dir(name))
+        let changed = super::artifacts::sync_dataset(self, store, name, &self.store.dataset_dir(name))
             .map_err(|e| WorldError::Io(format!("dataset '{name}' from the shared store: {e:#}")))?;
         if changed {
             let key = DatasetSpec::Folder(self.store.dataset_dir(name)).to_string();
@@ -343,13 +335,19 @@ impl EngineInner {
         }
     }
 
-    /// Queues a job, or gives it back when its queue is full.
-    #[allow(clippy::result_large_err)]
-    pub fn enqueue(&self, job: Job) -> Result<(), Job> {
-        match self.queue(job.kind()).sender.try_send(job) {
-            Ok(()) => Ok(()),
-            Err(TrySendError::Full(job)) | Err(TrySendError::Disconnected(job)) => Err(job),
-        }
+    /// A job was submitted: this process's idle claiming threads look at once.
+    pub fn post_work(&self) {
+        let (count, posted) = &self.work_posted;
+        *count.lock().unwrap_or_else(|p| p.into_inner()) += 1;
+        posted.notify_all();
+    }
+
+    /// Waits up to `timeout` for a submission (another process's comes at the next look).
+    pub fn wait_for_work(&self, timeout: std::time::Duration) {
+        let (count, posted) = &self.work_posted;
+        let seen = count.lock().unwrap_or_else(|p| p.into_inner());
+        let before = *seen;
+        let _ = posted.wait_timeout_while(seen, timeout, |n| *n == before && !self.is_stopping());
     }
 
     pub fn live_job(&self, id: &str) -> Option<Arc<LiveJob>> {

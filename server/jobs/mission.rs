@@ -31,12 +31,12 @@ pub fn mission_map(state: &EngineInner, spec: &MissionSpec) -> anyhow::Result<(M
     }
 }
 
-/// Where a mission's step lines go (the step file, or the shared store's rows).
+/// Where a mission's step lines go: the job's step rows.
 pub type StepSink<'a> = dyn FnMut(&Step, &str) -> anyhow::Result<()> + 'a;
 
 /// The one mission loop with its two consumers: each step's JSON line to `sink` (a step is
 /// counted once it is there: the event streams read it from there) and the recording
-/// (`recordings/<id>.rrd`, streamed live to `proxy` too).
+/// (`recordings/<id>.rrd` until it goes to the store, streamed live to `proxy` too).
 pub fn fly_mission(
     state: &EngineInner,
     id: &str,

@@ -1,9 +1,9 @@
 //! The job engine, below the HTTP API and above the store: what a job is, as data (the
 //! validated specs stored in the `request` column, why one was stopped, the live view of
-//! one queued or running), the engine's state (`engine`), the pools of one machine
-//! (`pools`), the claims of a deployment past one (`cluster`), trainings (`training`),
-//! artifacts in the shared store (`artifacts`), the live relay (`relay`) and what the
-//! process counts (`metrics`). Its kind and status are the store's (`store::job`).
+//! one this process runs), the engine's state (`engine`), this process's threads
+//! (`pools`), how a claimed job runs (`cluster`), trainings (`training`), artifacts in the
+//! shared store (`artifacts`), the live relay (`relay`) and what the process counts
+//! (`metrics`). Its kind and status are the store's (`store::job`).
 
 mod artifacts;
 mod cluster;
@@ -16,18 +16,15 @@ mod training;
 
 pub use crate::store::{INTERRUPTED, JobKind, JobStatus};
 pub use artifacts::{PARTS_STAMP, dataset_part, sync_models};
-pub use engine::{Engine, EngineInner, EngineOptions, JobQueue, Limits, QueueReceivers, load_models};
+pub use engine::{Engine, EngineInner, EngineOptions, JobQueue, Limits, load_models};
 pub use mission::{StepSink, fly_mission, mission_header, mission_map};
 pub use pools::start;
 pub use training::{LineSink, OnCheckpoint};
 
-use std::sync::Arc;
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU8, AtomicU64, AtomicUsize, Ordering};
 
 use serde::{Deserialize, Serialize};
 
-use crate::brain::LoadedModel;
 use crate::eval::EvalRequest;
 use crate::mission::MissionSettings;
 use crate::world::Split;
@@ -114,55 +111,6 @@ pub struct TrainingSpec {
     pub robot_steps: u64,
 }
 
-/// A job as a worker receives it: the spec and the models it needs, already loaded.
-pub enum Job {
-    Mission {
-        id: String,
-        spec: MissionSpec,
-        model: Arc<LoadedModel>,
-    },
-    Evaluation {
-        id: String,
-        spec: EvalSpec,
-        model: Arc<LoadedModel>,
-        compare: Vec<Arc<LoadedModel>>,
-        central: Option<Arc<LoadedModel>>,
-    },
-    Training {
-        id: String,
-        spec: Box<TrainingSpec>,
-    },
-}
-
-impl Job {
-    pub fn id(&self) -> &str {
-        match self {
-            Job::Mission { id, .. } | Job::Evaluation { id, .. } | Job::Training { id, .. } => id,
-        }
-    }
-    /// The models a worker must hold to run it.
-    pub fn needs(&self) -> Vec<String> {
-        match self {
-            Job::Mission { model, .. } => vec![model.name.clone()],
-            Job::Evaluation {
-                model, compare, central, ..
-            } => std::iter::once(model)
-                .chain(compare)
-                .chain(central)
-                .map(|m| m.name.clone())
-                .collect(),
-            Job::Training { .. } => vec![],
-        }
-    }
-    pub fn kind(&self) -> JobKind {
-        match self {
-            Job::Mission { .. } => JobKind::Mission,
-            Job::Evaluation { .. } => JobKind::Evaluation,
-            Job::Training { .. } => JobKind::Training,
-        }
-    }
-}
-
 /// The mission outcome the API shows: the loop's result with the class names beside it.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct MissionOutcome {
@@ -177,20 +125,15 @@ pub fn end_event(status: JobStatus, error: Option<&str>, result: Option<&serde_j
     serde_json::json!({"status": status, "error": error, "result": result}).to_string()
 }
 
-/// A job while it is queued or running. Its steps are in the step file, not here: this
-/// holds a count, so a running mission's memory does not grow with its length, and the
-/// whole thing is dropped once the job ends.
+/// A job while this process runs it. Its steps are the store's rows, not here: this holds
+/// a count, so a running mission's memory does not grow with its length, and the whole
+/// thing is dropped once the job ends.
 pub struct LiveJob {
     cancel: AtomicU8,
     /// f64 bits of progress 0..1.
     progress: AtomicU64,
-    /// Steps written (and flushed) to the step file so far.
+    /// Steps written to the store so far.
     steps: AtomicUsize,
-    /// The final SSE event's data once the job ended.
-    end: Mutex<Option<String>>,
-    done: AtomicBool,
-    /// Bumped whenever `steps` or `done` change, to wake the event streams.
-    pub tx: tokio::sync::watch::Sender<usize>,
 }
 
 impl LiveJob {
@@ -199,9 +142,6 @@ impl LiveJob {
             cancel: AtomicU8::new(CancelReason::None as u8),
             progress: AtomicU64::new(0f64.to_bits()),
             steps: AtomicUsize::new(0),
-            end: Mutex::new(None),
-            done: AtomicBool::new(false),
-            tx: tokio::sync::watch::channel(0).0,
         }
     }
     pub fn progress(&self) -> f64 {
@@ -213,25 +153,13 @@ impl LiveJob {
     pub fn steps(&self) -> usize {
         self.steps.load(Ordering::SeqCst)
     }
-    /// A resumed job's step file already holds `n` lines.
+    /// A resumed job already has `n` steps.
     pub fn set_steps(&self, n: usize) {
         self.steps.store(n, Ordering::SeqCst);
     }
-    /// One more step is in the step file.
+    /// One more step is in the store.
     pub fn step_written(&self) {
-        let n = self.steps.fetch_add(1, Ordering::SeqCst) + 1;
-        self.tx.send_replace(n);
-    }
-    pub fn finish(&self, end: String) {
-        *self.end.lock().unwrap_or_else(|p| p.into_inner()) = Some(end);
-        self.done.store(true, Ordering::SeqCst);
-        self.tx.send_modify(|_| {});
-    }
-    pub fn is_done(&self) -> bool {
-        self.done.load(Ordering::SeqCst)
-    }
-    pub fn end(&self) -> Option<String> {
-        self.end.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.steps.fetch_add(1, Ordering::SeqCst);
     }
     pub fn cancel(&self, reason: CancelReason) {
         let _ = self
@@ -265,18 +193,6 @@ pub fn new_id(prefix: &str) -> String {
         "{prefix}-{:012x}",
         crate::mix_seed(nanos, n ^ std::process::id() as u64) & 0xFFFF_FFFF_FFFF
     )
-}
-
-/// Cuts a job's step log to its last whole line (a crash may have cut the last one) and
-/// returns what is left.
-pub fn whole_lines(path: &std::path::Path) -> std::io::Result<Vec<u8>> {
-    let mut text = std::fs::read(path)?;
-    let whole = text.iter().rposition(|&b| b == b'\n').map(|k| k + 1).unwrap_or(0);
-    if whole < text.len() {
-        text.truncate(whole);
-        std::fs::write(path, &text)?;
-    }
-    Ok(text)
 }
 
 /// This machine's name (`gethostname`), for the registry and the lease owners.

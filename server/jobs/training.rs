@@ -1,11 +1,11 @@
-//! A training job on the worker pool: the project's own `train` (team or central) on the
-//! job's [`TrainingSpec`], writing into `trainings/<id>/` with a checkpoint per epoch. Its
-//! progress goes to the job's step file (a line every few batches and one per epoch), which
-//! the event stream reads; a cancel or a shutdown stops it before the next batch. When it
-//! finishes, its model folder moves to `models/<name>/` with `config.json`, `model.bpk`,
-//! `training.csv` and `validation.json`, and the server serves it from then on.
-
-use std::io::Write;
+//! A training job: the project's own `train` (team or central) on the job's
+//! [`TrainingSpec`], writing into `trainings/<id>/` with a checkpoint per epoch that is
+//! also put in the store, so a training whose process is lost resumes from it wherever it
+//! is claimed next. Its progress goes to the job's step rows (a line every few batches and
+//! one per epoch), which the event stream reads; a cancel or a shutdown stops it before the
+//! next batch. When it finishes, its model folder moves to `models/<name>/` with
+//! `config.json`, `model.bpk`, `training.csv` and `validation.json`, and the server serves
+//! it from then on (with a shared store, every node does).
 
 use anyhow::Context;
 use serde_json::json;
@@ -13,15 +13,15 @@ use serde_json::json;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use super::EngineInner;
-use super::{CancelReason, Job, LiveJob, TrainingSpec};
+use super::{CancelReason, LiveJob, TrainingSpec};
 use crate::brain::{ModelCard, load_model, save_card};
-use crate::store::{Claimed, PgBackend};
+use crate::store::{Backend, Claimed};
 use crate::train::{EpochStats, TrainOptions, TrainProgress, train};
 
 /// Progress lines an epoch writes at most, besides its own line.
 const BATCH_LINES_PER_EPOCH: usize = 50;
 
-/// Where a training's progress lines go: the step file, or the shared store's rows.
+/// Where a training's progress lines go: the job's step rows.
 pub type LineSink<'a> = dyn FnMut(&str) -> anyhow::Result<()> + 'a;
 
 /// What a training does after each epoch's checkpoint, given (epochs done, lines written).
@@ -97,26 +97,7 @@ fn train_options(state: &EngineInner, id: &str, spec: &TrainingSpec) -> anyhow::
     })
 }
 
-/// A training of this node's queue: progress lines appended to its step file, resumed from
-/// the checkpoint in its training folder.
-pub fn run_training(state: &EngineInner, id: &str, spec: &TrainingSpec, live: &LiveJob) -> anyhow::Result<serde_json::Value> {
-    let steps_path = state.store.steps_path(id);
-    let done = match super::whole_lines(&steps_path) {
-        Ok(text) => text.iter().filter(|&&b| b == b'\n').count(),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
-        Err(e) => return Err(e.into()),
-    };
-    let file = std::fs::OpenOptions::new().create(true).append(true).open(&steps_path)?;
-    let mut file = std::io::BufWriter::new(file);
-    let mut to_file = |line: &str| -> anyhow::Result<()> {
-        writeln!(file, "{line}")?;
-        Ok(file.flush()?)
-    };
-    let card = train_with(state, id, spec, live, done, &mut to_file, &mut |_, _| Ok(()))?;
-    install_model(state, id, spec, card)
-}
-
-/// The one training run of both engines: `train` on the job's settings into its training
+/// A training run: `train` on the job's settings into its training
 /// folder, `lines` progress lines already written.
 pub fn train_with<'a>(
     state: &EngineInner,
@@ -145,13 +126,13 @@ pub fn train_with<'a>(
     card
 }
 
-/// A training claimed from the shared store: its folder restored from the store's last
-/// checkpoint (if another worker got that far), progress lines as the job's step rows, and
+/// A claimed training: its folder restored from the store's last checkpoint (if a lost
+/// process got that far), progress lines as the job's step rows, and
 /// each epoch's checkpoint put back in the store, so that a worker lost at any point
 /// costs at most one epoch.
 pub fn train_claimed(
     state: &EngineInner,
-    pg: &PgBackend,
+    store: &dyn Backend,
     claimed: &Claimed,
     live: &LiveJob,
     lost: &AtomicBool,
@@ -160,28 +141,31 @@ pub fn train_claimed(
     let spec: TrainingSpec = serde_json::from_value(claimed.request.clone()).context("the training's request")?;
     let out = state.store.training_dir(id);
     let _ = std::fs::remove_dir_all(&out);
-    let lines = match pg.checkpoint(id)? {
+    let lines = match store.checkpoint(id)? {
         Some((epochs, lines, files)) => {
-            state.artifacts.materialise(pg, &files, &out).context("restoring the checkpoint")?;
+            state
+                .artifacts
+                .materialise(store, &files, &out)
+                .context("restoring the checkpoint")?;
             tracing::info!(training = id, epochs, "resuming from the store's checkpoint");
             lines
         }
         None => 0,
     };
     // Lines written after the checkpoint are written again by the resumed run.
-    pg.truncate_steps(id, lines)?;
+    store.truncate_steps(id, lines)?;
     let mut t = lines;
     let mut to_rows = |line: &str| -> anyhow::Result<()> {
         if state.is_stopping() || lost.load(Ordering::SeqCst) {
             live.cancel(CancelReason::Shutdown);
         }
-        pg.add_step(id, t, line)?;
+        store.add_step(id, t, line)?;
         t += 1;
         Ok(())
     };
     let mut keep = |epochs: usize, lines: usize| -> anyhow::Result<()> {
-        let files = super::artifacts::publish_dir(pg, &out, &[], state.store_chunk_bytes)?;
-        Ok(pg.set_checkpoint(id, epochs, lines, &files)?)
+        let files = super::artifacts::publish_dir(store, &out, &[], state.store_chunk_bytes)?;
+        Ok(store.set_checkpoint(id, epochs, lines, &files)?)
     };
     let card = train_with(state, id, &spec, live, lines, &mut to_rows, &mut keep)?;
     install_model(state, id, &spec, card)
@@ -211,15 +195,16 @@ pub fn install_model(state: &EngineInner, id: &str, spec: &TrainingSpec, mut car
         "curve": csv.lines().skip(1).collect::<Vec<_>>(),
     });
     std::fs::write(out.join("validation.json"), serde_json::to_vec_pretty(&report)?)?;
-    if let Some(pg) = state.store.shared() {
+    if state.store.is_shared() {
+        let store: &dyn Backend = &*state.store;
         // Every node lists and flies it from now on (`artifacts::sync_models`).
         anyhow::ensure!(
-            super::artifacts::publish_model(state, pg, &spec.name, &out)?,
+            super::artifacts::publish_model(state, store, &spec.name, &out)?,
             "a model '{}' appeared meanwhile",
             spec.name
         );
-        let _ = pg.drop_checkpoint(id);
     }
+    let _ = state.store.drop_checkpoint(id);
     let _ = std::fs::remove_dir_all(out.join("checkpoint"));
     std::fs::rename(&out, &dest).with_context(|| format!("moving the model to {}", dest.display()))?;
     let model = load_model(&dest, &state.device).context("loading the trained model")?;
@@ -231,46 +216,4 @@ pub fn install_model(state: &EngineInner, id: &str, spec: &TrainingSpec, mut car
         "wall_seconds": card.training.wall_seconds,
         "model_url": "/api/models",
     }))
-}
-
-/// Queues again the trainings the last process stopped, to resume from their checkpoints.
-pub fn resume_interrupted(state: &EngineInner) {
-    let rows = match state.store.requeue_interrupted_trainings() {
-        Ok(rows) => rows,
-        Err(e) => {
-            tracing::error!("cannot list interrupted trainings: {e}");
-            return;
-        }
-    };
-    for row in rows {
-        let spec: TrainingSpec = match serde_json::from_value(row.request) {
-            Ok(spec) => spec,
-            Err(e) => {
-                let _ = state.store.finish(
-                    &row.id,
-                    super::JobStatus::Failed,
-                    None,
-                    Some(&format!("unreadable request: {e}")),
-                    0,
-                );
-                continue;
-            }
-        };
-        state.insert_live(&row.id);
-        let job = Job::Training {
-            id: row.id.clone(),
-            spec: Box::new(spec),
-        };
-        if state.enqueue(job).is_err() {
-            state.remove_live(&row.id);
-            let _ = state
-                .store
-                .finish(&row.id, super::JobStatus::Failed, None, Some(super::INTERRUPTED), 0);
-        } else {
-            tracing::info!(
-                training = row.id,
-                "interrupted training queued again: it resumes from its checkpoint"
-            );
-        }
-    }
 }

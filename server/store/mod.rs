@@ -1,23 +1,36 @@
-//! Persistence behind one interface, [`Backend`], with two implementations chosen by
-//! `--database`: `sqlite://PATH` (the default, one file in the data folder: one machine)
-//! and `postgres://…` (a server every node of a deployment shares). Both hold jobs
-//! (missions, evaluations, trainings: request, status, result or report), uploaded maps,
-//! uploaded datasets and settings, and both apply numbered migrations (`migrations/`,
-//! `migrations/postgres/`) at open. With SQLite, recordings, step logs and uploaded maps are
-//! files beside the database; with PostgreSQL they are rows too (`PgBackend`), so any node
-//! serves any of them, and its jobs are claimed by workers on any machine (`jobs::cluster`).
-//! Every call blocks: handlers make them through `AppState::blocking`, off the async threads.
+//! Persistence behind one interface, [`Backend`], that two implementations chosen by
+//! `--database` implement whole: `sqlite://PATH` (the default, one file in the data
+//! folder: one machine) and `postgres://…` (a server every node of a deployment shares).
+//! Both hold jobs (missions, evaluations, trainings: request, status, result or report),
+//! uploaded maps and datasets, and apply numbered migrations (`migrations/`,
+//! `migrations/postgres/`) at open; both hold what lets any worker run any job and any
+//! node serve any result, each part its own trait: [`Claims`] (leases on jobs), [`Logs`]
+//! (step lines, recordings in chunks, map PNGs), [`Shards`] (evaluations split and merged),
+//! [`Artifacts`] (files by content hash: models, datasets, checkpoints) and [`Registry`]
+//! (the processes that claim). Which of them a single node uses today is the engine's
+//! choice (`jobs::pools`), not the store's. Every call blocks: handlers make them through
+//! `AppState::blocking`, off the async threads.
 
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+pub mod artifacts;
+mod claims;
 mod job;
+mod logs;
 mod postgres;
+mod registry;
+mod shards;
 mod sqlite;
 
+pub use artifacts::{ArtifactFile, Artifacts, StoredModel, file_hash};
+pub use claims::{Claimed, Claims};
 pub use job::{INTERRUPTED, JobKind, JobStatus};
-pub use postgres::{ArtifactFile, Claimed, PgBackend, ShardRow, WorkerRow};
+pub use logs::Logs;
+pub use postgres::PgBackend;
+pub use registry::{Registry, WorkerRow, owned_by};
+pub use shards::{MergeShards, PlanShards, ShardRow, Shards};
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct JobRow {
@@ -92,15 +105,11 @@ impl std::str::FromStr for DatabaseUrl {
     }
 }
 
-/// What both backends store, the same way.
-pub trait Backend: Send + Sync {
+/// What both backends store, the same way: jobs, datasets and maps here, the rest in the
+/// traits it is made of.
+pub trait Backend: Claims + Logs + Shards + Artifacts + Registry + Send + Sync {
     fn insert_job(&self, id: &str, kind: JobKind, request: &serde_json::Value, needs: &[String]) -> StoreResult<()>;
     fn delete_job(&self, id: &str) -> StoreResult<()>;
-    fn set_status(&self, id: &str, status: JobStatus) -> StoreResult<()>;
-    fn finish(&self, id: &str, status: JobStatus, result: Option<&serde_json::Value>, error: Option<&str>, steps: usize)
-    -> StoreResult<()>;
-    /// The step count of a mission whose step log was repaired after a crash.
-    fn set_steps(&self, id: &str, steps: usize) -> StoreResult<()>;
     fn job(&self, id: &str) -> StoreResult<Option<JobRow>>;
     /// Jobs of a kind, newest first.
     fn jobs(&self, kind: JobKind, limit: usize) -> StoreResult<Vec<JobRow>>;
@@ -112,9 +121,6 @@ pub trait Backend: Send + Sync {
     fn finished_durations(&self, limit: usize) -> StoreResult<Vec<(String, f64)>>;
     /// Finished missions, oldest first (the order recordings are evicted in).
     fn finished_missions_oldest_first(&self) -> StoreResult<Vec<String>>;
-    /// Trainings the last process stopped (shutdown or crash) before they finished: they
-    /// are queued again, to resume from their last checkpoint.
-    fn requeue_interrupted_trainings(&self) -> StoreResult<Vec<JobRow>>;
     /// Whether an unfinished training's request has `field` (a fixed key) equal to `value`.
     fn unfinished_training_with(&self, field: &'static str, value: &str) -> StoreResult<bool>;
     fn insert_dataset(&self, name: &str, summary: &serde_json::Value) -> StoreResult<()>;
@@ -124,18 +130,13 @@ pub trait Backend: Send + Sync {
     fn datasets(&self) -> StoreResult<Vec<(String, serde_json::Value, f64)>>;
     fn has_dataset(&self, name: &str) -> bool;
     fn delete_dataset(&self, name: &str) -> StoreResult<bool>;
-    /// Marks the jobs this process ran or queued that are unfinished as failed:
-    /// interrupted (shutdown).
-    fn interrupt_unfinished(&self) -> StoreResult<usize>;
     fn insert_map(&self, id: &str, width: usize, height: usize, png: &[u8]) -> StoreResult<()>;
     fn map_exists(&self, id: &str) -> StoreResult<bool>;
     /// Whether the database answers (health's check).
     fn ping(&self) -> StoreResult<()>;
-    /// The PostgreSQL backend's rows beyond the common ones (steps, recordings, shards,
-    /// claims); `None` for SQLite.
-    fn shared(&self) -> Option<&PgBackend> {
-        None
-    }
+    /// Whether the processes of a deployment share this store (PostgreSQL), so that a job
+    /// submitted to one node may run on another.
+    fn is_shared(&self) -> bool;
 }
 
 pub fn now() -> f64 {
@@ -148,8 +149,6 @@ pub fn now() -> f64 {
 pub struct Store {
     backend: Box<dyn Backend>,
     pub dir: PathBuf,
-    /// Missions that were queued or running when a SQLite store was last closed uncleanly.
-    interrupted_missions: std::sync::Mutex<Vec<String>>,
 }
 
 impl std::ops::Deref for Store {
@@ -161,30 +160,22 @@ impl std::ops::Deref for Store {
 
 impl Store {
     /// The store of a data folder: its SQLite file (`mapswarm.db`) unless `database` names
-    /// another file or a PostgreSQL server. The folder holds the files either way
-    /// (SQLite's recordings and step logs, uploads being checked, trainings, their models).
+    /// another file or a PostgreSQL server. The folder holds this process's files either
+    /// way: recordings while they are written, uploads being checked, datasets unpacked,
+    /// trainings between checkpoints, the models they made, the cache.
     pub fn open(dir: &Path, database: Option<&DatabaseUrl>) -> anyhow::Result<Self> {
-        for sub in ["recordings", "steps", "maps", "datasets", "trainings", "models"] {
+        for sub in ["recordings", "datasets", "trainings", "models"] {
             std::fs::create_dir_all(dir.join(sub))?;
         }
         let default = DatabaseUrl::Sqlite(dir.join("mapswarm.db"));
-        let (backend, interrupted): (Box<dyn Backend>, Vec<String>) = match database.unwrap_or(&default) {
-            DatabaseUrl::Sqlite(path) => {
-                let (b, interrupted) = sqlite::SqliteBackend::open(path)?;
-                (Box::new(b), interrupted)
-            }
-            DatabaseUrl::Postgres(url) => (Box::new(PgBackend::open(url)?), vec![]),
+        let backend: Box<dyn Backend> = match database.unwrap_or(&default) {
+            DatabaseUrl::Sqlite(path) => Box::new(sqlite::SqliteBackend::open(path)?),
+            DatabaseUrl::Postgres(url) => Box::new(PgBackend::open(url)?),
         };
         Ok(Self {
             backend,
             dir: dir.to_path_buf(),
-            interrupted_missions: std::sync::Mutex::new(interrupted),
         })
-    }
-
-    /// The missions the last process left unfinished (each id once).
-    pub fn take_interrupted_missions(&self) -> Vec<String> {
-        std::mem::take(&mut *self.interrupted_missions.lock().unwrap_or_else(|p| p.into_inner()))
     }
 
     /// Whether an unfinished training will make a model called `name`.
@@ -199,9 +190,6 @@ impl Store {
 
     pub fn recording_path(&self, id: &str) -> PathBuf {
         self.dir.join("recordings").join(format!("{id}.rrd"))
-    }
-    pub fn steps_path(&self, id: &str) -> PathBuf {
-        self.dir.join("steps").join(format!("{id}.jsonl"))
     }
     pub fn map_path(&self, id: &str) -> PathBuf {
         self.dir.join("maps").join(format!("{id}.png"))
@@ -219,11 +207,13 @@ impl Store {
         self.dir.join("models")
     }
 
-    /// An uploaded map's PNG: a file beside SQLite, a row in PostgreSQL.
+    /// An uploaded map's PNG: its row, or (a map uploaded before maps were rows in
+    /// SQLite) its file.
     pub fn map_png(&self, id: &str) -> anyhow::Result<Vec<u8>> {
-        match self.shared() {
-            Some(pg) => pg.map_png(id)?.ok_or_else(|| anyhow::anyhow!("no uploaded map '{id}'")),
-            None => Ok(std::fs::read(self.map_path(id))?),
+        match self.backend.map_png(id)? {
+            Some(png) => Ok(png),
+            None if !self.is_shared() => Ok(std::fs::read(self.map_path(id))?),
+            None => anyhow::bail!("no uploaded map '{id}'"),
         }
     }
 

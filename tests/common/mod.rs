@@ -356,3 +356,17 @@ pub fn read_live(proxy: &str, id: &str) -> mapswarm::record::RrdSummary {
     }
     summary
 }
+
+/// Downloads a finished mission's recording from `base` (`/api/missions/ID/recording.rrd`)
+/// and reads it with Rerun's own reader.
+pub fn stored_recording(base: &str, id: &str) -> mapswarm::record::RrdSummary {
+    let resp = agent()
+        .get(&format!("{base}/api/missions/{id}/recording.rrd"))
+        .call()
+        .unwrap_or_else(|e| panic!("the recording of {id}: {e}"));
+    let mut bytes = Vec::new();
+    std::io::Read::read_to_end(&mut resp.into_reader(), &mut bytes).unwrap();
+    let file = tempfile::NamedTempFile::new().unwrap();
+    std::fs::write(file.path(), &bytes).unwrap();
+    mapswarm::record::read_rrd(file.path()).expect("a valid recording (with its footer)")
+}

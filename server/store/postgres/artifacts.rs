@@ -1,49 +1,9 @@
-//! Artifacts in the shared store, by content: a file is stored once as its SHA-256's blob,
-//! in chunks of at most `chunk_bytes` (no message holds a whole model or dataset), and an
-//! owner — a model, an uploaded dataset, a training's checkpoint — names its files by
-//! path. Replacing or dropping an owner's files drops every blob no owner names any more.
+//! [`Artifacts`] on PostgreSQL: blobs and their chunks, the files each owner names, the
+//! deployment's models and trainings' checkpoints as rows.
 
-use std::io::Write as _;
-use std::path::Path;
-
-use sha2::{Digest, Sha256};
-
-use super::{PgBackend, insert_chunks, read_full};
-use crate::store::{StoreError, StoreResult, now};
-
-/// A file of an owner: its path inside the owner (`checkpoint/model.bpk`) and its blob.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ArtifactFile {
-    pub path: String,
-    pub hash: String,
-}
-
-/// A model in the shared store: its name, card (`config.json`) and the node that added it.
-#[derive(Clone, Debug)]
-pub struct StoredModel {
-    pub name: String,
-    pub card: serde_json::Value,
-    pub origin: String,
-}
-
-fn io(path: &Path, e: std::io::Error) -> StoreError {
-    StoreError::Data(format!("{}: {e}", path.display()))
-}
-
-/// The SHA-256 of a file, read in 1 MiB pieces.
-pub fn file_hash(path: &Path) -> StoreResult<String> {
-    let mut file = std::fs::File::open(path).map_err(|e| io(path, e))?;
-    let mut hasher = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = read_full(&mut file, &mut buf).map_err(|e| io(path, e))?;
-        if n == 0 {
-            break;
-        }
-        hasher.update(&buf[..n]);
-    }
-    Ok(format!("{:x}", hasher.finalize()))
-}
+use super::{PgBackend, insert_chunks, json};
+use crate::store::artifacts::io_error;
+use crate::store::{ArtifactFile, Artifacts, StoreError, StoreResult, StoredModel, now};
 
 /// Names `files` as `owner`'s.
 fn name_files(tx: &mut postgres::Transaction, owner: &str, files: &[ArtifactFile]) -> Result<(), postgres::Error> {
@@ -57,20 +17,29 @@ fn name_files(tx: &mut postgres::Transaction, owner: &str, files: &[ArtifactFile
 }
 
 impl PgBackend {
-    /// Stores the file at `path` as its blob unless the store has it: its hash.
-    pub fn put_blob(&self, path: &Path, chunk_bytes: usize) -> StoreResult<String> {
-        let hash = file_hash(path)?;
-        let exists = self.with(|c| c.query_opt("SELECT 1 FROM blobs WHERE hash=$1", &[&hash]))?.is_some();
-        if exists {
-            return Ok(hash);
-        }
-        let mut file = std::fs::File::open(path).map_err(|e| io(path, e))?;
-        let size = file.metadata().map_err(|e| io(path, e))?.len() as i64;
+    fn drop_unowned_blobs(&self) -> StoreResult<()> {
+        self.with(|c| {
+            c.execute(
+                "DELETE FROM blobs b WHERE NOT EXISTS (SELECT 1 FROM artifact_files f WHERE f.hash = b.hash)
+                   AND b.created < $1",
+                &[&(now() - 60.0)],
+            )
+        })?;
+        Ok(())
+    }
+}
+
+impl Artifacts for PgBackend {
+    fn has_blob(&self, hash: &str) -> StoreResult<bool> {
+        Ok(self.with(|c| c.query_opt("SELECT 1 FROM blobs WHERE hash=$1", &[&hash]))?.is_some())
+    }
+
+    fn store_blob(&self, hash: &str, file: &mut std::fs::File, chunk_bytes: usize) -> StoreResult<()> {
+        let size = file.metadata().map_err(|e| io_error(std::path::Path::new(hash), e))?.len() as i64;
         let mut buf = vec![0u8; chunk_bytes.max(1)];
         let mut read_error = None;
         self.with(|c| {
             let mut tx = c.transaction()?;
-            // Two nodes storing the same file: the first one's rows stand, the same bytes.
             let fresh = tx.execute(
                 "INSERT INTO blobs(hash, size, created) VALUES ($1, $2, $3) ON CONFLICT DO NOTHING",
                 &[&hash, &size, &now()],
@@ -79,7 +48,7 @@ impl PgBackend {
                 return tx.rollback();
             }
             let insert = tx.prepare("INSERT INTO blob_chunks(hash, k, bytes) VALUES ($1, $2, $3)")?;
-            match insert_chunks(&mut tx, &insert, &hash, &mut file, &mut buf)? {
+            match insert_chunks(&mut tx, &insert, hash, file, &mut buf)? {
                 Ok(_) => tx.commit(),
                 Err(e) => {
                     read_error = Some(e);
@@ -88,36 +57,24 @@ impl PgBackend {
             }
         })?;
         match read_error {
-            Some(e) => Err(io(path, e)),
-            None => Ok(hash),
+            Some(e) => Err(StoreError::Data(format!("reading blob {hash}: {e}"))),
+            None => Ok(()),
         }
     }
 
-    /// Writes blob `hash` to `dest` (through a temporary file beside it), checking its hash.
-    pub fn fetch_blob(&self, hash: &str, dest: &Path) -> StoreResult<()> {
-        let chunks: i64 = self
+    fn blob_chunk_count(&self, hash: &str) -> StoreResult<usize> {
+        let n: i64 = self
             .with(|c| c.query_one("SELECT count(*) FROM blob_chunks WHERE hash=$1", &[&hash]))?
             .get(0);
-        let tmp = dest.with_extension(format!("partial-{}", std::process::id()));
-        let mut out = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(|e| io(&tmp, e))?);
-        let mut hasher = Sha256::new();
-        for k in 0..chunks as i32 {
-            let row = self.with(|c| c.query_opt("SELECT bytes FROM blob_chunks WHERE hash=$1 AND k=$2", &[&hash, &k]))?;
-            let bytes: Vec<u8> = row.ok_or_else(|| StoreError::Data(format!("blob {hash} lacks chunk {k}")))?.get(0);
-            hasher.update(&bytes);
-            out.write_all(&bytes).map_err(|e| io(&tmp, e))?;
-        }
-        out.flush().map_err(|e| io(&tmp, e))?;
-        drop(out);
-        if format!("{:x}", hasher.finalize()) != hash {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(StoreError::Data(format!("blob {hash} does not hash to its name")));
-        }
-        std::fs::rename(&tmp, dest).map_err(|e| io(dest, e))
+        Ok(n.max(0) as usize)
     }
 
-    /// Makes `files` the whole of `owner`'s files, then drops the blobs nobody names.
-    pub fn set_files(&self, owner: &str, files: &[ArtifactFile]) -> StoreResult<()> {
+    fn blob_chunk(&self, hash: &str, k: usize) -> StoreResult<Option<Vec<u8>>> {
+        let row = self.with(|c| c.query_opt("SELECT bytes FROM blob_chunks WHERE hash=$1 AND k=$2", &[&hash, &(k as i32)]))?;
+        Ok(row.map(|r| r.get(0)))
+    }
+
+    fn set_files(&self, owner: &str, files: &[ArtifactFile]) -> StoreResult<()> {
         self.with(|c| {
             let mut tx = c.transaction()?;
             tx.execute("DELETE FROM artifact_files WHERE owner=$1", &[&owner])?;
@@ -127,8 +84,7 @@ impl PgBackend {
         self.drop_unowned_blobs()
     }
 
-    /// Adds files to `owner` (a dataset's next upload).
-    pub fn add_files(&self, owner: &str, files: &[ArtifactFile]) -> StoreResult<()> {
+    fn add_files(&self, owner: &str, files: &[ArtifactFile]) -> StoreResult<()> {
         self.with(|c| {
             let mut tx = c.transaction()?;
             name_files(&mut tx, owner, files)?;
@@ -136,8 +92,7 @@ impl PgBackend {
         })
     }
 
-    /// An owner's files, by path.
-    pub fn files(&self, owner: &str) -> StoreResult<Vec<ArtifactFile>> {
+    fn files(&self, owner: &str) -> StoreResult<Vec<ArtifactFile>> {
         let rows = self.with(|c| c.query("SELECT path, hash FROM artifact_files WHERE owner=$1 ORDER BY path", &[&owner]))?;
         Ok(rows
             .into_iter()
@@ -148,23 +103,9 @@ impl PgBackend {
             .collect())
     }
 
-    fn drop_unowned_blobs(&self) -> StoreResult<()> {
-        self.with(|c| {
-            c.execute(
-                "DELETE FROM blobs b WHERE NOT EXISTS (SELECT 1 FROM artifact_files f WHERE f.hash = b.hash)
-                   AND b.created < $1",
-                // A blob stored in the last minute may be about to be named.
-                &[&(now() - 60.0)],
-            )
-        })?;
-        Ok(())
-    }
-
-    /// Enters a model (its files already named under `model:NAME`); false when the store
-    /// already had one of that name (it stands).
-    pub fn add_model(&self, name: &str, card: &serde_json::Value, origin: &str, files: &[ArtifactFile]) -> StoreResult<bool> {
+    fn add_model(&self, name: &str, card: &serde_json::Value, origin: &str, files: &[ArtifactFile]) -> StoreResult<bool> {
         let owner = format!("model:{name}");
-        let added = self.with(|c| {
+        self.with(|c| {
             let mut tx = c.transaction()?;
             let n = tx.execute(
                 "INSERT INTO models(name, card, origin, created) VALUES ($1, $2, $3, $4) ON CONFLICT DO NOTHING",
@@ -175,26 +116,22 @@ impl PgBackend {
             }
             tx.commit()?;
             Ok(n == 1)
-        })?;
-        Ok(added)
+        })
     }
 
-    /// Every model of the deployment.
-    pub fn stored_models(&self) -> StoreResult<Vec<StoredModel>> {
+    fn stored_models(&self) -> StoreResult<Vec<StoredModel>> {
         let rows = self.with(|c| c.query("SELECT name, card, origin FROM models ORDER BY name", &[]))?;
         Ok(rows
             .into_iter()
             .map(|r| StoredModel {
                 name: r.get(0),
-                card: super::json(r.get(1)),
+                card: json(r.get(1)),
                 origin: r.get(2),
             })
             .collect())
     }
 
-    /// A training's checkpoint: its files are named under `checkpoint:JOB`.
-    pub fn set_checkpoint(&self, job: &str, epochs: usize, lines: usize, files: &[ArtifactFile]) -> StoreResult<()> {
-        self.set_files(&format!("checkpoint:{job}"), files)?;
+    fn set_checkpoint_row(&self, job: &str, epochs: usize, lines: usize) -> StoreResult<()> {
         self.with(|c| {
             c.execute(
                 "INSERT INTO checkpoints(job, epochs, lines) VALUES ($1, $2, $3)
@@ -205,33 +142,13 @@ impl PgBackend {
         Ok(())
     }
 
-    /// A training's last checkpoint: (epochs, progress lines by then, files).
-    pub fn checkpoint(&self, job: &str) -> StoreResult<Option<(usize, usize, Vec<ArtifactFile>)>> {
+    fn checkpoint_row(&self, job: &str) -> StoreResult<Option<(usize, usize)>> {
         let row = self.with(|c| c.query_opt("SELECT epochs, lines FROM checkpoints WHERE job=$1", &[&job]))?;
-        let Some(row) = row else { return Ok(None) };
-        let files = self.files(&format!("checkpoint:{job}"))?;
-        Ok(Some((
-            row.get::<_, i32>(0).max(0) as usize,
-            row.get::<_, i64>(1).max(0) as usize,
-            files,
-        )))
+        Ok(row.map(|r| (r.get::<_, i32>(0).max(0) as usize, r.get::<_, i64>(1).max(0) as usize)))
     }
 
-    /// Drops a finished training's checkpoint.
-    pub fn drop_checkpoint(&self, job: &str) -> StoreResult<()> {
+    fn drop_checkpoint_row(&self, job: &str) -> StoreResult<()> {
         self.with(|c| c.execute("DELETE FROM checkpoints WHERE job=$1", &[&job]))?;
-        self.set_files(&format!("checkpoint:{job}"), &[])
-    }
-
-    /// Drops a mission's step lines from `t` on (a training resumed from a checkpoint
-    /// writes them again).
-    pub fn truncate_steps(&self, job: &str, t: usize) -> StoreResult<()> {
-        self.with(|c| {
-            c.execute(
-                "WITH gone AS (DELETE FROM steps WHERE job=$1 AND t >= $2) UPDATE jobs SET steps = $2::bigint WHERE id=$1",
-                &[&job, &(t as i32)],
-            )
-        })?;
         Ok(())
     }
 }

@@ -13,16 +13,15 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use postgres::{Client, Row};
 
 mod artifacts;
+mod claims;
+mod logs;
 mod shards;
 mod tls;
 mod workers;
 
-pub use artifacts::ArtifactFile;
-pub use shards::ShardRow;
-pub use workers::WorkerRow;
-
-use super::{Backend, JobRow, StoreError, StoreResult, now};
-use crate::store::{JobKind, JobStatus};
+use super::logs::read_full;
+use super::{Artifacts, Backend, JobRow, StoreError, StoreResult, now};
+use crate::store::JobKind;
 
 const MIGRATIONS: &[(&str, &str)] = &[
     ("shared store", include_str!("../migrations/postgres/0001_shared_store.sql")),
@@ -46,27 +45,6 @@ pub struct PgBackend {
     tls: tls::Tls,
     pool: Vec<Mutex<Option<Client>>>,
     next: AtomicUsize,
-}
-
-/// A job a worker claimed.
-#[derive(Clone, Debug)]
-pub struct Claimed {
-    pub id: String,
-    pub request: serde_json::Value,
-    pub cancel: bool,
-}
-
-/// Reads until `buf` is full or the file ends; the bytes read.
-fn read_full(file: &mut std::fs::File, buf: &mut [u8]) -> std::io::Result<usize> {
-    use std::io::Read as _;
-    let mut n = 0;
-    while n < buf.len() {
-        match file.read(&mut buf[n..])? {
-            0 => break,
-            k => n += k,
-        }
-    }
-    Ok(n)
 }
 
 /// Inserts `file` as rows of `insert` (`$1` the key, `$2` the chunk's index, `$3` its
@@ -191,208 +169,6 @@ impl PgBackend {
         }
         Ok(out?)
     }
-
-    /// The oldest mission or training (`kind`) this worker can run (it holds every model
-    /// it needs) that is queued or whose worker's lease ran out, now leased to `owner` for
-    /// `lease_s`.
-    pub fn claim_job(&self, kind: JobKind, owner: &str, models: &[String], lease_s: f64) -> StoreResult<Option<Claimed>> {
-        let sql = format!(
-            "UPDATE jobs SET status='running', lease_owner=$1, lease_until={DB_NOW} + $2, updated=$4
-             WHERE id = (SELECT id FROM jobs WHERE kind=$5 AND needs <@ $3
-                           AND (status='queued' OR (status='running' AND lease_until < {DB_NOW}))
-                         ORDER BY created LIMIT 1 FOR UPDATE SKIP LOCKED)
-             RETURNING id, request, cancel"
-        );
-        let row = self.with(|c| c.query_opt(&sql, &[&owner, &lease_s, &models, &now(), &kind.as_str()]))?;
-        Ok(row.map(|r| Claimed {
-            id: r.get(0),
-            request: json(r.get(1)),
-            cancel: r.get(2),
-        }))
-    }
-
-    /// Renews a mission's or training's lease and stores its progress; `None` when `owner` lost it (the
-    /// job was taken over, deleted or cancelled while queued), else whether it is cancelled.
-    pub fn heartbeat_job(&self, id: &str, owner: &str, lease_s: f64, progress: f64, steps: usize) -> StoreResult<Option<bool>> {
-        let sql = format!(
-            "UPDATE jobs SET lease_until={DB_NOW} + $3, progress=$4, steps=$5, updated=$6
-             WHERE id=$1 AND lease_owner=$2 AND status='running' RETURNING cancel"
-        );
-        let row = self.with(|c| c.query_opt(&sql, &[&id, &owner, &lease_s, &progress, &(steps as i64), &now()]))?;
-        Ok(row.map(|r| r.get(0)))
-    }
-
-    /// Ends a job `owner` holds; false when it no longer held it (nothing is written).
-    pub fn finish_owned(
-        &self,
-        id: &str,
-        owner: &str,
-        status: JobStatus,
-        result: Option<&serde_json::Value>,
-        error: Option<&str>,
-        steps: usize,
-    ) -> StoreResult<bool> {
-        let result = result.map(|r| r.to_string());
-        let n = self.with(|c| {
-            c.execute(
-                "UPDATE jobs SET status=$3, result=$4, error=$5, steps=$6, lease_owner=NULL, lease_until=NULL,
-                     progress=CASE WHEN $3='done' THEN 1 ELSE progress END, updated=$7
-                 WHERE id=$1 AND lease_owner=$2 AND status='running'",
-                &[&id, &owner, &status.as_str(), &result, &error, &(steps as i64), &now()],
-            )
-        })?;
-        Ok(n == 1)
-    }
-
-    /// Gives a job back to the queue (its worker is stopping): another worker runs it again.
-    pub fn release_job(&self, id: &str, owner: &str) -> StoreResult<()> {
-        self.with(|c| {
-            c.execute(
-                "UPDATE jobs SET status='queued', lease_owner=NULL, lease_until=NULL, updated=$3 WHERE id=$1 AND lease_owner=$2 AND status='running'",
-                &[&id, &owner, &now()],
-            )
-        })?;
-        Ok(())
-    }
-
-    /// Asks a job to stop. A queued one ends `cancelled` at once; so does a running
-    /// evaluation (its shards are dropped: there is nothing partial to keep); a running
-    /// mission stops at its worker's next heartbeat. The status now, or `None` if finished.
-    pub fn cancel(&self, id: &str) -> StoreResult<Option<JobStatus>> {
-        let row = self.with(|c| {
-            let mut tx = c.transaction()?;
-            let row = tx.query_opt(
-                &format!(
-                    "UPDATE jobs SET cancel=true, updated=$2,
-                         status=CASE WHEN status='queued' OR kind='evaluation' THEN 'cancelled' ELSE status END,
-                         lease_owner=CASE WHEN kind='evaluation' THEN NULL ELSE lease_owner END
-                     WHERE id=$1 AND {UNFINISHED} RETURNING status"
-                ),
-                &[&id, &now()],
-            )?;
-            tx.execute("DELETE FROM shards WHERE job=$1 AND status <> 'done'", &[&id])?;
-            tx.commit()?;
-            Ok(row)
-        })?;
-        row.map(|r| parse(r.get::<_, &str>(0))).transpose()
-    }
-
-    /// Appends a mission's step line (a step written twice, by a worker that took over a
-    /// lost one, is the same line: the mission is deterministic).
-    pub fn add_step(&self, id: &str, t: usize, line: &str) -> StoreResult<()> {
-        self.with(|c| {
-            c.execute(
-                "WITH added AS (INSERT INTO steps(job, t, line) VALUES ($1, $2, $3) ON CONFLICT DO NOTHING)
-                 UPDATE jobs SET steps = greatest(steps, $2::bigint + 1) WHERE id = $1",
-                &[&id, &(t as i32), &line],
-            )
-        })?;
-        Ok(())
-    }
-
-    /// The missions running now, with their requests and lease owners.
-    pub fn running_missions(&self) -> StoreResult<Vec<(String, serde_json::Value, Option<String>)>> {
-        let rows = self.with(|c| {
-            c.query(
-                "SELECT id, request, lease_owner FROM jobs WHERE kind='mission' AND status='running' ORDER BY created",
-                &[],
-            )
-        })?;
-        Ok(rows.into_iter().map(|r| (r.get(0), json(r.get(1)), r.get(2))).collect())
-    }
-
-    /// A mission's step lines from step `from` on, at most `limit`, in order.
-    pub fn steps_from(&self, id: &str, from: usize, limit: usize) -> StoreResult<Vec<String>> {
-        let rows = self.with(|c| {
-            c.query(
-                "SELECT line FROM steps WHERE job=$1 AND t >= $2 ORDER BY t LIMIT $3",
-                &[&id, &(from as i32), &(limit as i64)],
-            )
-        })?;
-        Ok(rows.into_iter().map(|r| r.get(0)).collect())
-    }
-
-    /// Stores the recording at `path` as chunks of at most `chunk_bytes`, in one
-    /// transaction (a reader sees all of it or none), reading one chunk at a time.
-    pub fn put_recording_file(&self, id: &str, path: &std::path::Path, chunk_bytes: usize) -> StoreResult<u64> {
-        let mut file = std::fs::File::open(path).map_err(|e| StoreError::Data(format!("{}: {e}", path.display())))?;
-        let mut buf = vec![0u8; chunk_bytes.max(1)];
-        let mut read_error = None;
-        let mut total = 0u64;
-        self.with(|c| {
-            let mut tx = c.transaction()?;
-            tx.execute("DELETE FROM recording_chunks WHERE job=$1", &[&id])?;
-            let insert = tx.prepare("INSERT INTO recording_chunks(job, k, bytes) VALUES ($1, $2, $3)")?;
-            match insert_chunks(&mut tx, &insert, id, &mut file, &mut buf)? {
-                Ok(n) => {
-                    total = n;
-                    tx.commit()
-                }
-                Err(e) => {
-                    read_error = Some(e);
-                    tx.rollback()
-                }
-            }
-        })?;
-        match read_error {
-            Some(e) => Err(StoreError::Data(format!("reading {}: {e}", path.display()))),
-            None => Ok(total),
-        }
-    }
-
-    /// How many chunks a mission's recording has (0: none stored).
-    pub fn recording_chunks(&self, id: &str) -> StoreResult<usize> {
-        let row = self.with(|c| c.query_one("SELECT count(*) FROM recording_chunks WHERE job=$1", &[&id]))?;
-        Ok(row.get::<_, i64>(0).max(0) as usize)
-    }
-
-    /// Chunk `k` of a mission's recording.
-    pub fn recording_chunk(&self, id: &str, k: usize) -> StoreResult<Option<Vec<u8>>> {
-        let row = self.with(|c| c.query_opt("SELECT bytes FROM recording_chunks WHERE job=$1 AND k=$2", &[&id, &(k as i32)]))?;
-        Ok(row.map(|r| r.get(0)))
-    }
-
-    pub fn map_png(&self, id: &str) -> StoreResult<Option<Vec<u8>>> {
-        let row = self.with(|c| c.query_opt("SELECT png FROM maps WHERE id=$1", &[&id]))?;
-        Ok(row.map(|r| r.get(0)))
-    }
-
-    /// Bytes of recordings and step logs the database holds.
-    pub fn mission_bytes(&self) -> StoreResult<(i64, i64)> {
-        let row = self.with(|c| {
-            c.query_one(
-                "SELECT (SELECT coalesce(sum(octet_length(bytes)), 0)::bigint FROM recording_chunks),
-                        (SELECT coalesce(sum(octet_length(line)), 0)::bigint FROM steps)",
-                &[],
-            )
-        })?;
-        Ok((row.get(0), row.get(1)))
-    }
-
-    /// Drops a finished mission's recording and step log (disk quota).
-    pub fn evict_mission(&self, id: &str) -> StoreResult<()> {
-        self.with(|c| {
-            let mut tx = c.transaction()?;
-            tx.execute("DELETE FROM recording_chunks WHERE job=$1", &[&id])?;
-            tx.execute("DELETE FROM steps WHERE job=$1", &[&id])?;
-            tx.commit()
-        })?;
-        Ok(())
-    }
-
-    /// Ends an evaluation whose shard failed for good (not a lost lease: an error).
-    pub fn fail_job(&self, id: &str, error: &str) -> StoreResult<()> {
-        self.with(|c| {
-            let mut tx = c.transaction()?;
-            tx.execute(
-                &format!("UPDATE jobs SET status='failed', error=$2, updated=$3 WHERE id=$1 AND {UNFINISHED}"),
-                &[&id, &error, &now()],
-            )?;
-            tx.execute("DELETE FROM shards WHERE job=$1", &[&id])?;
-            tx.commit()
-        })?;
-        Ok(())
-    }
 }
 
 impl Backend for PgBackend {
@@ -413,39 +189,6 @@ impl Backend for PgBackend {
 
     fn delete_job(&self, id: &str) -> StoreResult<()> {
         self.with(|c| c.execute("DELETE FROM jobs WHERE id = $1", &[&id]))?;
-        Ok(())
-    }
-
-    fn set_status(&self, id: &str, status: JobStatus) -> StoreResult<()> {
-        self.with(|c| {
-            c.execute(
-                "UPDATE jobs SET status=$2, updated=$3 WHERE id=$1",
-                &[&id, &status.as_str(), &now()],
-            )
-        })?;
-        Ok(())
-    }
-
-    fn finish(
-        &self,
-        id: &str,
-        status: JobStatus,
-        result: Option<&serde_json::Value>,
-        error: Option<&str>,
-        steps: usize,
-    ) -> StoreResult<()> {
-        let result = result.map(|r| r.to_string());
-        self.with(|c| {
-            c.execute(
-                "UPDATE jobs SET status=$2, result=$3, error=$4, steps=$5, progress=CASE WHEN $2='done' THEN 1 ELSE progress END, updated=$6 WHERE id=$1",
-                &[&id, &status.as_str(), &result, &error, &(steps as i64), &now()],
-            )
-        })?;
-        Ok(())
-    }
-
-    fn set_steps(&self, id: &str, steps: usize) -> StoreResult<()> {
-        self.with(|c| c.execute("UPDATE jobs SET steps=$2 WHERE id=$1", &[&id, &(steps as i64)]))?;
         Ok(())
     }
 
@@ -494,12 +237,6 @@ impl Backend for PgBackend {
         Ok(rows.into_iter().map(|r| r.get(0)).collect())
     }
 
-    /// None: a training whose worker stopped or was lost is claimed again under its lease,
-    /// and resumes from its checkpoint in the store.
-    fn requeue_interrupted_trainings(&self) -> StoreResult<Vec<JobRow>> {
-        Ok(vec![])
-    }
-
     fn unfinished_training_with(&self, field: &'static str, value: &str) -> StoreResult<bool> {
         let sql = format!("SELECT 1 FROM jobs WHERE kind = 'training' AND {UNFINISHED} AND (request::jsonb)->>'{field}' = $1");
         Ok(self.with(|c| c.query_opt(&sql, &[&value]))?.is_some())
@@ -538,11 +275,6 @@ impl Backend for PgBackend {
         Ok(deleted)
     }
 
-    /// Nothing: other nodes' jobs are theirs, and this one's were ended one by one.
-    fn interrupt_unfinished(&self) -> StoreResult<usize> {
-        Ok(0)
-    }
-
     fn insert_map(&self, id: &str, width: usize, height: usize, png: &[u8]) -> StoreResult<()> {
         self.with(|c| {
             c.execute(
@@ -557,7 +289,7 @@ impl Backend for PgBackend {
         Ok(self.with(|c| c.query_opt("SELECT 1 FROM maps WHERE id = $1", &[&id]))?.is_some())
     }
 
-    fn shared(&self) -> Option<&PgBackend> {
-        Some(self)
+    fn is_shared(&self) -> bool {
+        true
     }
 }

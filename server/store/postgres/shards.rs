@@ -1,32 +1,11 @@
-//! Evaluation shards in the shared store: planned in the transaction that starts the
-//! evaluation, claimed under leases like missions, and summed by the one that ends last.
+//! [`Shards`] on PostgreSQL: shard rows claimed with `FOR UPDATE SKIP LOCKED`; the job's
+//! row is locked first when a shard completes, so shards ending together merge in turn.
 
 use super::{DB_NOW, PgBackend, json};
-use crate::store::JobStatus;
-use crate::store::{StoreResult, now};
+use crate::store::{JobStatus, MergeShards, PlanShards, ShardRow, Shards, StoreResult, now};
 
-/// Splits an evaluation (id, request) into its shards' specs, or says why it cannot run.
-pub type PlanShards<'a> = dyn FnMut(&str, &serde_json::Value) -> Result<Vec<String>, String> + 'a;
-
-/// Merges every shard's (spec, result) into the evaluation's report, or says why not.
-pub type MergeShards<'a> = dyn FnMut(&[(String, String)]) -> Result<serde_json::Value, String> + 'a;
-
-/// An evaluation shard a worker claimed: its spec (`eval::Shard`), its job's request.
-#[derive(Clone, Debug)]
-pub struct ShardRow {
-    pub job: String,
-    pub k: i32,
-    pub spec: String,
-    pub request: serde_json::Value,
-    /// When the evaluation was submitted (its report's elapsed time counts from there).
-    pub created: f64,
-}
-
-impl PgBackend {
-    /// Takes the oldest queued evaluation this worker can run and splits it: `plan` gets
-    /// its request and answers its shards' specs (or why it cannot run), stored in the
-    /// same transaction as the job's move to running. Whether there was one.
-    pub fn plan_evaluation(&self, models: &[String], plan: &mut PlanShards) -> StoreResult<bool> {
+impl Shards for PgBackend {
+    fn plan_evaluation(&self, models: &[String], plan: &mut PlanShards) -> StoreResult<bool> {
         self.with(|c| {
             let mut tx = c.transaction()?;
             let Some(row) = tx.query_opt(
@@ -60,9 +39,7 @@ impl PgBackend {
         })
     }
 
-    /// The first shard this worker can run that is queued or whose lease ran out, leased
-    /// to `owner`.
-    pub fn claim_shard(&self, owner: &str, models: &[String], lease_s: f64) -> StoreResult<Option<ShardRow>> {
+    fn claim_shard(&self, owner: &str, models: &[String], lease_s: f64) -> StoreResult<Option<ShardRow>> {
         let sql = format!(
             "UPDATE shards s SET status='running', lease_owner=$1, lease_until={DB_NOW} + $2, attempts=s.attempts + 1
              FROM jobs j
@@ -83,14 +60,12 @@ impl PgBackend {
         }))
     }
 
-    /// Renews a shard's lease; false when `owner` lost it (taken over, or the evaluation
-    /// was cancelled or deleted).
-    pub fn heartbeat_shard(&self, job: &str, k: i32, owner: &str, lease_s: f64) -> StoreResult<bool> {
+    fn heartbeat_shard(&self, job: &str, k: i32, owner: &str, lease_s: f64) -> StoreResult<bool> {
         let sql = format!("UPDATE shards SET lease_until={DB_NOW} + $4 WHERE job=$1 AND k=$2 AND lease_owner=$3 AND status='running'");
         Ok(self.with(|c| c.execute(&sql, &[&job, &k, &owner, &lease_s]))? == 1)
     }
 
-    pub fn release_shard(&self, job: &str, k: i32, owner: &str) -> StoreResult<()> {
+    fn release_shard(&self, job: &str, k: i32, owner: &str) -> StoreResult<()> {
         self.with(|c| {
             c.execute(
                 "UPDATE shards SET status='queued', lease_owner=NULL, lease_until=NULL WHERE job=$1 AND k=$2 AND lease_owner=$3 AND status='running'",
@@ -100,10 +75,7 @@ impl PgBackend {
         Ok(())
     }
 
-    /// Stores a shard's result. If it was the evaluation's last, `merge` gets every
-    /// shard's (spec, result) in order and the job ends with what it answers, in the same
-    /// transaction. False when `owner` had lost the shard (nothing is written).
-    pub fn complete_shard(&self, job: &str, k: i32, owner: &str, result: &str, merge: &mut MergeShards) -> StoreResult<bool> {
+    fn complete_shard(&self, job: &str, k: i32, owner: &str, result: &str, merge: &mut MergeShards) -> StoreResult<bool> {
         self.with(|c| {
             let mut tx = c.transaction()?;
             // The job's row first: shards finishing together merge one after the other.

@@ -1,4 +1,6 @@
-//! The SQLite backend: one file, one connection behind a mutex (SQLite has one writer).
+//! The SQLite backend: one file, one connection behind a mutex (SQLite has one writer, so
+//! a claim needs no row locks: the `UPDATE … RETURNING` that takes a job is atomic). Leases
+//! run on this machine's clock. Arrays (a job's `needs`, a worker's models) are JSON text.
 //! Opening it marks jobs that were queued or running when the last process died as
 //! `failed: interrupted` and remembers which missions those were, so that their recordings
 //! can be repaired. The schema is versioned: numbered migrations (`migrations/*.sql`,
@@ -9,8 +11,28 @@ use std::sync::Mutex;
 
 use rusqlite::{Connection, OptionalExtension, params};
 
-use super::{Backend, JobRow, StoreResult, now};
-use crate::store::{INTERRUPTED, JobKind, JobStatus};
+use super::{Artifacts, Backend, JobRow, StoreResult, now};
+use crate::store::JobKind;
+
+mod artifacts;
+mod claims;
+mod logs;
+mod shards;
+mod workers;
+
+/// A JSON array of strings, as `needs` and `models` are kept.
+fn json_list(items: &[String]) -> String {
+    serde_json::to_string(items).unwrap_or_else(|_| "[]".into())
+}
+
+fn json_value(text: String) -> serde_json::Value {
+    serde_json::from_str(&text).unwrap_or(serde_json::Value::Null)
+}
+
+/// `jobs.needs ⊆ ?N` (the models a worker holds, as a JSON array), for a query's WHERE.
+fn needs_within(param: usize) -> String {
+    format!("NOT EXISTS (SELECT 1 FROM json_each(jobs.needs) n WHERE n.value NOT IN (SELECT value FROM json_each(?{param})))")
+}
 
 pub struct SqliteBackend {
     conn: Mutex<Connection>,
@@ -43,8 +65,12 @@ fn row_to_job(r: &rusqlite::Row) -> rusqlite::Result<JobRow> {
 /// k − 1 to k. A database's version is its `PRAGMA user_version`; each migration runs in
 /// one transaction with the version bump, so a crash leaves the old version or the new.
 const MIGRATIONS: &[(&str, &str)] = &[
-    ("jobs, maps, settings", include_str!("migrations/0001_jobs_maps_settings.sql")),
-    ("datasets", include_str!("migrations/0002_datasets.sql")),
+    ("jobs, maps, settings", include_str!("../migrations/0001_jobs_maps_settings.sql")),
+    ("datasets", include_str!("../migrations/0002_datasets.sql")),
+    (
+        "claims, logs, artifacts",
+        include_str!("../migrations/0003_claims_logs_artifacts.sql"),
+    ),
 ];
 
 /// Applies the migrations a database has not had; refuses one newer than this binary.
@@ -71,19 +97,19 @@ const UNFINISHED: &str = "status IN ('queued', 'running')";
 
 impl SqliteBackend {
     /// The database at `path`, migrated, and the missions its last process left unfinished.
-    pub fn open(path: &Path) -> anyhow::Result<(Self, Vec<String>)> {
+    /// The database at `path`, migrated. Jobs an older mapswarm left running (they hold
+    /// no lease) are queued again.
+    pub fn open(path: &Path) -> anyhow::Result<Self> {
         let mut conn = Connection::open(path)?;
-        conn.execute_batch("PRAGMA journal_mode=WAL; PRAGMA busy_timeout=5000;")?;
+        // WAL with `synchronous=NORMAL`: a commit (a mission's step) waits for no fsync, and
+        // a crash loses at most the last commits, never the file.
+        conn.execute_batch("PRAGMA journal_mode=WAL; PRAGMA synchronous=NORMAL; PRAGMA busy_timeout=5000; PRAGMA foreign_keys=ON;")?;
         migrate(&mut conn)?;
-        let interrupted: Vec<String> = {
-            let mut stmt = conn.prepare(&format!("SELECT id FROM jobs WHERE kind = 'mission' AND {UNFINISHED}"))?;
-            stmt.query_map([], |r| r.get(0))?.collect::<rusqlite::Result<_>>()?
-        };
         conn.execute(
-            &format!("UPDATE jobs SET status='failed', error=?2, updated=?1 WHERE {UNFINISHED}"),
-            params![now(), INTERRUPTED],
+            "UPDATE jobs SET status='queued', updated=?1 WHERE status='running' AND lease_owner IS NULL",
+            params![now()],
         )?;
-        Ok((Self { conn: Mutex::new(conn) }, interrupted))
+        Ok(Self { conn: Mutex::new(conn) })
     }
 
     fn conn(&self) -> std::sync::MutexGuard<'_, Connection> {
@@ -101,47 +127,17 @@ impl Backend for SqliteBackend {
         }
     }
 
-    fn insert_job(&self, id: &str, kind: JobKind, request: &serde_json::Value, _needs: &[String]) -> StoreResult<()> {
+    fn insert_job(&self, id: &str, kind: JobKind, request: &serde_json::Value, needs: &[String]) -> StoreResult<()> {
         let t = now();
         self.conn().execute(
-            "INSERT INTO jobs(id, kind, status, request, created, updated) VALUES (?1, ?2, 'queued', ?3, ?4, ?4)",
-            params![id, kind.as_str(), request.to_string(), t],
+            "INSERT INTO jobs(id, kind, status, request, created, updated, needs) VALUES (?1, ?2, 'queued', ?3, ?4, ?4, ?5)",
+            params![id, kind.as_str(), request.to_string(), t, json_list(needs)],
         )?;
         Ok(())
     }
 
     fn delete_job(&self, id: &str) -> StoreResult<()> {
         self.conn().execute("DELETE FROM jobs WHERE id = ?1", params![id])?;
-        Ok(())
-    }
-
-    fn set_status(&self, id: &str, status: JobStatus) -> StoreResult<()> {
-        self.conn().execute(
-            "UPDATE jobs SET status=?2, updated=?3 WHERE id=?1",
-            params![id, status.as_str(), now()],
-        )?;
-        Ok(())
-    }
-
-    fn finish(
-        &self,
-        id: &str,
-        status: JobStatus,
-        result: Option<&serde_json::Value>,
-        error: Option<&str>,
-        steps: usize,
-    ) -> StoreResult<()> {
-        self.conn().execute(
-            "UPDATE jobs SET status=?2, result=?3, error=?4, steps=?5, progress=CASE WHEN ?2='done' THEN 1 ELSE progress END, updated=?6 WHERE id=?1",
-            params![id, status.as_str(), result.map(|r| r.to_string()), error, steps as i64, now()],
-        )?;
-        Ok(())
-    }
-
-    /// The step count of a mission whose step log was repaired after a crash.
-    fn set_steps(&self, id: &str, steps: usize) -> StoreResult<()> {
-        self.conn()
-            .execute("UPDATE jobs SET steps=?2 WHERE id=?1", params![id, steps as i64])?;
         Ok(())
     }
 
@@ -196,25 +192,6 @@ impl Backend for SqliteBackend {
         Ok(rows.collect::<rusqlite::Result<_>>()?)
     }
 
-    /// Trainings the last process stopped (shutdown or crash) before they finished: they
-    /// are queued again, to resume from their last checkpoint.
-    fn requeue_interrupted_trainings(&self) -> StoreResult<Vec<JobRow>> {
-        let conn = self.conn();
-        let rows: Vec<JobRow> = {
-            let mut stmt = conn.prepare(&format!(
-                "SELECT {COLUMNS} FROM jobs WHERE kind = 'training' AND status = 'failed' AND error = ?1 ORDER BY created ASC"
-            ))?;
-            stmt.query_map(params![INTERRUPTED], row_to_job)?.collect::<rusqlite::Result<_>>()?
-        };
-        for r in &rows {
-            conn.execute(
-                "UPDATE jobs SET status='queued', error=NULL, updated=?2 WHERE id=?1",
-                params![r.id, now()],
-            )?;
-        }
-        Ok(rows)
-    }
-
     /// Whether an unfinished training's request has `field` (a fixed key) equal to `value`.
     fn unfinished_training_with(&self, field: &'static str, value: &str) -> StoreResult<bool> {
         let sql = format!("SELECT 1 FROM jobs WHERE kind = 'training' AND {UNFINISHED} AND json_extract(request, '$.{field}') = ?1");
@@ -256,21 +233,15 @@ impl Backend for SqliteBackend {
     }
 
     fn delete_dataset(&self, name: &str) -> StoreResult<bool> {
-        Ok(self.conn().execute("DELETE FROM datasets WHERE name = ?1", params![name])? > 0)
-    }
-
-    /// Marks every unfinished job as failed: interrupted (shutdown).
-    fn interrupt_unfinished(&self) -> StoreResult<usize> {
-        Ok(self.conn().execute(
-            &format!("UPDATE jobs SET status='failed', error=?2, updated=?1 WHERE {UNFINISHED}"),
-            params![now(), INTERRUPTED],
-        )?)
+        let deleted = self.conn().execute("DELETE FROM datasets WHERE name = ?1", params![name])? > 0;
+        self.set_files(&format!("dataset:{name}"), &[])?;
+        Ok(deleted)
     }
 
     fn insert_map(&self, id: &str, width: usize, height: usize, png: &[u8]) -> StoreResult<()> {
         self.conn().execute(
-            "INSERT INTO maps(id, width, height, bytes, created) VALUES (?1, ?2, ?3, ?4, ?5)",
-            params![id, width as i64, height as i64, png.len() as i64, now()],
+            "INSERT INTO maps(id, width, height, bytes, created, png) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            params![id, width as i64, height as i64, png.len() as i64, now(), png],
         )?;
         Ok(())
     }
@@ -281,6 +252,10 @@ impl Backend for SqliteBackend {
             .query_row("SELECT 1 FROM maps WHERE id = ?1", params![id], |_| Ok(()))
             .optional()?
             .is_some())
+    }
+
+    fn is_shared(&self) -> bool {
+        false
     }
 }
 
@@ -301,9 +276,43 @@ mod tests {
         assert_eq!(migrate(&mut conn).unwrap(), MIGRATIONS.len());
         let version: i64 = conn.query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
         assert_eq!(version as usize, MIGRATIONS.len());
-        assert_eq!(tables(&conn), ["datasets", "jobs", "maps", "settings"]);
+        assert_eq!(
+            tables(&conn),
+            [
+                "artifact_files",
+                "blob_chunks",
+                "blobs",
+                "checkpoints",
+                "datasets",
+                "jobs",
+                "maps",
+                "models",
+                "recording_chunks",
+                "settings",
+                "shards",
+                "steps",
+                "workers"
+            ]
+        );
         migrate(&mut conn).unwrap();
-        assert_eq!(tables(&conn), ["datasets", "jobs", "maps", "settings"]);
+        assert_eq!(
+            tables(&conn),
+            [
+                "artifact_files",
+                "blob_chunks",
+                "blobs",
+                "checkpoints",
+                "datasets",
+                "jobs",
+                "maps",
+                "models",
+                "recording_chunks",
+                "settings",
+                "shards",
+                "steps",
+                "workers"
+            ]
+        );
     }
 
     #[test]
