@@ -1,6 +1,6 @@
 //! `/api/missions`: start one (validated into a [`MissionSpec`] before anything is
 //! stored), list, read, cancel and delete them, their live or replayed step stream (SSE,
-//! read from the step file in both cases, so a replay is the live stream byte for byte),
+//! read from the step rows in both cases, so a replay is the live stream byte for byte),
 //! their map and their Rerun recording.
 
 use std::convert::Infallible;

@@ -203,8 +203,8 @@ pub async fn work(opts: StateOptions) -> anyhow::Result<()> {
 }
 
 /// Runs the server until SIGINT/SIGTERM: then it stops accepting, stops running jobs at
-/// their next step (their recordings are finished), ends every event stream and marks
-/// unfinished jobs interrupted — within [`SHUTDOWN_DEADLINE`] and a little.
+/// their next step and gives them back to the queue (they run again at the next start),
+/// and ends every event stream — within [`SHUTDOWN_DEADLINE`] and a little.
 pub async fn serve(o: ServeOptions) -> anyhow::Result<()> {
     let listener = tokio::net::TcpListener::bind(&o.bind)
         .await

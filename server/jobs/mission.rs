@@ -1,8 +1,8 @@
 //! One mission as a job: the map it flies over, and the one mission loop
 //! ([`crate::mission::run_one`]) with its two consumers on the step stream — each step's
-//! JSON line to a sink (the step file on one machine, the store's rows past one) and the
-//! Rerun recorder (the `.rrd`, and live to the proxy). The pools and the claims both fly
-//! missions through here.
+//! JSON line to a sink (the job's step rows) and the Rerun recorder (the `.rrd`, and live
+//! to the proxy). Every claimed mission flies through here; the relay reuses its map and
+//! header.
 
 use anyhow::Context;
 

@@ -1,10 +1,8 @@
 //! The SQLite backend: one file, one connection behind a mutex (SQLite has one writer, so
 //! a claim needs no row locks: the `UPDATE … RETURNING` that takes a job is atomic). Leases
 //! run on this machine's clock. Arrays (a job's `needs`, a worker's models) are JSON text.
-//! Opening it marks jobs that were queued or running when the last process died as
-//! `failed: interrupted` and remembers which missions those were, so that their recordings
-//! can be repaired. The schema is versioned: numbered migrations (`migrations/*.sql`,
-//! `PRAGMA user_version`) run in order at open.
+//! The schema is versioned: numbered migrations (`migrations/*.sql`, `PRAGMA
+//! user_version`) run in order at open.
 
 use std::path::Path;
 use std::sync::Mutex;
@@ -276,43 +274,24 @@ mod tests {
         assert_eq!(migrate(&mut conn).unwrap(), MIGRATIONS.len());
         let version: i64 = conn.query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
         assert_eq!(version as usize, MIGRATIONS.len());
-        assert_eq!(
-            tables(&conn),
-            [
-                "artifact_files",
-                "blob_chunks",
-                "blobs",
-                "checkpoints",
-                "datasets",
-                "jobs",
-                "maps",
-                "models",
-                "recording_chunks",
-                "settings",
-                "shards",
-                "steps",
-                "workers"
-            ]
-        );
+        let all = [
+            "artifact_files",
+            "blob_chunks",
+            "blobs",
+            "checkpoints",
+            "datasets",
+            "jobs",
+            "maps",
+            "models",
+            "recording_chunks",
+            "settings",
+            "shards",
+            "steps",
+            "workers",
+        ];
+        assert_eq!(tables(&conn), all);
         migrate(&mut conn).unwrap();
-        assert_eq!(
-            tables(&conn),
-            [
-                "artifact_files",
-                "blob_chunks",
-                "blobs",
-                "checkpoints",
-                "datasets",
-                "jobs",
-                "maps",
-                "models",
-                "recording_chunks",
-                "settings",
-                "shards",
-                "steps",
-                "workers"
-            ]
-        );
+        assert_eq!(tables(&conn), all);
     }
 
     #[test]
