@@ -58,7 +58,7 @@ pub fn find_model(s: &AppState, name: Option<&str>, field: &str) -> ApiResult<Ar
         && s.store.is_shared()
         && s.model(n).is_none()
     {
-        crate::jobs::sync_models(s, &*s.store)?;
+        crate::jobs::sync_models(s)?;
     }
     match name {
         Some(n) => s.model(n).ok_or_else(|| {

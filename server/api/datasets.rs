@@ -221,27 +221,11 @@ fn store_dataset(s: &AppState, name: &str, zip: &[u8]) -> ApiResult<UploadedData
 }
 
 /// With a shared store: the upload's zip as part `k` of the dataset's files, so every node
-/// unpacks the same folder (`artifacts::sync_dataset`).
+/// unpacks the same folder.
 fn keep_part(s: &AppState, name: &str, k: usize, zip: &[u8]) -> ApiResult<()> {
-    if !s.store.is_shared() {
-        return Ok(());
+    if s.store.is_shared() {
+        crate::jobs::publish_dataset_part(s, name, k, zip)?;
     }
-    let store = &*s.store;
-    let tmp = s.store.dir.join("datasets").join(format!(".zip-{}", super::common::new_id("u")));
-    std::fs::write(&tmp, zip)?;
-    let hash = store.put_blob(&tmp, s.store_chunk_bytes);
-    let _ = std::fs::remove_file(&tmp);
-    let part = crate::store::ArtifactFile {
-        path: crate::jobs::dataset_part(k),
-        hash: hash?,
-    };
-    store.add_files(&format!("dataset:{name}"), &[part])?;
-    let stamp: String = store
-        .files(&format!("dataset:{name}"))?
-        .iter()
-        .map(|p| format!("{}\n", p.hash))
-        .collect();
-    std::fs::write(s.store.dataset_dir(name).join(crate::jobs::PARTS_STAMP), stamp)?;
     Ok(())
 }
 

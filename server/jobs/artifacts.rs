@@ -124,18 +124,18 @@ pub fn publish_dir(store: &dyn Backend, dir: &Path, skip: &[&str], chunk_bytes: 
 
 /// Enters a model folder in the shared store (its files but any checkpoint); false when
 /// the store has a model of that name already.
-pub fn publish_model(state: &EngineInner, store: &dyn Backend, name: &str, dir: &Path) -> anyhow::Result<bool> {
+pub fn publish_model(state: &EngineInner, name: &str, dir: &Path) -> anyhow::Result<bool> {
     let card: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("config.json"))?)?;
-    let files = publish_dir(store, dir, &["checkpoint"], state.store_chunk_bytes)?;
-    Ok(store.add_model(name, &card, &super::host_name(), &files)?)
+    let files = publish_dir(&*state.store, dir, &["checkpoint"], state.store_chunk_bytes)?;
+    Ok(state.store.add_model(name, &card, &super::host_name(), &files)?)
 }
 
 /// Enters every model this node holds that the store lacks.
-pub fn publish_models(state: &EngineInner, store: &dyn Backend) -> anyhow::Result<usize> {
-    let stored: std::collections::HashSet<String> = store.stored_models()?.into_iter().map(|m| m.name).collect();
+pub fn publish_models(state: &EngineInner) -> anyhow::Result<usize> {
+    let stored: std::collections::HashSet<String> = state.store.stored_models()?.into_iter().map(|m| m.name).collect();
     let mut added = 0;
     for (name, model) in state.models() {
-        if !stored.contains(&name) && publish_model(state, store, &name, &model.dir)? {
+        if !stored.contains(&name) && publish_model(state, &name, &model.dir)? {
             added += 1;
         }
     }
@@ -143,16 +143,16 @@ pub fn publish_models(state: &EngineInner, store: &dyn Backend) -> anyhow::Resul
 }
 
 /// Loads every model of the store this node lacks (fetched into `cache/models/NAME`).
-pub fn sync_models(state: &EngineInner, store: &dyn Backend) -> anyhow::Result<usize> {
+pub fn sync_models(state: &EngineInner) -> anyhow::Result<usize> {
     let mut loaded = 0;
-    for stored in store.stored_models()? {
+    for stored in state.store.stored_models()? {
         if state.model(&stored.name).is_some() {
             continue;
         }
         let dir = state.store.dir.join("cache").join("models").join(&stored.name);
         let _ = std::fs::remove_dir_all(&dir);
-        let files = store.files(&format!("model:{}", stored.name))?;
-        state.artifacts.materialise(store, &files, &dir)?;
+        let files = state.store.files(&format!("model:{}", stored.name))?;
+        state.artifacts.materialise(&*state.store, &files, &dir)?;
         let model = load_model(&dir, &state.device).with_context(|| format!("loading model '{}' from the store", stored.name))?;
         state.add_model(model);
         loaded += 1;
@@ -162,23 +162,23 @@ pub fn sync_models(state: &EngineInner, store: &dyn Backend) -> anyhow::Result<u
 }
 
 /// The file an uploaded dataset's part `k` is kept as.
-pub fn dataset_part(k: usize) -> String {
+fn dataset_part(k: usize) -> String {
     format!("part-{k:04}.zip")
 }
 
 /// Makes `dest` hold the uploaded dataset `name` as the store has it (every part, unpacked
 /// in order), unless it does already: whether it changed.
-pub fn sync_dataset(state: &EngineInner, store: &dyn Backend, name: &str, dest: &Path) -> anyhow::Result<bool> {
-    let parts = store.files(&format!("dataset:{name}"))?;
+pub fn sync_dataset(state: &EngineInner, name: &str, dest: &Path) -> anyhow::Result<bool> {
+    let parts = state.store.files(&format!("dataset:{name}"))?;
     anyhow::ensure!(!parts.is_empty(), "the store has no files of dataset '{name}'");
-    let stamp: String = parts.iter().map(|p| format!("{}\n", p.hash)).collect();
+    let stamp = parts_stamp(&parts);
     let stamp_file = dest.join(PARTS_STAMP);
     if std::fs::read_to_string(&stamp_file).is_ok_and(|s| s == stamp) {
         return Ok(false);
     }
     let zips = state.store.dir.join("cache").join("uploads").join(name);
     let _ = std::fs::remove_dir_all(&zips);
-    state.artifacts.materialise(store, &parts, &zips)?;
+    state.artifacts.materialise(&*state.store, &parts, &zips)?;
     let _ = std::fs::remove_dir_all(dest);
     for (k, part) in parts.iter().enumerate() {
         let bytes = std::fs::read(zips.join(&part.path))?;
@@ -191,7 +191,30 @@ pub fn sync_dataset(state: &EngineInner, store: &dyn Backend, name: &str, dest: 
 }
 
 /// The file in an uploaded dataset's folder naming the parts it was unpacked from.
-pub const PARTS_STAMP: &str = ".parts";
+const PARTS_STAMP: &str = ".parts";
+
+fn parts_stamp(parts: &[ArtifactFile]) -> String {
+    parts.iter().map(|p| format!("{}\n", p.hash)).collect()
+}
+
+/// Stores an upload's zip as part `k` of dataset `name`, so every node unpacks the same
+/// folder ([`sync_dataset`]); this node's folder, unpacked already, is stamped as holding
+/// the parts so far.
+pub fn publish_dataset_part(state: &EngineInner, name: &str, k: usize, zip: &[u8]) -> anyhow::Result<()> {
+    let tmp = state.store.dir.join("datasets").join(format!(".zip-{}", super::new_id("u")));
+    std::fs::write(&tmp, zip)?;
+    let hash = state.store.put_blob(&tmp, state.store_chunk_bytes);
+    let _ = std::fs::remove_file(&tmp);
+    let part = ArtifactFile {
+        path: dataset_part(k),
+        hash: hash?,
+    };
+    let owner = format!("dataset:{name}");
+    state.store.add_files(&owner, &[part])?;
+    let stamp = parts_stamp(&state.store.files(&owner)?);
+    std::fs::write(state.store.dataset_dir(name).join(PARTS_STAMP), stamp)?;
+    Ok(())
+}
 
 /// How often a node looks for models the others added.
 const CATALOGUE_EVERY: std::time::Duration = std::time::Duration::from_secs(2);
@@ -201,11 +224,10 @@ const CATALOGUE_EVERY: std::time::Duration = std::time::Duration::from_secs(2);
 pub fn spawn_catalogue(state: &Engine) -> std::io::Result<std::thread::JoinHandle<()>> {
     let state = state.clone();
     std::thread::Builder::new().name("mapswarm-catalogue".into()).spawn(move || {
-        let store: &dyn Backend = &*state.store;
         let mut published = false;
         while !state.is_stopping() {
             if !published {
-                match publish_models(&state, store) {
+                match publish_models(&state) {
                     Ok(n) => {
                         published = true;
                         tracing::info!(models = n, "models entered in the shared store");
@@ -213,7 +235,7 @@ pub fn spawn_catalogue(state: &Engine) -> std::io::Result<std::thread::JoinHandl
                     Err(e) => tracing::warn!("publishing this node's models: {e:#}"),
                 }
             }
-            if let Err(e) = sync_models(&state, store) {
+            if let Err(e) = sync_models(&state) {
                 tracing::warn!("fetching the store's models: {e:#}");
             }
             let start = std::time::Instant::now();

@@ -4,7 +4,7 @@
 //! row. A process killed with -9 stops renewing: its lease runs out and the next claimant
 //! takes the job over — a mission runs again from step 0 (the same steps, since a mission
 //! is deterministic), a shard again whole, a training from its last checkpoint in the
-//! store. One that is stopped (SIGTERM) gives its work back to the queue at once. A
+//! state.store. One that is stopped (SIGTERM) gives its work back to the queue at once. A
 //! mission's steps are the store's rows and its recording goes there in chunks when it
 //! ends, so any node streams and serves it.
 
@@ -21,7 +21,7 @@ use crate::brain::LoadedModel;
 use crate::eval::{
     EvalControl, EvalModels, EvalTallies, Shard, ShardResult, add_shard, assemble_report, eval_shards, plan_eval, run_shard,
 };
-use crate::store::{Backend, Claimed, ShardRow, WorkerRow};
+use crate::store::{Claimed, ShardRow, WorkerRow};
 
 /// How long an idle thread waits before it looks at the queue again (a submission to
 /// this process wakes it at once).
@@ -35,13 +35,14 @@ pub fn spawn(state: &Engine, lanes: &[Lane]) -> anyhow::Result<Vec<std::thread::
         return Ok(vec![]);
     }
     let host = super::host_name();
-    let process = format!("{host}-{}-{}", std::process::id(), super::new_id("w"));
+    let prefix = crate::store::owner_prefix(&host, std::process::id());
+    let process = format!("{prefix}{}", super::new_id("w"));
     let mut handles: Vec<std::thread::JoinHandle<()>> = lanes
         .iter()
         .enumerate()
         .map(|(k, &lane)| {
             let state = state.clone();
-            let owner = format!("{host}-{}-{k}-{}", std::process::id(), super::new_id("w"));
+            let owner = format!("{prefix}{k}-{}", super::new_id("w"));
             std::thread::Builder::new()
                 .name(format!("mapswarm-claim-{k}"))
                 .spawn(move || claim_loop(state, owner, lane))
@@ -58,45 +59,41 @@ pub fn spawn(state: &Engine, lanes: &[Lane]) -> anyhow::Result<Vec<std::thread::
         seen_s_ago: 0.0,
         alive: true,
     };
+    // Entered before the first request can ask; the thread renews (or enters it, if the
+    // store was away).
+    let registered = state.store.register_worker(&entry).is_ok();
     let state = state.clone();
     handles.push(
         std::thread::Builder::new()
             .name("mapswarm-registry".into())
-            .spawn(move || stay_registered(state, entry))?,
+            .spawn(move || stay_registered(state, entry, registered))?,
     );
     Ok(handles)
 }
 
 /// Keeps this process in the registry of workers until it stops.
-fn stay_registered(state: Engine, entry: WorkerRow) {
-    let store: &dyn Backend = &*state.store;
+fn stay_registered(state: Engine, entry: WorkerRow, mut registered: bool) {
     let every = Duration::from_secs_f64(state.lease_s / 3.0);
-    let mut registered = false;
-    let mut last: Option<Instant> = None;
+    let mut last = registered.then(Instant::now);
     while !state.is_stopping() {
         if last.is_none_or(|t| t.elapsed() >= every) {
             last = Some(Instant::now());
             let renewed = if registered {
-                store.worker_seen(&entry.id)
+                state.store.worker_seen(&entry.id)
             } else {
-                store.register_worker(&entry).map(|()| true)
+                state.store.register_worker(&entry).map(|()| true)
             };
             registered = matches!(renewed, Ok(true));
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    let _ = store.remove_worker(&entry.id);
+    let _ = state.store.remove_worker(&entry.id);
 }
 
 fn claim_loop(state: Engine, owner: String, lane: Lane) {
     tracing::debug!(worker = owner, ?lane, "claiming jobs");
     while !state.is_stopping() {
-        let store: &dyn Backend = &*state.store;
-        let claimed = lane.iter().try_fold(false, |ran, &kind| match ran {
-            true => Ok(true),
-            false => claim_and_run(&state, store, &owner, kind),
-        });
-        match claimed {
+        match claim_one(&state, &owner, lane) {
             Ok(true) => {}
             Ok(false) => state.wait_for_work(IDLE),
             Err(e) => {
@@ -107,32 +104,45 @@ fn claim_loop(state: Engine, owner: String, lane: Lane) {
     }
 }
 
-/// One unit of work of `kind`: whether there was one.
-fn claim_and_run(state: &EngineInner, store: &dyn Backend, owner: &str, kind: JobKind) -> anyhow::Result<bool> {
+/// One unit of work of the first of `lane`'s kinds that has one: whether there was one.
+fn claim_one(state: &EngineInner, owner: &str, lane: Lane) -> anyhow::Result<bool> {
     let models: Vec<String> = state.models().keys().cloned().collect();
+    for &kind in lane {
+        if claim_and_run(state, owner, kind, &models)? {
+            return Ok(true);
+        }
+    }
+    Ok(false)
+}
+
+/// One unit of work of `kind` that needs only `models`: whether there was one.
+fn claim_and_run(state: &EngineInner, owner: &str, kind: JobKind, models: &[String]) -> anyhow::Result<bool> {
     let lease = state.lease_s;
     match kind {
         JobKind::Mission | JobKind::Training => {
-            let Some(claimed) = store.claim_job(kind, owner, &models, lease)? else {
+            let Some(claimed) = state.store.claim_job(kind, owner, models, lease)? else {
                 return Ok(false);
             };
             let work: &ClaimedWork = match kind {
                 JobKind::Mission => &fly_claimed_mission,
                 _ => &super::training::train_claimed,
             };
-            run_claimed(state, store, owner, claimed, work)?;
+            run_claimed(state, owner, claimed, work)?;
             Ok(true)
         }
         JobKind::Evaluation => {
-            if store.plan_evaluation(&models, &mut |_, request| plan_shards(state, request).map_err(|e| format!("{e:#}")))? {
+            if state
+                .store
+                .plan_evaluation(models, &mut |_, request| plan_shards(state, request).map_err(|e| format!("{e:#}")))?
+            {
                 return Ok(true);
             }
-            let Some(shard) = store.claim_shard(owner, &models, lease)? else {
+            let Some(shard) = state.store.claim_shard(owner, models, lease)? else {
                 return Ok(false);
             };
             let job = shard.job.clone();
-            if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_claimed_shard(state, store, owner, shard))).is_err() {
-                store.fail_job(&job, "internal error (panic) while running a shard")?;
+            if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_claimed_shard(state, owner, shard))).is_err() {
+                state.store.fail_job(&job, "internal error (panic) while running a shard")?;
             }
             Ok(true)
         }
@@ -183,22 +193,22 @@ impl Drop for SetOnDrop<'_> {
 
 /// What a claimed job runs: its result, given the claim, its live view, and whether its
 /// lease was lost.
-pub type ClaimedWork = dyn Fn(&EngineInner, &dyn Backend, &Claimed, &LiveJob, &AtomicBool) -> anyhow::Result<serde_json::Value> + Sync;
+pub type ClaimedWork = dyn Fn(&EngineInner, &Claimed, &LiveJob, &AtomicBool) -> anyhow::Result<serde_json::Value> + Sync;
 
 /// Runs a claimed mission or training under its lease's heartbeat and ends its row. A
 /// panic fails that job (as on a single node), not this thread: left running, it would be
 /// claimed again and again.
-fn run_claimed(state: &EngineInner, store: &dyn Backend, owner: &str, claimed: Claimed, work: &ClaimedWork) -> anyhow::Result<()> {
+fn run_claimed(state: &EngineInner, owner: &str, claimed: Claimed, work: &ClaimedWork) -> anyhow::Result<()> {
     let id = claimed.id.clone();
-    let run = std::panic::AssertUnwindSafe(|| run_owned(state, store, owner, claimed, work));
+    let run = std::panic::AssertUnwindSafe(|| run_owned(state, owner, claimed, work));
     if std::panic::catch_unwind(run).is_err() {
         let error = Some("internal error (panic) while running the job");
-        store.finish_owned(&id, owner, JobStatus::Failed, None, error, 0)?;
+        state.store.finish_owned(&id, owner, JobStatus::Failed, None, error, 0)?;
     }
     Ok(())
 }
 
-fn run_owned(state: &EngineInner, store: &dyn Backend, owner: &str, claimed: Claimed, work: &ClaimedWork) {
+fn run_owned(state: &EngineInner, owner: &str, claimed: Claimed, work: &ClaimedWork) {
     let id = claimed.id.as_str();
     // Seen by this process's API: its progress, its steps, a cancel without waiting for a
     // heartbeat.
@@ -209,7 +219,7 @@ fn run_owned(state: &EngineInner, store: &dyn Backend, owner: &str, claimed: Cla
         if state.is_stopping() {
             live.cancel(CancelReason::Shutdown);
         }
-        match store.heartbeat_job(id, owner, state.lease_s, live.progress(), live.steps()) {
+        match state.store.heartbeat_job(id, owner, state.lease_s, live.progress(), live.steps()) {
             Ok(Some(false)) => true,
             Ok(Some(true)) => {
                 live.cancel(CancelReason::User);
@@ -226,7 +236,7 @@ fn run_owned(state: &EngineInner, store: &dyn Backend, owner: &str, claimed: Cla
     let outcome = if claimed.cancel {
         Err(anyhow::anyhow!("cancelled"))
     } else {
-        with_heartbeat(state.lease_s, &lost, renew, || work(state, store, &claimed, &live, &lost))
+        with_heartbeat(state.lease_s, &lost, renew, || work(state, &claimed, &live, &lost))
     };
     if lost.load(Ordering::SeqCst) {
         tracing::warn!(job = id, "lost its lease: another worker has it");
@@ -235,7 +245,7 @@ fn run_owned(state: &EngineInner, store: &dyn Backend, owner: &str, claimed: Cla
     let reason = if claimed.cancel { CancelReason::User } else { live.cancel_reason() };
     let (status, result, error) = match (outcome, reason) {
         (_, CancelReason::Shutdown) => {
-            let _ = store.release_job(id, owner);
+            let _ = state.store.release_job(id, owner);
             return;
         }
         (Ok(value), reason) => {
@@ -245,27 +255,24 @@ fn run_owned(state: &EngineInner, store: &dyn Backend, owner: &str, claimed: Cla
         (Err(_), CancelReason::User) => (JobStatus::Cancelled, None, Some("cancelled".to_string())),
         (Err(e), CancelReason::None) => (JobStatus::Failed, None, Some(format!("{e:#}"))),
     };
-    if let Err(e) = store.finish_owned(id, owner, status, result.as_ref(), error.as_deref(), live.steps()) {
+    if let Err(e) = state
+        .store
+        .finish_owned(id, owner, status, result.as_ref(), error.as_deref(), live.steps())
+    {
         tracing::error!(job = id, "could not store the job's end: {e}");
     }
     crate::release_freed_memory();
 }
 
 /// A claimed mission: its steps to the store's rows, then its recording.
-fn fly_claimed_mission(
-    state: &EngineInner,
-    store: &dyn Backend,
-    claimed: &Claimed,
-    live: &LiveJob,
-    lost: &AtomicBool,
-) -> anyhow::Result<serde_json::Value> {
+fn fly_claimed_mission(state: &EngineInner, claimed: &Claimed, live: &LiveJob, lost: &AtomicBool) -> anyhow::Result<serde_json::Value> {
     let id = claimed.id.as_str();
     let spec: MissionSpec = serde_json::from_value(claimed.request.clone()).context("the mission's request")?;
     let model = state
         .model(&spec.model)
         .with_context(|| format!("no model '{}' on this worker", spec.model))?;
     // Taken over from a lost claimant: it runs again from step 0 (the same steps).
-    store.truncate_steps(id, 0)?;
+    state.store.truncate_steps(id, 0)?;
     let mut to_rows = |step: &crate::mission::Step, json: &str| -> anyhow::Result<()> {
         if state.is_stopping() {
             live.cancel(CancelReason::Shutdown);
@@ -274,28 +281,29 @@ fn fly_claimed_mission(
             live.cancel(CancelReason::Shutdown);
             anyhow::bail!("lost the lease");
         }
-        Ok(store.add_step(id, step.t, json)?)
+        Ok(state.store.add_step(id, step.t, json)?)
     };
     let value = fly_mission(state, id, &spec, &model, live, state.live_url.as_deref(), &mut to_rows);
     // A mission whose recording cannot be kept has not delivered: it fails, saying why.
-    store_recording(state, store, id)?;
+    store_recording(state, id)?;
     value
 }
 
 /// Moves a finished recording from this machine's disk into the shared store, in chunks;
 /// the local copy goes only once the store has it all.
-fn store_recording(state: &EngineInner, store: &dyn Backend, id: &str) -> anyhow::Result<()> {
+fn store_recording(state: &EngineInner, id: &str) -> anyhow::Result<()> {
     let path = state.store.recording_path(id);
     if !path.exists() {
         tracing::warn!(mission = id, "no recording to store");
         return Ok(());
     }
-    let stored = store
+    let stored = state
+        .store
         .put_recording_file(id, &path, state.store_chunk_bytes)
         .with_context(|| format!("the recording could not be stored (its local copy stays at {})", path.display()))?;
     tracing::debug!(mission = id, bytes = stored, "recording stored");
     let _ = std::fs::remove_file(&path);
-    if let Err(e) = keep_quota(state, store, id) {
+    if let Err(e) = keep_quota(state, id) {
         tracing::warn!("disk quota: {e}");
     }
     Ok(())
@@ -303,18 +311,18 @@ fn store_recording(state: &EngineInner, store: &dyn Backend, id: &str) -> anyhow
 
 /// The database's recordings and step logs under `--disk-quota-mb`: past it, the oldest
 /// finished missions' (never `id`'s) are dropped, as a single node drops their files.
-fn keep_quota(state: &EngineInner, store: &dyn Backend, id: &str) -> anyhow::Result<()> {
-    let used = |store: &dyn Backend| -> anyhow::Result<u64> {
-        let (rrd, steps) = store.mission_bytes()?;
+fn keep_quota(state: &EngineInner, id: &str) -> anyhow::Result<()> {
+    let used = || -> anyhow::Result<u64> {
+        let (rrd, steps) = state.store.mission_bytes()?;
         Ok((rrd + steps).max(0) as u64)
     };
-    if used(store)? <= state.limits.disk_quota_bytes {
+    if used()? <= state.limits.disk_quota_bytes {
         return Ok(());
     }
-    for old in store.finished_missions_oldest_first()?.iter().filter(|o| *o != id) {
-        store.evict_mission(old)?;
+    for old in state.store.finished_missions_oldest_first()?.iter().filter(|o| *o != id) {
+        state.store.evict_mission(old)?;
         tracing::info!(mission = old, "evicted its recording and step log to keep the disk quota");
-        if used(store)? <= state.limits.disk_quota_bytes {
+        if used()? <= state.limits.disk_quota_bytes {
             break;
         }
     }
@@ -360,10 +368,10 @@ fn plan_shards(state: &EngineInner, request: &serde_json::Value) -> anyhow::Resu
     shards.iter().map(|s| Ok(serde_json::to_string(s)?)).collect()
 }
 
-fn run_claimed_shard(state: &EngineInner, store: &dyn Backend, owner: &str, row: ShardRow) {
+fn run_claimed_shard(state: &EngineInner, owner: &str, row: ShardRow) {
     let started = Instant::now();
     let lost = AtomicBool::new(false);
-    let renew = || store.heartbeat_shard(&row.job, row.k, owner, state.lease_s).unwrap_or(true);
+    let renew = || state.store.heartbeat_shard(&row.job, row.k, owner, state.lease_s).unwrap_or(true);
     let computed = (|| -> anyhow::Result<(EvalSpec, Models, ShardResult)> {
         let spec: EvalSpec = serde_json::from_value(row.request.clone()).context("the evaluation's request")?;
         let shard: Shard = serde_json::from_str(&row.spec).context("the shard's spec")?;
@@ -384,20 +392,20 @@ fn run_claimed_shard(state: &EngineInner, store: &dyn Backend, owner: &str, row:
         return;
     }
     if state.is_stopping() {
-        let _ = store.release_shard(&row.job, row.k, owner);
+        let _ = state.store.release_shard(&row.job, row.k, owner);
         return;
     }
     let (spec, models, result) = match computed {
         Ok(c) => c,
         Err(e) => {
-            let _ = store.fail_job(&row.job, &format!("{e:#}"));
+            let _ = state.store.fail_job(&row.job, &format!("{e:#}"));
             return;
         }
     };
     let ran_s = started.elapsed().as_secs_f64();
     let mut merge = |parts: &[(String, String)]| merge_report(state, &spec, &models, parts, row.created).map_err(|e| format!("{e:#}"));
     let text = serde_json::to_string(&result).unwrap_or_default();
-    if let Err(e) = store.complete_shard(&row.job, row.k, owner, &text, &mut merge) {
+    if let Err(e) = state.store.complete_shard(&row.job, row.k, owner, &text, &mut merge) {
         tracing::error!(evaluation = row.job, "could not store a shard: {e}");
     }
     tracing::debug!(

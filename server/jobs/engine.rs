@@ -295,9 +295,8 @@ impl EngineInner {
         if !self.store.is_shared() || !self.store.has_dataset(name) {
             return Ok(());
         }
-        let store: &dyn crate::store::Backend = &*self.store;
         let _one = self.dataset_sync.lock().unwrap_or_else(|p| p.into_inner());
-        let changed = super::artifacts::sync_dataset(self, store, name, &self.store.dataset_dir(name))
+        let changed = super::artifacts::sync_dataset(self, name, &self.store.dataset_dir(name))
             .map_err(|e| WorldError::Io(format!("dataset '{name}' from the shared store: {e:#}")))?;
         if changed {
             let key = DatasetSpec::Folder(self.store.dataset_dir(name)).to_string();

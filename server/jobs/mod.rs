@@ -15,7 +15,7 @@ mod relay;
 mod training;
 
 pub use crate::store::{INTERRUPTED, JobKind, JobStatus};
-pub use artifacts::{PARTS_STAMP, dataset_part, sync_models};
+pub use artifacts::{publish_dataset_part, sync_models};
 pub use engine::{Engine, EngineInner, EngineOptions, JobQueue, Limits, load_models};
 pub use mission::{StepSink, fly_mission, mission_header, mission_map};
 pub use pools::start;

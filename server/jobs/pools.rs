@@ -61,7 +61,7 @@ fn release_dead_processes(state: &EngineInner) {
         .iter()
         .filter(|w| w.host == host && w.pid != std::process::id() && !alive(w.pid))
     {
-        match state.store.release_leases_of(&format!("{}-{}-", w.host, w.pid)) {
+        match state.store.release_leases_of(&crate::store::owner_prefix(&w.host, w.pid)) {
             Ok(n) => {
                 tracing::info!(worker = w.id, released = n, "a dead process's work is queued again");
                 let _ = state.store.remove_worker(&w.id);

@@ -15,7 +15,6 @@ use super::mission::{mission_header, mission_map};
 use super::{Engine, EngineInner};
 use crate::mission::Step;
 use crate::record::Recorder;
-use crate::store::Backend;
 
 /// How often the relay looks for missions and for their new steps.
 const POLL: Duration = Duration::from_millis(100);
@@ -26,12 +25,11 @@ const MAX_RELAYS: usize = 32;
 pub fn spawn_relay(state: &Engine, url: String) -> std::io::Result<std::thread::JoinHandle<()>> {
     let state = state.clone();
     std::thread::Builder::new().name("mapswarm-relay".into()).spawn(move || {
-        let store: &dyn Backend = &*state.store;
         // This process's own claims stream to the proxy themselves.
-        let own = format!("{}-{}-", super::host_name(), std::process::id());
+        let own = crate::store::owner_prefix(&super::host_name(), std::process::id());
         let relayed: Arc<Mutex<HashSet<String>>> = Arc::default();
         while !state.is_stopping() {
-            match store.running_missions() {
+            match state.store.running_missions() {
                 Ok(running) => {
                     for (id, request, owner) in running {
                         if owner.is_some_and(|o| o.starts_with(&own)) {
@@ -44,8 +42,7 @@ pub fn spawn_relay(state: &Engine, url: String) -> std::io::Result<std::thread::
                         drop(set);
                         let (state, url, relayed) = (state.clone(), url.clone(), relayed.clone());
                         let started = std::thread::Builder::new().name("mapswarm-relay-mission".into()).spawn(move || {
-                            let store: &dyn Backend = &*state.store;
-                            if let Err(e) = relay(&state, store, &url, &id, request) {
+                            if let Err(e) = relay(&state, &url, &id, request) {
                                 tracing::warn!(mission = id, "live relay: {e:#}");
                             }
                             relayed.lock().unwrap_or_else(|p| p.into_inner()).remove(&id);
@@ -63,16 +60,16 @@ pub fn spawn_relay(state: &Engine, url: String) -> std::io::Result<std::thread::
 }
 
 /// Records one mission's steps into the proxy until its row says it ended.
-fn relay(state: &EngineInner, store: &dyn Backend, url: &str, id: &str, request: serde_json::Value) -> anyhow::Result<()> {
+fn relay(state: &EngineInner, url: &str, id: &str, request: serde_json::Value) -> anyhow::Result<()> {
     let spec: MissionSpec = serde_json::from_value(request).context("the mission's request")?;
     let (map, truth) = mission_map(state, &spec)?;
     let mut recorder = Recorder::relay(url, &mission_header(id, &spec), &map, truth)?;
     let mut sent = 0;
     while !state.is_stopping() {
-        let lines = store.steps_from(id, sent, 256)?;
+        let lines = state.store.steps_from(id, sent, 256)?;
         if lines.is_empty() {
             let ended = state.store.job(id)?.is_none_or(|row| row.status.is_finished());
-            if ended && store.steps_from(id, sent, 1)?.is_empty() {
+            if ended && state.store.steps_from(id, sent, 1)?.is_empty() {
                 break;
             }
             std::thread::sleep(POLL);

@@ -15,7 +15,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use super::EngineInner;
 use super::{CancelReason, LiveJob, TrainingSpec};
 use crate::brain::{ModelCard, load_model, save_card};
-use crate::store::{Backend, Claimed};
+use crate::store::Claimed;
 use crate::train::{EpochStats, TrainOptions, TrainProgress, train};
 
 /// Progress lines an epoch writes at most, besides its own line.
@@ -130,22 +130,16 @@ pub fn train_with<'a>(
 /// process got that far), progress lines as the job's step rows, and
 /// each epoch's checkpoint put back in the store, so that a worker lost at any point
 /// costs at most one epoch.
-pub fn train_claimed(
-    state: &EngineInner,
-    store: &dyn Backend,
-    claimed: &Claimed,
-    live: &LiveJob,
-    lost: &AtomicBool,
-) -> anyhow::Result<serde_json::Value> {
+pub fn train_claimed(state: &EngineInner, claimed: &Claimed, live: &LiveJob, lost: &AtomicBool) -> anyhow::Result<serde_json::Value> {
     let id = claimed.id.as_str();
     let spec: TrainingSpec = serde_json::from_value(claimed.request.clone()).context("the training's request")?;
     let out = state.store.training_dir(id);
     let _ = std::fs::remove_dir_all(&out);
-    let lines = match store.checkpoint(id)? {
+    let lines = match state.store.checkpoint(id)? {
         Some((epochs, lines, files)) => {
             state
                 .artifacts
-                .materialise(store, &files, &out)
+                .materialise(&*state.store, &files, &out)
                 .context("restoring the checkpoint")?;
             tracing::info!(training = id, epochs, "resuming from the store's checkpoint");
             lines
@@ -153,19 +147,19 @@ pub fn train_claimed(
         None => 0,
     };
     // Lines written after the checkpoint are written again by the resumed run.
-    store.truncate_steps(id, lines)?;
+    state.store.truncate_steps(id, lines)?;
     let mut t = lines;
     let mut to_rows = |line: &str| -> anyhow::Result<()> {
         if state.is_stopping() || lost.load(Ordering::SeqCst) {
             live.cancel(CancelReason::Shutdown);
         }
-        store.add_step(id, t, line)?;
+        state.store.add_step(id, t, line)?;
         t += 1;
         Ok(())
     };
     let mut keep = |epochs: usize, lines: usize| -> anyhow::Result<()> {
-        let files = super::artifacts::publish_dir(store, &out, &[], state.store_chunk_bytes)?;
-        Ok(store.set_checkpoint(id, epochs, lines, &files)?)
+        let files = super::artifacts::publish_dir(&*state.store, &out, &[], state.store_chunk_bytes)?;
+        Ok(state.store.set_checkpoint(id, epochs, lines, &files)?)
     };
     let card = train_with(state, id, &spec, live, lines, &mut to_rows, &mut keep)?;
     install_model(state, id, &spec, card)
@@ -196,10 +190,9 @@ pub fn install_model(state: &EngineInner, id: &str, spec: &TrainingSpec, mut car
     });
     std::fs::write(out.join("validation.json"), serde_json::to_vec_pretty(&report)?)?;
     if state.store.is_shared() {
-        let store: &dyn Backend = &*state.store;
         // Every node lists and flies it from now on (`artifacts::sync_models`).
         anyhow::ensure!(
-            super::artifacts::publish_model(state, store, &spec.name, &out)?,
+            super::artifacts::publish_model(state, &spec.name, &out)?,
             "a model '{}' appeared meanwhile",
             spec.name
         );

@@ -29,7 +29,7 @@ pub use claims::{Claimed, Claims};
 pub use job::{INTERRUPTED, JobKind, JobStatus};
 pub use logs::Logs;
 pub use postgres::PgBackend;
-pub use registry::{Registry, WorkerRow, owned_by};
+pub use registry::{Registry, WorkerRow, owned_by, owner_prefix};
 pub use shards::{MergeShards, PlanShards, ShardRow, Shards};
 
 #[derive(Clone, Debug, Serialize, PartialEq)]

@@ -36,7 +36,12 @@ pub trait Registry {
     fn workers(&self, lease_s: f64) -> StoreResult<Vec<WorkerRow>>;
 }
 
-/// Whether a lease owner's name (`HOST-PID-…`) is one of `w`'s threads.
+/// How the lease owners (threads) of process `pid` on `host` are named: `HOST-PID-…`.
+pub fn owner_prefix(host: &str, pid: u32) -> String {
+    format!("{host}-{pid}-")
+}
+
+/// Whether a lease owner's name is one of `w`'s threads.
 pub fn owned_by(owner: &str, w: &WorkerRow) -> bool {
-    owner.starts_with(&format!("{}-{}-", w.host, w.pid))
+    owner.starts_with(&owner_prefix(&w.host, w.pid))
 }
