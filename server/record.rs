@@ -7,13 +7,16 @@
 //! colour each), `world/robots/footprints` (each robot's view square), `world/links` (the
 //! capped graph, thin; lines in screen points so that they read the same on a 28 px digit
 //! and a 1024 px campus), `world/stars` (each link in the colour of the robot that listens:
-//! its star, labelled), `world/goals`, `world/trails`. Beliefs stay readable at 80 robots:
-//! `beliefs/team` (one bar chart) and `beliefs/robots` (one `robot × class` tensor). Over
+//! its star, labelled), `world/dropped` (links whose message was lost, faded red; only when
+//! the mission's links fail), `world/goals`, `world/trails` (the last
+//! [`TRAIL_STEPS`] steps: at 80 robots whole trails cover the map). Beliefs stay readable at
+//! 80 robots: `beliefs/team` (one bar chart) and `beliefs/robots` (one `class × robot`
+//! tensor, laid out wide under the map, where 80 columns have room). Over
 //! the timeline: `team/correct` (0/1), `team/robot_accuracy` (share of robots right),
 //! `class/truth` and `class/prediction`. The mission's settings are the recording's
 //! properties (`mission`) and, as a markdown table, `mission/settings`; a blueprint lays it
-//! all out (one map view, the belief views
-//! and the series beside it).
+//! all out (the map view over every robot's belief, the team's belief and the series beside
+//! them).
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -32,6 +35,7 @@ pub mod entity {
     pub const FOOTPRINTS: &str = "world/robots/footprints";
     pub const LINKS: &str = "world/links";
     pub const STARS: &str = "world/stars";
+    pub const DROPPED: &str = "world/dropped";
     pub const GOALS: &str = "world/goals";
     pub const TRAILS: &str = "world/trails";
     pub const TEAM_BELIEF: &str = "beliefs/team";
@@ -74,7 +78,7 @@ pub struct MissionHeader {
 
 impl MissionHeader {
     /// (property name, label, value) of every setting.
-    fn settings(&self) -> [(&'static str, &'static str, String); 13] {
+    fn settings(&self) -> [(&'static str, &'static str, String); 14] {
         let s = &self.settings;
         [
             ("mission", "mission", self.id.clone()),
@@ -90,6 +94,11 @@ impl MissionHeader {
             ("policy", "policy", format!("{:?}", s.policy).to_lowercase()),
             ("communication", "communication", format!("{:?}", s.comm).to_lowercase()),
             ("removals", "removals", format!("{:?}", s.removals)),
+            (
+                "links",
+                "links",
+                format!("drop {} · late {} · jitter {}", s.links.drop, s.links.late, s.links.jitter),
+            ),
         ]
     }
 
@@ -114,16 +123,29 @@ impl MissionHeader {
     }
 }
 
-/// The viewer's layout: the map with everything on it, and beside it the beliefs, the
+/// Steps of trail a recording draws behind each robot.
+pub const TRAIL_STEPS: usize = 4;
+
+/// Teams larger than this are drawn small and faint (their robots, goals and stars).
+const BIG_TEAM: usize = 20;
+
+/// The viewer's layout: the map with everything on it over every robot's belief (a wide
+/// `class × robot` strip, readable at 80 robots), and beside them the team's belief, the
 /// series over the steps and the settings.
 fn blueprint() -> rerun::blueprint::Blueprint {
     use rerun::blueprint::{BarChartView, Blueprint, Horizontal, Spatial2DView, TensorView, TextDocumentView, TimeSeriesView, Vertical};
     Blueprint::new(
         Horizontal::new([
-            Spatial2DView::new("Mission").with_origin(entity::WORLD).into(),
+            Vertical::new([
+                Spatial2DView::new("Mission").with_origin(entity::WORLD).into(),
+                TensorView::new("Every robot's belief (class × robot)")
+                    .with_origin(entity::ROBOT_BELIEFS)
+                    .into(),
+            ])
+            .with_row_shares([2.2, 1.0])
+            .into(),
             Vertical::new([
                 BarChartView::new("Team belief").with_origin(entity::TEAM_BELIEF).into(),
-                TensorView::new("Every robot's belief").with_origin(entity::ROBOT_BELIEFS).into(),
                 TimeSeriesView::new("Team correct, robots right").with_origin("team").into(),
                 TimeSeriesView::new("True and predicted class").with_origin("class").into(),
                 TextDocumentView::new("Settings").with_origin(entity::SETTINGS).into(),
@@ -163,6 +185,8 @@ pub struct Recorder {
     live: bool,
     trails: Vec<Vec<[f32; 2]>>,
     truth: Option<usize>,
+    /// The mission's links fail: each step logs its lost ones.
+    lossy: bool,
 }
 
 impl Recorder {
@@ -211,6 +235,7 @@ impl Recorder {
             live,
             trails: Vec::new(),
             truth,
+            lossy: !header.settings.links.is_perfect(),
         })
     }
 
@@ -222,7 +247,11 @@ impl Recorder {
         }
         let live: Vec<usize> = (0..n).filter(|&i| step.active[i]).collect();
         for &i in &live {
-            self.trails[i].push(step.positions[i]);
+            let trail = &mut self.trails[i];
+            if trail.len() > TRAIL_STEPS {
+                trail.remove(0);
+            }
+            trail.push(step.positions[i]);
         }
         self.log_world(step, &live)?;
         self.log_beliefs(step, &live)
@@ -237,13 +266,17 @@ impl Recorder {
         };
         let colours: Vec<rerun::Color> = live.iter().map(|&i| colour(i)).collect();
         let side = step.view as f32;
+        // a big team in screen points, small and faint where dozens overlap; a small one in
+        // map pixels, so it grows with the zoom
+        let big = step.positions.len() > BIG_TEAM;
+        let ui = rerun::components::Radius::new_ui_points;
         let pts: Vec<(f32, f32)> = live.iter().map(|&i| (step.positions[i][0], step.positions[i][1])).collect();
         rec.log(
             entity::ROBOTS,
             &rerun::Points2D::new(pts.clone())
                 .with_colors(colours.clone())
                 .with_labels(live.iter().map(|i| format!("r{i}")))
-                .with_radii([(side / 4.0).max(0.5)]),
+                .with_radii([if big { ui(3.0) } else { (side / 4.0).max(0.5).into() }]),
         )?;
         rec.log(
             entity::FOOTPRINTS,
@@ -268,16 +301,40 @@ impl Recorder {
         rec.log(
             entity::STARS,
             &rerun::LineStrips2D::new(segs)
-                .with_colors(step.links.iter().map(|[_, to]| colour(*to)))
-                .with_radii([rerun::components::Radius::new_ui_points(1.5)])
+                .with_colors(step.links.iter().map(|[_, to]| {
+                    let [r, g, b] = robot_colour(*to);
+                    rerun::Color::from_unmultiplied_rgba(r, g, b, if big { 110 } else { 255 })
+                }))
+                .with_radii([ui(if big { 0.6 } else { 1.5 })])
                 .with_labels(step.links.iter().map(|[_, to]| format!("S{} of r{to}", step.stars[*to].len()))),
         )?;
+        if self.lossy {
+            let lost: Vec<Vec<(f32, f32)>> = step
+                .dropped
+                .iter()
+                .map(|[from, to]| {
+                    vec![
+                        (step.positions[*from][0], step.positions[*from][1]),
+                        (step.positions[*to][0], step.positions[*to][1]),
+                    ]
+                })
+                .collect();
+            rec.log(
+                entity::DROPPED,
+                &rerun::LineStrips2D::new(lost)
+                    .with_radii([rerun::components::Radius::new_ui_points(1.0)])
+                    .with_colors([rerun::Color::from_unmultiplied_rgba(248, 81, 73, 90)])
+                    .with_labels(step.dropped.iter().map(|[from, to]| format!("lost r{from}→r{to}"))),
+            )?;
+        }
         let goals: Vec<(f32, f32)> = live.iter().map(|&i| (step.goals[i][0], step.goals[i][1])).collect();
         rec.log(
             entity::GOALS,
-            &rerun::Points2D::new(goals)
-                .with_colors(colours.clone())
-                .with_radii([(side / 6.0).max(0.4)]),
+            &rerun::Points2D::new(goals).with_colors(colours.clone()).with_radii([if big {
+                ui(1.8)
+            } else {
+                (side / 6.0).max(0.4).into()
+            }]),
         )?;
         let trails: Vec<Vec<(f32, f32)>> = live
             .iter()
@@ -301,16 +358,17 @@ impl Recorder {
         }
         let classes = team.len();
         rec.log(entity::TEAM_BELIEF, &rerun::BarChart::new(team.clone()))?;
+        // class × robot: a wide strip that fits under the map; a removed robot's column
+        // stays, empty (zeros), so columns keep their robot ids
         let mut all = Vec::with_capacity(step.beliefs.len() * classes);
-        for q in &step.beliefs {
-            // A removed robot's row stays, empty (zeros), so rows keep their robot ids.
-            all.extend((0..classes).map(|c| q.get(c).copied().unwrap_or(0.0)));
+        for c in 0..classes {
+            all.extend(step.beliefs.iter().map(|q| q.get(c).copied().unwrap_or(0.0)));
         }
         let tensor = rerun::datatypes::TensorData::new(
-            vec![step.beliefs.len() as u64, classes as u64],
+            vec![classes as u64, step.beliefs.len() as u64],
             rerun::datatypes::TensorBuffer::F32(all.into()),
         )
-        .with_dim_names(["robot", "class"]);
+        .with_dim_names(["class", "robot"]);
         rec.log(entity::ROBOT_BELIEFS, &rerun::Tensor::new(tensor))?;
         let prediction = argmax(&team);
         rec.log(entity::PREDICTION, &rerun::Scalars::single(prediction as f64))?;

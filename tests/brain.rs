@@ -193,6 +193,7 @@ fn save_then_load_gives_identical_outputs() {
         })
         .collect();
     let s = MissionSettings {
+        links: Default::default(),
         robots: 3,
         horizon: 4,
         delta: 4,
@@ -780,7 +781,7 @@ fn every_shipped_model_loads_including_a_central_one_saved_before_hidden_and_dro
             loaded += 1;
         }
     }
-    assert_eq!(loaded, 8, "every model folder in assets/models");
+    assert_eq!(loaded, 12, "every model folder in assets/models");
     let campus = load_model(&dir.join("campus-central"), &device).unwrap();
     let central = campus.card.central.as_ref().unwrap();
     assert_eq!((central.hidden, central.dropout), (128, 0.0));
@@ -801,8 +802,16 @@ fn host_of<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
 }
 
-/// Every team model `assets/models` ships (MLP and conv encoders, star and Complete-⟨N⟩).
-const SHIPPED_TEAM_MODELS: [&str; 4] = ["mnist-star4", "mnist-complete5", "campus-star4", "campus-complete5"];
+/// Every team model `assets/models` ships (MLP and conv encoders, star, Complete-⟨N⟩,
+/// gnn-mean and attention).
+const SHIPPED_TEAM_MODELS: [&str; 6] = [
+    "mnist-star4",
+    "mnist-complete5",
+    "campus-star4",
+    "campus-complete5",
+    "mnist-gnn-mean",
+    "mnist-attention",
+];
 
 /// `rows` random observations for a model: its views and positions as tensors, and the
 /// same as the host rows `[view pixels; position]` the mission loop writes. Seeds `seed`
@@ -900,14 +909,13 @@ fn the_host_brain_computes_the_burn_modules_bits_for_every_shipped_team_model() 
                 host.fuse_complete_rows(&m, &w, &heard, part.clone(), &mut scratch),
             )
         } else {
-            // every degree 1..=δ, centres inside the part, neighbours anywhere
-            let groups: Vec<DegreeGroup> = (1..=brain.stars.delta())
+            // every degree 1..=δ (1..=7 when every neighbour in range is heard), centres
+            // inside the part, neighbours anywhere
+            let cfg = model.card.brain.as_ref().unwrap();
+            let most = if cfg.fusion.hears_all_in_range() { 7 } else { brain.stars.delta() };
+            let groups: Vec<DegreeGroup> = (1..=most)
                 .map(|degree| {
-                    let centres: Vec<i64> = part
-                        .clone()
-                        .filter(|r| r % brain.stars.delta() == degree - 1)
-                        .map(|r| r as i64)
-                        .collect();
+                    let centres: Vec<i64> = part.clone().filter(|r| r % most == degree - 1).map(|r| r as i64).collect();
                     let neighbours = centres
                         .iter()
                         .flat_map(|&c| (1..=degree).map(move |j| (c + 3 * j as i64) % rows as i64))
@@ -919,9 +927,10 @@ fn the_host_brain_computes_the_burn_modules_bits_for_every_shipped_team_model() 
                     }
                 })
                 .collect();
+            let hearing = Hearing::Star(groups);
             (
-                brain.stars.fuse_rows(m_t, w_t, &groups, part.clone()),
-                host.fuse_star_rows(&m, &w, &groups, part.clone(), &mut scratch),
+                brain.fuse(m_t, w_t, &hearing, part.clone()),
+                host.fuse_rows(&m, &w, &hearing, part.clone(), &mut scratch),
             )
         };
         assert_eq!(host_bits(&host_hat), host_bits(&host_of(burn_hat.clone())), "{name}: fusion");

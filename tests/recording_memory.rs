@@ -31,6 +31,7 @@ fn making_a_recording_no_longer_leaks_its_blueprint() {
         view: 4,
         links: vec![[0, 1]; 300],
         stars: vec![vec![1, 2, 3, 4]; 80],
+        dropped: vec![],
         goals: vec![[6.0, 6.0]; 80],
         beliefs: vec![vec![0.1; 10]; 80],
     };

@@ -16,6 +16,7 @@ fn model_dir() -> std::path::PathBuf {
 
 fn settings(robots: usize, seed: u64) -> MissionSettings {
     MissionSettings {
+        links: Default::default(),
         robots,
         horizon: 12,
         delta: 4,
@@ -78,6 +79,7 @@ fn a_mission_split_over_threads_gives_the_same_bits_as_on_one_thread() {
     ] {
         let brain = model.host().unwrap();
         let s = MissionSettings {
+            links: Default::default(),
             horizon: 6,
             comm,
             ..settings(robots, 2)

@@ -25,7 +25,11 @@ fn download(url: &str) -> (u16, Option<String>, Vec<u8>) {
 fn everything_a_recording_draws_is_in_the_maps_2d_space_with_a_layout() {
     let data = tempfile::tempdir().unwrap();
     let s = Server::start(data.path(), 1, 4, None);
-    let (code, acc) = post_json(&s, "/api/missions", &json!({"robots": 80, "horizon": 6, "index": 3}));
+    let (code, acc) = post_json(
+        &s,
+        "/api/missions",
+        &json!({"robots": 80, "horizon": 6, "index": 3, "links": {"drop": 0.3}}),
+    );
     assert_eq!(code, 202, "{acc}");
     let id = acc["id"].as_str().unwrap();
     assert_eq!(
@@ -40,6 +44,7 @@ fn everything_a_recording_draws_is_in_the_maps_2d_space_with_a_layout() {
         entity::FOOTPRINTS,
         entity::LINKS,
         entity::STARS,
+        entity::DROPPED,
         entity::GOALS,
         entity::TRAILS,
     ] {
@@ -143,7 +148,7 @@ fn robot_coloured_pixels(png: &std::path::Path) -> usize {
 }
 
 #[test]
-fn the_web_viewer_draws_a_missions_robots_over_its_map_in_chromium() {
+fn the_web_viewer_draws_an_80_robot_missions_robots_over_its_map_in_chromium() {
     if !have_browser() {
         return;
     }
@@ -155,7 +160,7 @@ fn the_web_viewer_draws_a_missions_robots_over_its_map_in_chromium() {
     let bearer = format!("Bearer {token}");
     let (code, text) = call(
         agent().post(&s.url("/api/missions")).set("authorization", &bearer),
-        Some(&json!({"robots": 10, "horizon": 12, "index": 3, "seed": 1}).to_string()),
+        Some(&json!({"robots": 80, "horizon": 12, "index": 3, "seed": 1, "links": {"drop": 0.3}}).to_string()),
     );
     assert_eq!(code, 202, "{text}");
     let id = serde_json::from_str::<serde_json::Value>(&text).unwrap()["id"]
@@ -184,7 +189,7 @@ fn the_web_viewer_draws_a_missions_robots_over_its_map_in_chromium() {
     let forged = format!("{}{flipped}", &signed[..signed.len() - 1]);
     assert_eq!(call(agent().get(&s.url(&forged)), None).0, 401, "a forged ticket");
     let out_dir = root.join("target/screenshots");
-    let shot = out_dir.join("rerun-viewer.png");
+    let shot = out_dir.join("rerun-viewer-80.png");
     let _ = std::fs::remove_file(&shot);
     let recording = s.url(signed).replace('?', "%3F").replace('&', "%26").replace('=', "%3D");
     let url = s.url(&format!("/viewer/?url={recording}"));

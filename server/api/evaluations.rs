@@ -24,7 +24,7 @@ use crate::brain::{FusionKind, LoadedModel, ModelKind};
 use crate::eval::{EvalRequest, Experiment, Report};
 use crate::jobs::{EvalSpec, JobKind, JobStatus};
 use crate::store::JobRow;
-use crate::world::Split;
+use crate::world::{Links, Split};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -79,6 +79,47 @@ pub struct EvaluationRequest {
     /// Accuracy (%) the `horizon` experiment looks for.
     #[schema(minimum = 0, maximum = 100)]
     pub target: Option<f64>,
+    /// How every row's links fail (for `links`, the jitter of its rows).
+    pub links: Option<Links>,
+    /// `links`: the drop rates p, a row each, each in [0, 1] (default 0, 0.1, 0.3, 0.5).
+    #[schema(min_items = 1, max_items = 20)]
+    pub drop_rates: Option<Vec<f64>>,
+    /// `links`: rows with messages on time (false) and/or a step late (true) (default both).
+    #[schema(min_items = 1, max_items = 2)]
+    pub late: Option<Vec<bool>>,
+}
+
+/// Every row's links and, for the `links` experiment, its drop rates and lateness.
+fn checked_links(r: &EvaluationRequest, experiment: Experiment) -> ApiResult<(Links, Vec<f64>, Vec<bool>)> {
+    let links = r.links.unwrap_or_default();
+    links.check().map_err(|e| ApiError::field("links", e))?;
+    let drops = r.drop_rates.clone().unwrap_or_default();
+    if r.drop_rates.is_some() && (drops.is_empty() || drops.len() > MAX_LIST) {
+        return Err(ApiError::field("drop_rates", format!("give 1 to {MAX_LIST} drop rates")));
+    }
+    if let Some((k, p)) = drops.iter().enumerate().find(|(_, p)| !(0.0..=1.0).contains(*p)) {
+        return Err(ApiError::field(format!("drop_rates[{k}]"), format!("{p} is not in [0, 1]")));
+    }
+    let late = r.late.clone().unwrap_or_default();
+    if r.late.is_some() && (late.is_empty() || late.len() > 2) {
+        return Err(ApiError::field("late", "give false, true or both"));
+    }
+    if experiment != Experiment::Links && (r.drop_rates.is_some() || r.late.is_some()) {
+        return Err(ApiError::field(
+            "drop_rates",
+            "drop_rates and late are for the links experiment; set links for the others",
+        ));
+    }
+    Ok((links, drops, late))
+}
+
+/// The rows the `links` experiment runs for each model and team size.
+fn link_rows(experiment: Experiment, drops: &[f64], late: &[bool]) -> u64 {
+    if experiment != Experiment::Links {
+        return 1;
+    }
+    let count = |n: usize, default: usize| if n == 0 { default } else { n } as u64;
+    count(drops.len(), crate::eval::DEFAULT_DROP_RATES.len()) * count(late.len(), 2)
 }
 
 fn checked_seeds(r: &EvaluationRequest) -> ApiResult<Vec<u64>> {
@@ -101,6 +142,7 @@ fn checked_robots(r: &EvaluationRequest, experiment: Experiment) -> ApiResult<Ve
         Experiment::Accuracy | Experiment::Horizon => vec![1, 5, 10],
         Experiment::Scale => vec![5, 10, 20, 40, 80],
         Experiment::Removal => vec![20],
+        Experiment::Links => vec![5, 20, 80],
     };
     let robots = r.robots.clone().unwrap_or(default_robots);
     if robots.is_empty() || robots.len() > MAX_LIST {
@@ -206,6 +248,7 @@ pub fn validate_evaluation(s: &AppState, r: &EvaluationRequest) -> ApiResult<(Ev
     let horizon = in_range("horizon", r.horizon, default_t, 1, 1000)?;
     let seeds = checked_seeds(r)?;
     let removed = checked_removal(r, experiment, &robots, horizon)?;
+    let (links, drop_rates, late) = checked_links(r, experiment)?;
     let target = r.target.unwrap_or(97.0);
     if !(target.is_finite() && (0.0..=100.0).contains(&target)) {
         return Err(ApiError::field("target", format!("{target} is not a percentage")));
@@ -222,7 +265,7 @@ pub fn validate_evaluation(s: &AppState, r: &EvaluationRequest) -> ApiResult<(Ev
         * if experiment == Experiment::Removal {
             removed.len().max(robots[0] / 2) as u64 * robots[0] as u64
         } else {
-            robots.iter().map(|&n| n as u64).sum()
+            robots.iter().map(|&n| n as u64).sum::<u64>() * link_rows(experiment, &drop_rates, &late)
         };
     let work = rows_per_map * samples as u64 * horizon as u64 * seeds.len() as u64;
     super::state::check_job_size(&s.limits, "samples", work)?;
@@ -242,6 +285,9 @@ pub fn validate_evaluation(s: &AppState, r: &EvaluationRequest) -> ApiResult<(Ev
         removed,
         removal_step: r.removal_step,
         target,
+        links,
+        drop_rates,
+        late,
     };
     let spec = EvalSpec {
         model: model.name.clone(),

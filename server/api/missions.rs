@@ -30,7 +30,7 @@ use crate::jobs::mission_map;
 use crate::jobs::{JobKind, JobStatus, MissionSpec};
 use crate::mission::{Comm, MissionSettings, Policy, Removal};
 use crate::store::JobRow;
-use crate::world::Split;
+use crate::world::{Links, Split};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -90,6 +90,8 @@ pub struct MissionRequest {
     /// Each `step` below the horizon; fewer robots removed in all than the team has.
     #[schema(max_items = 100)]
     pub removals: Option<Vec<RemovalRequest>>,
+    /// How links fail (default: every message within range arrives at once).
+    pub links: Option<Links>,
 }
 
 fn team_model(s: &AppState, name: Option<&str>) -> ApiResult<Arc<LoadedModel>> {
@@ -182,8 +184,11 @@ pub fn validate_mission(s: &AppState, r: &MissionRequest) -> ApiResult<(MissionS
     let policy: Policy = r.policy.unwrap_or(PolicyName::Learned).into();
     let removals = checked_removals(r, robots, horizon)?;
     let (dataset, split, index, map_id) = checked_map(s, r, &model, seed)?;
+    let links = r.links.unwrap_or_default();
+    links.check().map_err(|e| ApiError::field("links", e))?;
     let comm = Comm::of_model(&model);
     let settings = MissionSettings {
+        links,
         robots,
         horizon,
         delta,

@@ -25,10 +25,12 @@ pub enum ModelKindName {
 }
 
 #[derive(Serialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "kebab-case")]
 pub enum FusionName {
     Star,
     Complete,
+    GnnMean,
+    Attention,
     Central,
 }
 
@@ -63,6 +65,8 @@ fn model_info(m: &LoadedModel) -> ModelInfo {
     let fusion = match (c.kind, c.brain.as_ref().map(|b| b.fusion)) {
         (ModelKind::Central, _) => FusionName::Central,
         (_, Some(FusionKind::Complete)) => FusionName::Complete,
+        (_, Some(FusionKind::GnnMean)) => FusionName::GnnMean,
+        (_, Some(FusionKind::Attention)) => FusionName::Attention,
         _ => FusionName::Star,
     };
     let report: Option<serde_json::Value> = std::fs::read_to_string(m.dir.join("report.json"))

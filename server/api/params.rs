@@ -86,6 +86,7 @@ pub enum ExperimentName {
     Scale,
     Removal,
     Horizon,
+    Links,
 }
 
 impl From<ExperimentName> for Experiment {
@@ -95,6 +96,7 @@ impl From<ExperimentName> for Experiment {
             ExperimentName::Scale => Experiment::Scale,
             ExperimentName::Removal => Experiment::Removal,
             ExperimentName::Horizon => Experiment::Horizon,
+            ExperimentName::Links => Experiment::Links,
         }
     }
 }

@@ -37,10 +37,23 @@ pub fn router() -> OpenApiRouter<AppState> {
 }
 
 #[derive(Deserialize, Serialize, ToSchema, Clone, Copy)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "kebab-case")]
 pub enum FusionChoice {
     Star,
     Complete,
+    GnnMean,
+    Attention,
+}
+
+impl From<FusionChoice> for FusionKind {
+    fn from(choice: FusionChoice) -> Self {
+        match choice {
+            FusionChoice::Star => FusionKind::Star,
+            FusionChoice::Complete => FusionKind::Complete,
+            FusionChoice::GnnMean => FusionKind::GnnMean,
+            FusionChoice::Attention => FusionKind::Attention,
+        }
+    }
 }
 
 /// Train a model. Every field is optional; the defaults are `mapswarm train`'s, with the
@@ -161,10 +174,7 @@ pub fn validate_training(s: &AppState, r: &TrainingRequest, id: &str) -> ApiResu
     // every world setting is set below, at this map's scale
     let mut settings = TrainingSettings::new(&DatasetSpec::Mnist, robots);
     settings.central = central;
-    settings.fusion = match r.fusion {
-        Some(FusionChoice::Complete) => FusionKind::Complete,
-        _ => FusionKind::Star,
-    };
+    settings.fusion = r.fusion.map_or(FusionKind::Star, FusionKind::from);
     settings.delta = delta;
     settings.horizon = horizon;
     settings.obs = obs;

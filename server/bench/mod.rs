@@ -68,7 +68,12 @@ pub enum Section {
     Train,
     /// Training at N = 5, 20 and 80, star and Complete-⟨N⟩.
     TrainScale,
+    /// A robot-step's cost for each fusion (Star, Complete, gnn-mean, attention) at N = 5, 20, 80.
+    Fusions,
 }
+
+/// The four fusions trained alike on 5 robots (RESULTS.md, "Beyond the paper").
+const FUSION_MODELS: [&str; 4] = ["mnist-star4-short", "mnist-complete5-short", "mnist-gnn-mean", "mnist-attention"];
 
 /// Best of 5 products `[n, k] × [k, m]` on `device`, read back, GFLOP/s.
 fn matmul_gflops(n: usize, k: usize, m: usize, device: &Device, backend: TrainingDevice) -> f64 {
@@ -112,6 +117,7 @@ fn host_matmul_gflops(n: usize, k: usize, m: usize, threads: usize, device: &Dev
 fn settings(model: &LoadedModel, robots: usize, horizon: usize) -> MissionSettings {
     let t = &model.card.team;
     MissionSettings {
+        links: Default::default(),
         robots,
         horizon,
         delta: t.delta,
@@ -119,7 +125,7 @@ fn settings(model: &LoadedModel, robots: usize, horizon: usize) -> MissionSettin
         speed: t.speed,
         view: t.view,
         policy: Policy::Learned,
-        comm: Comm::Star,
+        comm: Comm::of_model(model),
         removals: vec![],
         seed: 0,
     }
@@ -197,6 +203,9 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
     }
     if want(Section::TrainScale) {
         bench.train_scale(&mut r)?;
+    }
+    if want(Section::Fusions) {
+        bench.fusions(&mut r)?;
     }
     r.shares();
     let json = serde_json::to_string_pretty(&r)? + "\n";
@@ -292,6 +301,38 @@ impl Bench<'_> {
                 "eval N={n}: {rate:.0} robot-steps/s ({count} maps), {:.3} MFLOP executed a robot-step, {gflops:.1} GFLOP/s",
                 flops / 1e6
             );
+        }
+        Ok(())
+    }
+
+    /// Each fusion's evaluation robot-steps per second and executed FLOPs a robot-step, at
+    /// N = 5, 20 and 80, on the evaluation's own path (all cores).
+    fn fusions(&self, r: &mut BenchReport) -> anyhow::Result<()> {
+        let (sensed, device) = (self.sensed, self.device);
+        for name in FUSION_MODELS {
+            let model = load_model(&crate::assets::models_dir().join(name), device)?;
+            let brain = model.host().context("a team model")?;
+            let grid = model.card.brain.as_ref().expect("team").goal_grid;
+            for n in [5usize, 20, 80] {
+                let s = settings(&model, n, 12);
+                let count = ((if self.quick { 50_000 } else { 300_000 }) / (n * 12)).clamp(1, sensed.len());
+                let started = Instant::now();
+                team_accuracy(brain, grid, &sensed[..count], &s, device);
+                let rate = (count * n * 12) as f64 / started.elapsed().as_secs_f64();
+                let flops = executed_flops_per_robot_step(brain, grid, &sensed[..count.min(100)], &s, device);
+                eprintln!(
+                    "fusion {name} N={n}: {rate:.0} robot-steps/s ({count} maps), {:.3} MFLOP a robot-step",
+                    flops / 1e6
+                );
+                r.fusion_robot_steps_per_s
+                    .entry(name.into())
+                    .or_default()
+                    .insert(n.to_string(), rate);
+                r.fusion_flops_per_robot_step
+                    .entry(name.into())
+                    .or_default()
+                    .insert(n.to_string(), flops);
+            }
         }
         Ok(())
     }

@@ -72,6 +72,11 @@ pub struct BenchReport {
     pub train_executed_gflops_by_team: BTreeMap<String, BTreeMap<String, f64>>,
     /// Those GFLOP/s over the FMA peak, by fusion and N.
     pub train_share_of_fma_peak_by_team: BTreeMap<String, BTreeMap<String, f64>>,
+    /// What a robot-step of each fusion costs at inference (the four models trained alike on
+    /// 5 robots), by model and N: evaluation robot-steps per second on all cores.
+    pub fusion_robot_steps_per_s: BTreeMap<String, BTreeMap<String, f64>>,
+    /// The FLOPs those robot-steps execute, each, by model and N.
+    pub fusion_flops_per_robot_step: BTreeMap<String, BTreeMap<String, f64>>,
 }
 
 impl BenchReport {

@@ -6,6 +6,15 @@
 //! `H̄_k` starting at zero, so switching communication on (phase 2) starts from the
 //! phase-1 team and only adds to it. A robot with no neighbour keeps `m̂ = m`.
 //!
+//! `gnn-mean` is the same formula with one processor shared across every degree and no δ cap:
+//! `m̂ = m + H̄(mean_{j∈N(i)} H(m_j; m_i, w_i))` over every neighbour in range, a plain
+//! graph network (a one-processor [`StarLibrary`], [`StarLibrary::processor`]).
+//!
+//! [`AttentionFusion`] weighs every neighbour in range by a learned query·key softmax
+//! (TarMAC-style, one head): `α_ij = softmax_j((W_q m_i)·(W_k m_j)/√d)`,
+//! `m̂ = m + W_o Σ_j α_ij W_v m_j`, `W_o` starting at zero. Both are permutation invariant
+//! and take any number of neighbours.
+//!
 //! [`CompleteFusion`] is the Complete-⟨N⟩ baseline: N−1 fixed slots in robot order,
 //! concatenated, so it is order dependent and sized for one team: with more robots, the
 //! extra neighbours fold onto the slots cyclically (or, the second variant, only the first
@@ -13,6 +22,7 @@
 
 use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::prelude::*;
+use burn::tensor::activation::softmax;
 
 use super::kernels::dense::linear;
 use burn::tensor::IndexingUpdateOp;
@@ -95,6 +105,16 @@ impl StarLibrary {
         self.processors.len()
     }
 
+    /// `(H_k, H̄_k)` of a star of degree `k`; a library of one processor (gnn-mean) shares it
+    /// across every degree.
+    pub fn processor(&self, k: usize) -> &StarProcessor {
+        if self.processors.len() == 1 {
+            &self.processors[0]
+        } else {
+            &self.processors[k - 1]
+        }
+    }
+
     /// Fuses the messages of every robot of a step. `groups` cover the rows with degree
     /// ≥ 1; all other rows keep their `m`. `H_k` runs once per degree over
     /// `[rows_k · k, hidden]`.
@@ -123,7 +143,7 @@ impl StarLibrary {
         let mut updated_rows = Vec::new();
         for g in groups {
             let (k, n) = (g.degree, g.rows.len());
-            let proc = &self.processors[k - 1];
+            let proc = self.processor(k);
             let rows_t = index(&g.rows, &device);
             let m_own = m.clone().select(0, rows_t.clone()); // [rows_k, hidden]
             let w_own = w.clone().select(0, rows_t);
@@ -139,11 +159,89 @@ impl StarLibrary {
             updates.push(linear(&proc.fuse, mean)); // [rows_k, hidden]
             updated_rows.extend(g.rows.iter().map(|r| r - part.start as i64));
         }
-        // Scatter the deltas back: zeros for rows without neighbours.
-        let delta = Tensor::cat(updates, 0); // [updated, hidden]
-        let delta =
-            Tensor::<2>::zeros([part.len(), hidden], &device).select_assign(0, index(&updated_rows, &device), delta, IndexingUpdateOp::Add);
-        own + delta
+        scattered(own, updates, &updated_rows)
+    }
+}
+
+/// `own` plus each group's deltas at its rows (relative to the part): zeros for rows without
+/// neighbours.
+fn scattered(own: Tensor<2>, updates: Vec<Tensor<2>>, updated_rows: &[i64]) -> Tensor<2> {
+    let device = own.device();
+    let delta = Tensor::cat(updates, 0); // [updated, hidden]
+    let delta = Tensor::<2>::zeros(own.dims(), &device).select_assign(0, index(updated_rows, &device), delta, IndexingUpdateOp::Add);
+    own + delta
+}
+
+#[derive(Config, Debug)]
+pub struct AttentionFusionConfig {
+    pub hidden: usize,
+    /// d, the width of queries and keys.
+    #[config(default = 32)]
+    pub key: usize,
+}
+
+/// One head of attention over the neighbours heard: W_q, W_k, W_v, W_o.
+#[derive(Module, Debug)]
+pub struct AttentionFusion {
+    pub query: Linear,
+    pub key: Linear,
+    pub value: Linear,
+    /// W_o, zero at the start, so phase 2 starts from the phase-1 team.
+    pub out: Linear,
+}
+
+impl AttentionFusionConfig {
+    pub fn init(&self, device: &Device) -> AttentionFusion {
+        AttentionFusion {
+            query: LinearConfig::new(self.hidden, self.key).init(device),
+            key: LinearConfig::new(self.hidden, self.key).init(device),
+            value: LinearConfig::new(self.hidden, self.hidden).init(device),
+            out: LinearConfig::new(self.hidden, self.hidden)
+                .with_initializer(Initializer::Zeros)
+                .init(device),
+        }
+    }
+}
+
+impl AttentionFusion {
+    /// d, the width of queries and keys.
+    pub fn key_width(&self) -> usize {
+        self.query.weight.dims()[1]
+    }
+
+    /// m̂ of the rows `part` (the groups hold the centre rows inside `part`, their neighbours
+    /// any row of `m`): per degree k, `[rows_k, k]` scores, a softmax over the k, the weighted
+    /// sum of the values. Each distinct neighbour's key and value are projected once.
+    ///
+    /// # Shapes
+    /// - m: `[rows, hidden]`; returns m̂ of the part `[part.len(), hidden]`
+    pub fn fuse_rows(&self, m: Tensor<2>, groups: &[DegreeGroup], part: Range<usize>) -> Tensor<2> {
+        let device = m.device();
+        let hidden = m.dims()[1];
+        let d = self.key_width();
+        let own = m.clone().narrow(0, part.start, part.len()); // [part, hidden]
+        if groups.is_empty() {
+            return own;
+        }
+        let scale = 1.0 / (d as f32).sqrt();
+        let mut updates = Vec::new();
+        let mut updated_rows = Vec::new();
+        for g in groups {
+            let (k, n) = (g.degree, g.rows.len());
+            let query = linear(&self.query, m.clone().select(0, index(&g.rows, &device))); // [rows_k, d]
+            let (distinct, slot) = distinct_rows(&g.neighbours);
+            let heard = m.clone().select(0, index(&distinct, &device)); // [distinct, hidden]
+            let slot: Vec<i64> = slot.into_iter().map(|s| s as i64).collect();
+            let slot = index(&slot, &device);
+            let keys = linear(&self.key, heard.clone()).select(0, slot.clone()).reshape([n, k, d]);
+            let values = linear(&self.value, heard).select(0, slot).reshape([n, k, hidden]);
+            let scores = (keys * query.reshape([n, 1, d])).sum_dim(2).reshape([n, k]) * scale; // [rows_k, k]
+            let alpha = softmax(scores, 1).reshape([n, k, 1]);
+            let context = (values * alpha).sum_dim(1).reshape([n, hidden]); // [rows_k, hidden]
+            updates.push(linear(&self.out, context));
+            updated_rows.extend(g.rows.iter().map(|r| r - part.start as i64));
+        }
+        scattered(own, updates, &updated_rows)
     }
 }
 

@@ -6,13 +6,15 @@ use burn::prelude::*;
 use burn::tensor::activation::{log_softmax, softmax};
 
 use super::Brain;
-use super::mind::{Hearing, Listen, Mind, Thoughts, TrainTensors};
+use super::mind::{Listen, Mind, Thoughts, TrainTensors};
 
 pub struct LearningMind<'a> {
     brain: &'a Brain,
     device: &'a Device,
     /// (m̂, w) after the last step.
     memory: Option<(Tensor<2>, Tensor<2>)>,
+    /// The messages m of the last step (what a late link delivers).
+    sent: Option<Tensor<2>>,
     /// log π of the last step's goals, until they are chosen.
     logp: Option<Tensor<2>>,
     tensors: Option<TrainTensors>,
@@ -29,6 +31,7 @@ impl<'a> LearningMind<'a> {
             brain,
             device,
             memory: None,
+            sent: None,
             logp: None,
             tensors: Some(tensors),
         }
@@ -57,22 +60,27 @@ impl Mind for LearningMind<'_> {
         let rows = obs.len() / (view_shape.iter().product::<usize>() + 2);
         let (view_t, loc_t) = observation_tensors(obs, view_shape, rows, self.device);
         let (m_obs, w_obs) = brain.observe(view_t, loc_t, self.memory.take());
-        let (mut hearings, stars) = listen(std::slice::from_ref(&(0..rows)));
-        let m_hat = match hearings.pop().expect("one part") {
-            Hearing::Off => m_obs,
-            Hearing::Star(groups) => brain.stars.fuse(m_obs, w_obs.clone(), &groups),
-            Hearing::Complete(slots) => {
-                let fusion = brain.complete.as_ref().expect("Comm::Complete needs a Complete-⟨N⟩ model");
-                fusion.fuse(m_obs, w_obs.clone(), &slots)
-            }
+        let mut heard = listen(std::slice::from_ref(&(0..rows)));
+        let hearing = heard.hearings.pop().expect("one part");
+        // late messages: the rows the hearing names past the step's are the step before's
+        let m = match heard.late.then(|| self.sent.replace(m_obs.clone())).flatten() {
+            Some(before) => Tensor::cat(vec![m_obs, before], 0),
+            None => m_obs,
         };
+        let m_hat = brain.fuse(m, w_obs.clone(), &hearing, 0..rows);
+        let (stars, dropped) = (heard.stars, heard.dropped);
         let class_logits = brain.class_logits(m_hat.clone()); // [rows, classes]
         let beliefs = want_beliefs.then(|| to_vec(softmax(class_logits.clone().detach(), 1)));
         self.tensors().class_logits.push(class_logits);
         self.logp = want_goals.then(|| log_softmax(brain.goal_logits(m_hat.clone()), 1)); // [rows, cells]
         let probs = self.logp.as_ref().map(|l| to_vec(l.clone().detach().exp()));
         self.memory = Some((m_hat, w_obs));
-        Thoughts { beliefs, probs, stars }
+        Thoughts {
+            beliefs,
+            probs,
+            stars,
+            dropped,
+        }
     }
 
     /// Keeps log π of the chosen goals and G2's entropy at each step that moves the robots.

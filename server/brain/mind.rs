@@ -20,9 +20,20 @@ pub enum Hearing {
     Complete(Vec<i64>),
 }
 
-/// A step's hearing, one a part of the rows, and each robot's star `[maps][robots]`
-/// (left empty when nobody watches).
-pub type Heard = (Vec<Hearing>, Vec<Vec<Vec<usize>>>);
+/// Who hears whom at a step.
+pub struct Heard {
+    /// One a part of the rows.
+    pub hearings: Vec<Hearing>,
+    /// Each robot's star, the messages that arrived, `[maps][robots]` (left empty when
+    /// nobody watches).
+    pub stars: Vec<Vec<Vec<usize>>>,
+    /// Each robot's links whose message was lost, `[maps][robots]` (left empty when nobody
+    /// watches or the links are perfect).
+    pub dropped: Vec<Vec<Vec<usize>>>,
+    /// Messages are a step late: a neighbour row `rows + j` is row j's state of the step
+    /// before (`rows` the step's rows).
+    pub late: bool,
+}
 
 /// Builds who hears whom for the given parts of the rows (it needs the positions only, so
 /// a mind may run it beside the observation).
@@ -35,6 +46,8 @@ pub struct Thoughts {
     pub probs: Option<Vec<f32>>,
     /// Each robot's star, `[maps][robots]`.
     pub stars: Vec<Vec<Vec<usize>>>,
+    /// Each robot's lost links, `[maps][robots]` (empty when none were lost or none watched).
+    pub dropped: Vec<Vec<Vec<usize>>>,
 }
 
 /// The tensors training needs, one entry per step.

@@ -1,6 +1,7 @@
 //! The learned parts of a robot (section V of the paper), as burn modules: encoders V and G1
 //! (eqs. 2–3), memory F (eq. 4, one LSTM step), the star message-processor library
-//! {H_k, H̄_k} (Algorithm 1) or the Complete-⟨N⟩ baseline fusion, goal head G2 and classifier
+//! {H_k, H̄_k} (Algorithm 1), the Complete-⟨N⟩ baseline, or one of two fusions beyond the
+//! paper (gnn-mean, attention; [`FusionKind`]), goal head G2 and classifier
 //! C; the centralized full-image CNN baseline; and model directories (config.json with the
 //! [`TrainingConfig`] that made them, weights, training.csv). Every robot of a team runs the same [`Brain`].
 //!
@@ -23,7 +24,10 @@ pub use central::{CentralCnn, CentralCnnConfig, central_input, central_pixels, c
 pub use device::TrainingDevice;
 pub use encoders::{PatchEncoder, PatchEncoderConfig};
 pub use exec::Exec;
-pub use fusion::{CompleteFusion, CompleteFusionConfig, DegreeGroup, StarLibrary, StarLibraryConfig, StarProcessor};
+pub use fusion::{
+    AttentionFusion, AttentionFusionConfig, CompleteFusion, CompleteFusionConfig, DegreeGroup, StarLibrary, StarLibraryConfig,
+    StarProcessor,
+};
 pub use host::{HostBrain, HostLinear, Scratch};
 pub use lstm::{LstmCell, LstmCellConfig, gate_ops, shared_gate_ops};
 pub use mind::{Heard, Hearing, Listen, Mind, Thoughts, TrainTensors};
@@ -37,6 +41,7 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 
 use kernels::dense;
+use std::ops::Range;
 
 /// How a robot fuses its neighbours' messages.
 #[derive(Config, Debug, PartialEq, Eq, Copy, clap::ValueEnum)]
@@ -45,6 +50,18 @@ pub enum FusionKind {
     Star,
     /// Complete-⟨N⟩: fixed slots for the N−1 other robots (the paper's baseline).
     Complete,
+    /// Every neighbour in range (no δ cap), one processor shared across degrees, the mean of
+    /// its outputs then a linear map: a plain graph network.
+    GnnMean,
+    /// Every neighbour in range, weighed by a learned query·key softmax (one head).
+    Attention,
+}
+
+impl FusionKind {
+    /// Whether robots hear every neighbour in range, with no δ cap.
+    pub fn hears_all_in_range(self) -> bool {
+        matches!(self, FusionKind::GnnMean | FusionKind::Attention)
+    }
 }
 
 #[derive(Config, Debug)]
@@ -106,9 +123,10 @@ pub struct Brain {
     pub g1: PatchEncoder,
     /// F: x = [v; u] → (m, w).
     pub memory: LstmCell,
-    /// {H_k, H̄_k}, empty for a Complete-⟨N⟩ model.
+    /// {H_k, H̄_k} (one shared processor for gnn-mean), empty for the other fusions.
     pub stars: StarLibrary,
     pub complete: Option<CompleteFusion>,
+    pub attention: Option<AttentionFusion>,
     /// G2: û → goal-cell logits.
     pub g2: Mlp,
     /// C: v̂ → class logits.
@@ -124,9 +142,15 @@ impl BrainConfig {
                 .with_extra(extra)
                 .init(device)
         };
-        let (star_delta, complete) = match self.fusion {
-            FusionKind::Star => (self.delta, None),
-            FusionKind::Complete => (0, Some(CompleteFusionConfig::new(self.hidden, self.complete_slots).init(device))),
+        let (star_delta, complete, attention) = match self.fusion {
+            FusionKind::Star => (self.delta, None, None),
+            FusionKind::GnnMean => (1, None, None),
+            FusionKind::Complete => (
+                0,
+                Some(CompleteFusionConfig::new(self.hidden, self.complete_slots).init(device)),
+                None,
+            ),
+            FusionKind::Attention => (0, None, Some(AttentionFusionConfig::new(self.hidden).init(device))),
         };
         Brain {
             v: enc(0, self.visual_features),
@@ -134,6 +158,7 @@ impl BrainConfig {
             memory: LstmCellConfig::new(self.visual_features + self.goal_features, self.hidden).init(device),
             stars: StarLibraryConfig::new(self.hidden, star_delta).init(device),
             complete,
+            attention,
             g2: Mlp::new(self.goal_hidden, 64, self.goal_grid[0] * self.goal_grid[1], device),
             classifier: Mlp::new(self.hidden - self.goal_hidden, 128, self.classes, device),
             hidden: self.hidden,
@@ -157,6 +182,22 @@ impl Brain {
         match memory {
             Some((m, w)) => self.memory.step(x, m, w),
             None => self.memory.step_from_zero(x),
+        }
+    }
+
+    /// Algorithm 1 (or the model's other fusion) for the rows `part`: `m` holds every row
+    /// the hearing names (the step's, then the step before's when messages are late), `w`
+    /// the step's.
+    ///
+    /// # Shapes
+    /// - m: `[rows or 2·rows, hidden]`, w: `[rows, hidden]`; returns m̂ `[part.len(), hidden]`
+    pub fn fuse(&self, m: Tensor<2>, w: Tensor<2>, hearing: &Hearing, part: Range<usize>) -> Tensor<2> {
+        match (hearing, &self.complete, &self.attention) {
+            (Hearing::Off, ..) => m.narrow(0, part.start, part.len()),
+            (Hearing::Complete(slots), Some(fusion), _) => fusion.fuse_rows(m, w, slots, part),
+            (Hearing::Star(groups), _, Some(attention)) => attention.fuse_rows(m, groups, part),
+            (Hearing::Star(groups), None, None) => self.stars.fuse_rows(m, w, groups, part),
+            _ => panic!("this hearing does not fit the model's fusion"),
         }
     }
 

@@ -61,6 +61,15 @@ pub struct EvalArgs {
     pub speed: Option<f32>,
     #[arg(long)]
     pub out: PathBuf,
+    /// How every row's links fail.
+    #[command(flatten)]
+    pub links: super::LinkArgs,
+    /// Links experiment: drop rates, comma separated (default 0,0.1,0.3,0.5).
+    #[arg(long, default_value = "")]
+    pub drop_rates: String,
+    /// Links experiment: steps late, 0 and/or 1, comma separated (default 0,1).
+    #[arg(long, default_value = "")]
+    pub delays: String,
 }
 
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
@@ -87,6 +96,16 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         removed: super::list(&a.removed).map_err(anyhow::Error::msg)?,
         removal_step: a.removal_step,
         target: a.target,
+        links: a.links.links()?,
+        drop_rates: super::list(&a.drop_rates).map_err(anyhow::Error::msg)?,
+        late: super::list::<u8>(&a.delays)
+            .map_err(anyhow::Error::msg)?
+            .into_iter()
+            .map(|d| match d {
+                0 | 1 => Ok(d == 1),
+                _ => Err(anyhow::anyhow!("--delays takes 0 or 1 steps, got {d}")),
+            })
+            .collect::<anyhow::Result<_>>()?,
     };
     let bar = ProgressBar::new(1000);
     bar.set_style(ProgressStyle::with_template("eval [{bar:30}] {percent}% ({elapsed}<{eta})").expect("template"));

@@ -45,6 +45,8 @@ pub struct MissionArgs {
     /// Print the result as JSON.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub links: super::LinkArgs,
 }
 
 pub fn run(a: MissionArgs) -> anyhow::Result<()> {
@@ -143,11 +145,15 @@ fn settings(a: &MissionArgs, model: &LoadedModel) -> anyhow::Result<MissionSetti
         removed: vec![],
         removal_step: None,
         target: 0.0,
+        links: a.links.links()?,
+        drop_rates: vec![],
+        late: vec![],
     };
     let team = &model.card.team;
     let robots = a.robots.unwrap_or(team.robots);
     let mut s = mapswarm::eval::settings_for(model, &req_like, robots, a.horizon.unwrap_or(team.horizon), a.seed);
     s.removals = removals;
+    s.links = req_like.links;
     Ok(s)
 }
 

@@ -85,3 +85,29 @@ fn list<T: std::str::FromStr>(s: &str) -> Result<Vec<T>, String> {
         .map(|x| x.trim().parse::<T>().map_err(|_| format!("'{x}' is not a number")))
         .collect()
 }
+
+/// How links fail, for a mission or every row of an evaluation.
+#[derive(clap::Args, Clone, Copy)]
+struct LinkArgs {
+    /// Probability that a message is lost, each message independently.
+    #[arg(long, default_value_t = 0.0)]
+    drop: f64,
+    /// Messages arrive one step late.
+    #[arg(long)]
+    late: bool,
+    /// Relative range jitter: each robot's range scaled by U[1 − j, 1 + j] each step.
+    #[arg(long, default_value_t = 0.0)]
+    jitter: f64,
+}
+
+impl LinkArgs {
+    fn links(self) -> anyhow::Result<mapswarm::world::Links> {
+        let links = mapswarm::world::Links {
+            drop: self.drop,
+            late: self.late,
+            jitter: self.jitter,
+        };
+        links.check().map_err(anyhow::Error::msg)?;
+        Ok(links)
+    }
+}

@@ -1,7 +1,9 @@
 //! The paper's experiments (section VI) as reports: accuracy vs number of robots with the
 //! centralized model beside it (Table I), Star-⟨δ⟩ vs Complete-⟨N⟩ on 5…80 robots without
 //! retraining (Table II), accuracy after removing k of 20 robots mid-mission (Fig. 7b), and
-//! the horizon T needed to reach a target accuracy per team size, with N·T (Fig. 7a).
+//! the horizon T needed to reach a target accuracy per team size, with N·T (Fig. 7a); and,
+//! beyond the paper, accuracy as links fail (`links`: messages lost with probability p, or a
+//! step late, [`Links`]).
 //!
 //! Accuracy is every active robot's final prediction `argmax q(i,T)` against the truth,
 //! averaged over robots, maps and seeds; a report carries the exact settings and seeds.
@@ -16,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::brain::{HostBrain, LoadedModel, ModelKind, Net};
 use crate::brain::{central_predict, central_scale};
 use crate::mission::{Comm, Exec, MissionMap, MissionSettings, Policy, Removal, argmax, run_batch_until};
-use crate::world::{Dataset, MapImage, SensedMap, Split, load_maps_with};
+use crate::world::{Dataset, Links, MapImage, SensedMap, Split, load_maps_with};
 
 mod report;
 mod shards;
@@ -33,6 +35,8 @@ pub enum Experiment {
     Scale,
     Removal,
     Horizon,
+    /// Accuracy vs the drop rate p and late messages, for each team size and model.
+    Links,
 }
 
 impl std::str::FromStr for Experiment {
@@ -43,7 +47,8 @@ impl std::str::FromStr for Experiment {
             "scale" => Ok(Self::Scale),
             "removal" => Ok(Self::Removal),
             "horizon" => Ok(Self::Horizon),
-            _ => Err(format!("unknown experiment '{s}' (accuracy, scale, removal or horizon)")),
+            "links" => Ok(Self::Links),
+            _ => Err(format!("unknown experiment '{s}' (accuracy, scale, removal, horizon or links)")),
         }
     }
 }
@@ -76,7 +81,19 @@ pub struct EvalRequest {
     pub removal_step: Option<usize>,
     /// `horizon`: the target accuracy, percent.
     pub target: f64,
+    /// How every row's links fail (for `links`, the jitter of its rows).
+    #[serde(default, skip_serializing_if = "Links::is_perfect")]
+    pub links: Links,
+    /// `links`: the drop rates p, a row each (default 0, 0.1, 0.3, 0.5).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub drop_rates: Vec<f64>,
+    /// `links`: messages on time (false) and/or a step late (true), rows each (default both).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub late: Vec<bool>,
 }
+
+/// The `links` experiment's drop rates when a request names none.
+pub const DEFAULT_DROP_RATES: [f64; 4] = [0.0, 0.1, 0.3, 0.5];
 
 impl EvalRequest {
     /// An accuracy evaluation (Table I) of every map of `split`: the learned policy, the
@@ -98,6 +115,9 @@ impl EvalRequest {
             removed: vec![],
             removal_step: None,
             target: 97.0,
+            links: Links::default(),
+            drop_rates: vec![],
+            late: vec![],
         }
     }
 }
@@ -166,6 +186,7 @@ pub fn settings_for(model: &LoadedModel, req: &EvalRequest, robots: usize, horiz
     let team = &model.card.team;
     let comm = Comm::of_model(model);
     MissionSettings {
+        links: Default::default(),
         robots,
         horizon,
         delta: req.delta.unwrap_or(team.delta),
@@ -343,6 +364,8 @@ pub struct PlannedRun {
     pub robots: usize,
     pub removed: usize,
     pub comm: Comm,
+    #[serde(default, skip_serializing_if = "Links::is_perfect")]
+    pub links: Links,
     pub copy_of: Option<usize>,
 }
 
@@ -381,6 +404,7 @@ pub fn plan_eval(models: EvalModels, ds_len: usize, req: &EvalRequest) -> anyhow
         robots,
         removed,
         comm,
+        links: req.links,
         copy_of: None,
     };
     let mut runs: Vec<PlannedRun> = Vec::new();
@@ -407,7 +431,30 @@ pub fn plan_eval(models: EvalModels, ds_len: usize, req: &EvalRequest) -> anyhow
             }
             runs.extend(removed.into_iter().map(|k| run(0, n, k, own(0))));
         }
+        Experiment::Links => {
+            let drops = if req.drop_rates.is_empty() {
+                DEFAULT_DROP_RATES.to_vec()
+            } else {
+                req.drop_rates.clone()
+            };
+            let lates = if req.late.is_empty() { vec![false, true] } else { req.late.clone() };
+            for k in 0..=models.compare.len() {
+                for &n in &req.robots {
+                    for &late in &lates {
+                        for &drop in &drops {
+                            let links = Links { drop, late, ..req.links };
+                            links.check().map_err(anyhow::Error::msg)?;
+                            runs.push(PlannedRun {
+                                links,
+                                ..run(k, n, 0, own(k))
+                            });
+                        }
+                    }
+                }
+            }
+        }
     }
+    req.links.check().map_err(anyhow::Error::msg)?;
     for i in 0..runs.len() {
         runs[i].copy_of = same_row_as_all_others(&runs[..i], models.get(runs[i].model), &runs[i]);
     }
@@ -418,6 +465,7 @@ pub fn plan_eval(models: EvalModels, ds_len: usize, req: &EvalRequest) -> anyhow
 fn run_settings(models: EvalModels, req: &EvalRequest, run: &PlannedRun, seed: u64) -> MissionSettings {
     let mut s = MissionSettings {
         comm: run.comm,
+        links: run.links,
         ..settings_for(models.get(run.model), req, run.robots, req.horizon, seed)
     };
     if run.removed > 0 {

@@ -7,7 +7,7 @@ use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
 use super::{EvalModels, EvalPlan, EvalRequest, EvalTallies, Experiment, PlannedRun};
-use crate::world::{CompleteHearing, Split};
+use crate::world::{CompleteHearing, Links, Split};
 
 /// One line of a report's table.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -23,6 +23,9 @@ pub struct Row {
     /// Accuracy of the team's mean belief, percent.
     pub team_accuracy: f64,
     pub per_seed: Vec<f64>,
+    /// How the row's links failed (absent: perfect links).
+    #[serde(skip_serializing_if = "Links::is_perfect", default)]
+    pub links: Links,
     /// A Complete-⟨N⟩ model's rows: whom each robot heard.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub hearing: Option<CompleteHearing>,
@@ -73,7 +76,8 @@ pub struct Report {
 impl Report {
     /// The table as CSV.
     pub fn to_csv(&self) -> String {
-        let mut out = String::from("model,robots,horizon,removed,accuracy,std,team_accuracy,horizon_needed,robot_steps_needed,hearing\n");
+        let mut out =
+            String::from("model,robots,horizon,removed,accuracy,std,team_accuracy,horizon_needed,robot_steps_needed,hearing,drop,late\n");
         for r in &self.rows {
             let opt = |v: Option<usize>| v.map(|v| v.to_string()).unwrap_or_default();
             let hearing = match r.hearing {
@@ -82,7 +86,7 @@ impl Report {
                 None => "",
             };
             out.push_str(&format!(
-                "{},{},{},{},{:.3},{:.3},{:.3},{},{},{hearing}\n",
+                "{},{},{},{},{:.3},{:.3},{:.3},{},{},{hearing},{},{}\n",
                 r.model,
                 r.robots,
                 r.horizon,
@@ -91,11 +95,13 @@ impl Report {
                 r.std,
                 r.team_accuracy,
                 opt(r.horizon_needed),
-                opt(r.robot_steps_needed)
+                opt(r.robot_steps_needed),
+                r.links.drop,
+                r.links.late
             ));
         }
         if let Some(c) = &self.centralized {
-            out.push_str(&format!("{},full image,,,{:.3},,,,,\n", c.model, c.accuracy));
+            out.push_str(&format!("{},full image,,,{:.3},,,,,,,\n", c.model, c.accuracy));
         }
         out
     }
@@ -206,6 +212,7 @@ fn planned_row(i: usize, run: &PlannedRun, models: &EvalModels, req: &EvalReques
         std,
         team_accuracy: mean_std(&team).0,
         per_seed,
+        links: run.links,
         hearing: run.comm.complete_hearing(),
         horizon_needed,
         robot_steps_needed: horizon_needed.map(|t| t * run.robots),

@@ -1,6 +1,7 @@
 //! Algorithm 2 of the paper, written once: a batch of maps, `robots` robots on each, `horizon`
 //! steps. Each step every robot observes (V, G1), updates its memory (F), hears the
-//! neighbours of its star after the δ cap and fuses them (Algorithm 1), forms a belief (C),
+//! neighbours of its star after the δ cap — less the messages its links lose — and fuses them
+//! (Algorithm 1), forms a belief (C),
 //! picks a goal (G2) and moves toward it. The loop yields one [`Step`] per map per time step
 //! to an observer — recording, live streaming, evaluation and persistence all consume that
 //! stream and none reaches back in — and, when training, keeps the tensors the losses need.
@@ -21,8 +22,8 @@ mod settings;
 
 pub use crate::brain::{Exec, argmax};
 use crate::brain::{Mind, Thoughts, TrainTensors};
-use crate::world::{crop_into, move_toward, start_positions, valid_box};
-use hearing::listen;
+use crate::world::{Links, crop_into, move_toward, start_positions, valid_box};
+use hearing::{Radio, listen};
 pub use one::{MissionResult, run_one, team_belief};
 pub use settings::{Comm, MissionMap, MissionSettings, Policy, Removal};
 
@@ -38,8 +39,11 @@ pub struct Step {
     pub view: usize,
     /// Links after the δ cap, `[from, to]`: `to` listens to `from`.
     pub links: Vec<[usize; 2]>,
-    /// Each robot's star: the robots it listens to.
+    /// Each robot's star: the robots it listens to whose message arrived.
     pub stars: Vec<Vec<usize>>,
+    /// Links whose message was lost this step, `[from, to]` (none when links are perfect).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub dropped: Vec<[usize; 2]>,
     /// The goal each robot heads to after `t`, pixels.
     pub goals: Vec<[f32; 2]>,
     /// q(i, t) for each robot.
@@ -88,6 +92,8 @@ pub fn run_batch(
 struct Team {
     /// One random stream a map, seeded by (`seed`, the map's key).
     rngs: Vec<ChaCha8Rng>,
+    /// The links' stream of each map ([`crate::world::Links::stream`]).
+    link_rngs: Vec<ChaCha8Rng>,
     /// Each map's box of valid view centres.
     bounds: Vec<(f32, f32, f32, f32)>,
     pos: Vec<Vec<[f32; 2]>>,
@@ -98,10 +104,9 @@ struct Team {
 
 impl Team {
     fn start(maps: &[MissionMap], s: &MissionSettings) -> Team {
-        let mut rngs: Vec<ChaCha8Rng> = maps
-            .iter()
-            .map(|m| ChaCha8Rng::seed_from_u64(crate::mix_seed(s.seed, m.key)))
-            .collect();
+        let map_seeds: Vec<u64> = maps.iter().map(|m| crate::mix_seed(s.seed, m.key)).collect();
+        let mut rngs: Vec<ChaCha8Rng> = map_seeds.iter().map(|&seed| ChaCha8Rng::seed_from_u64(seed)).collect();
+        let link_rngs = map_seeds.iter().map(|&seed| Links::stream(seed)).collect();
         let bounds = maps
             .iter()
             .map(|m| valid_box(m.sensed.width, m.sensed.height, s.view.size))
@@ -113,6 +118,7 @@ impl Team {
             .collect();
         Team {
             rngs,
+            link_rngs,
             bounds,
             pos,
             active: vec![vec![true; s.robots]; maps.len()],
@@ -187,6 +193,12 @@ fn step_of(t: usize, bi: usize, team: &Team, s: &MissionSettings, thoughts: &Tho
             .flat_map(|(to, leaves)| leaves.iter().map(move |&from| [from, to]))
             .collect(),
         stars: stars.clone(),
+        dropped: thoughts.dropped.get(bi).map_or_else(Vec::new, |lost| {
+            lost.iter()
+                .enumerate()
+                .flat_map(|(to, from)| from.iter().map(move |&from| [from, to]))
+                .collect()
+        }),
         goals: goals.to_vec(),
         beliefs: (0..n)
             .map(|i| {
@@ -251,9 +263,24 @@ fn run_steps(
         let want_beliefs = last || watched || mind.learning();
         let move_on = !last || watched;
         let Team {
-            pos, active, rngs, hist, ..
+            pos,
+            active,
+            rngs,
+            link_rngs,
+            hist,
+            ..
         } = &mut team;
-        let mut heard = |parts: &[Range<usize>]| listen(slots, s, pos, active, rngs, hist, parts, watched);
+        let mut heard = |parts: &[Range<usize>]| {
+            let radio = Radio {
+                t,
+                pos,
+                active,
+                rngs,
+                link_rngs,
+                hist,
+            };
+            listen(slots, s, radio, parts, watched)
+        };
         let thoughts = mind.think(&obs, view_shape, &mut heard, want_beliefs, move_on && policy != Policy::Random);
         let chosen = if move_on {
             choose_goals(thoughts.probs.as_deref(), policy, rows, n, cells, &mut team.rngs)

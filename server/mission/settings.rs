@@ -1,11 +1,12 @@
 //! What a mission is asked to be: team size, horizon T, δ, range and speed, the view, how
-//! goals are chosen ([`Policy`]), who hears whom ([`Comm`]), robot removals, the seed; and
+//! goals are chosen ([`Policy`]), who hears whom ([`Comm`]) and how links fail, robot
+//! removals, the seed; and
 //! the maps of a batch with the keys of their random streams.
 
 use serde::{Deserialize, Serialize};
 
 use crate::brain::{FusionKind, LoadedModel};
-use crate::world::{CompleteHearing, SensedMap, ViewSpec};
+use crate::world::{CompleteHearing, Links, SensedMap, ViewSpec};
 
 /// How robots choose their goals.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -54,6 +55,9 @@ pub enum Comm {
     Off,
     /// In-range neighbours, δ cap, star processors (the paper's method).
     Star,
+    /// Every in-range neighbour, no δ cap (gnn-mean, attention).
+    #[serde(rename = "in_range")]
+    InRange,
     /// Complete-⟨N⟩ baseline: every other robot heard, any range, folded onto the N−1
     /// slots (the paper's complete graph).
     Complete,
@@ -68,6 +72,7 @@ impl Comm {
         match fusion {
             FusionKind::Star => Comm::Star,
             FusionKind::Complete => Comm::Complete,
+            FusionKind::GnnMean | FusionKind::Attention => Comm::InRange,
         }
     }
 
@@ -82,7 +87,7 @@ impl Comm {
         match self {
             Comm::Complete => Some(CompleteHearing::AllOthers),
             Comm::CompleteFirst => Some(CompleteHearing::FirstSlots),
-            Comm::Off | Comm::Star => None,
+            Comm::Off | Comm::Star | Comm::InRange => None,
         }
     }
 }
@@ -105,6 +110,9 @@ pub struct MissionSettings {
     pub policy: Policy,
     pub comm: Comm,
     pub removals: Vec<Removal>,
+    /// How links fail (perfect by default, the paper's assumption).
+    #[serde(default, skip_serializing_if = "Links::is_perfect")]
+    pub links: Links,
     pub seed: u64,
 }
 

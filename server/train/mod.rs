@@ -315,6 +315,7 @@ fn training_record(opts: &TrainOptions, maps: &RunMaps) -> TrainingRecord {
 /// The settings every rollout of this run shares; `robots`, `policy` and `comm` are set per use.
 fn base_settings(opts: &TrainOptions, view: ViewSpec) -> MissionSettings {
     MissionSettings {
+        links: Default::default(),
         robots: opts.settings.robots,
         horizon: opts.settings.horizon,
         delta: opts.settings.delta,

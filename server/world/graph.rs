@@ -41,15 +41,28 @@ impl CommGraph {
     /// Robots within `range` of each other (Euclidean, centre to centre); inactive robots
     /// (removed from the mission) have no links.
     pub fn within_range(positions: &[[f32; 2]], active: &[bool], range: f32) -> Self {
+        Self::linked_when(positions, active, |_, _| range * range)
+    }
+
+    /// Robots `i`, `j` within the mean of their own ranges `ranges[i]`, `ranges[j]` (ranges
+    /// jittered per robot, [`super::Links`]).
+    pub fn within_ranges(positions: &[[f32; 2]], active: &[bool], ranges: &[f32]) -> Self {
+        Self::linked_when(positions, active, |i, j| {
+            let r = 0.5 * (ranges[i] + ranges[j]);
+            r * r
+        })
+    }
+
+    /// The graph of active pairs whose squared distance is at most `reach2(i, j)`.
+    fn linked_when(positions: &[[f32; 2]], active: &[bool], reach2: impl Fn(usize, usize) -> f32) -> Self {
         let n = positions.len();
-        let r2 = range * range;
         // each pair measured once into a symmetric matrix, then every list sized once and
         // filled in ascending order (a step builds one graph a map)
         let mut near = vec![false; n * n];
         for i in (0..n).filter(|&i| active[i]) {
             for j in (i + 1..n).filter(|&j| active[j]) {
                 let (dx, dy) = (positions[i][0] - positions[j][0], positions[i][1] - positions[j][1]);
-                let linked = dx * dx + dy * dy <= r2;
+                let linked = dx * dx + dy * dy <= reach2(i, j);
                 near[i * n + j] = linked;
                 near[j * n + i] = linked;
             }

@@ -94,6 +94,38 @@ await page.click('nav button[data-tab=missions]');
 await page.waitForSelector('#missions-table tbody tr a[data-filename$=".rrd"]');
 await page.waitForSelector('#missions-table tbody tr a[href^="/viewer/?url="]');
 
+// 80 robots over lossy links: the default view stays readable (short trails, faint links),
+// lost links are drawn apart from delivered ones, and a robot's panel says what it heard.
+await page.click('nav button[data-tab=mission]');
+await page.selectOption('#mission-form [name=model]', 'mnist-star4');
+await page.fill('#mission-form [name=robots]', '80');
+await page.fill('#mission-form [name=index]', '3');
+await page.fill('#mission-form [name=drop]', '0.3');
+await page.click('#start-mission');
+await page.waitForFunction(() => document.querySelector('#mission-status').textContent === 'done', null, { timeout: 120_000 });
+await page.waitForFunction(() => document.querySelector('#map-canvas').dataset.robotsDrawn === '80');
+await page.fill('#scrubber', '6');
+await page.dispatchEvent('#scrubber', 'input');
+const drawn80 = await page.$eval('#map-canvas', c => ({ links: Number(c.dataset.linksDrawn), lost: Number(c.dataset.droppedDrawn) }));
+if (!(drawn80.links > 0 && drawn80.lost > 0)) fail(`80 robots at p = 0.3: ${JSON.stringify(drawn80)} links and lost links drawn`);
+const trails = await page.inputValue('#layer-trails');
+if (trails !== 'short') fail(`trails default to '${trails}'`);
+const lossy = await page.evaluate(async () => {
+  const id = new URLSearchParams(location.search).get('mission');
+  const saved = sessionStorage.getItem('mapswarm-token');
+  const res = await fetch(`/api/missions/${id}/events`, { headers: saved ? { authorization: `Bearer ${saved}` } : {} });
+  const steps = (await res.text()).split('\n').filter(l => l.startsWith('data:')).map(l => JSON.parse(l.slice(5))).filter(d => d.positions);
+  const step = steps[6];
+  // of the robots that lost a message, the one farthest from any other: a click picks it
+  const room = i => Math.min(...step.positions.map((p, j) => j === i ? Infinity : Math.hypot(p[0] - step.positions[i][0], p[1] - step.positions[i][1])));
+  const robot = [...new Set(step.dropped.map(([, to]) => to))].sort((a, b) => room(b) - room(a))[0];
+  return { robot, at: step.positions[robot] };
+});
+const box80 = await page.$eval('#map-canvas', c => { const r = c.getBoundingClientRect(); return { x: r.left, y: r.top, w: r.width }; });
+await page.mouse.click(box80.x + lossy.at[0] * box80.w / 28, box80.y + lossy.at[1] * box80.w / 28);
+await page.waitForFunction(() => /lost r\d/.test(document.querySelector('#robot-star').textContent));
+await page.screenshot({ path: join(outDir, 'mission-80.png'), fullPage: true });
+
 // An evaluation, drawn as a plot.
 await page.click('nav button[data-tab=evaluations]');
 await page.selectOption('#eval-form [name=model]', 'mnist-star4');
@@ -119,6 +151,24 @@ await page.waitForFunction(n => Number(document.querySelector('#training-time-pl
 const timeRows = await page.$$eval('#training-time-table tbody tr', r => r.map(x => x.dataset.robots));
 if (timeRows.join(',') !== tableIII.rows.map(r => r.robots).join(',')) fail(`Table III rows ${timeRows} on the page`);
 await page.screenshot({ path: join(outDir, 'evaluation.png'), fullPage: true });
+
+// The links experiment from the form: accuracy against the drop rate, a curve per model and
+// team size; and the committed comparisons beyond the paper, drawn beside it.
+await page.selectOption('#eval-form [name=model]', 'mnist-star4-short');
+await page.selectOption('#eval-form [name=experiment]', 'links');
+await page.fill('#eval-form [name=compare]', 'mnist-gnn-mean');
+await page.fill('#eval-form [name=robots]', '5,20');
+await page.fill('#eval-form [name=drop_rates]', '0,0.5');
+await page.fill('#eval-form [name=samples]', '100');
+await page.fill('#eval-form [name=seeds]', '1');
+await page.click('#start-eval');
+await page.waitForFunction(() => /links · done/.test(document.querySelector('#report-title').textContent), null, { timeout: 180_000 });
+await page.waitForFunction(() => Number(document.querySelector('#plot').dataset.pointsDrawn) === 8);
+const linkRows = await page.$$eval('#report-table tbody tr', r => r.length);
+if (linkRows !== 8) fail(`links report has ${linkRows} rows, expected 2 models × 2 team sizes × 2 drop rates`);
+await page.waitForFunction(() => Number(document.querySelector('#fusions-plot').dataset.pointsDrawn) >= 20
+  && Number(document.querySelector('#links-plot').dataset.pointsDrawn) >= 12);
+await page.screenshot({ path: join(outDir, 'evaluation-links.png'), fullPage: true });
 
 if (errors.length) fail(`page errors: ${errors.join('; ')}`);
 if (token && dialogs !== 1) fail(`the dashboard asked for the token ${dialogs} times (once expected)`);

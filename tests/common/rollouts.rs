@@ -34,6 +34,7 @@ pub fn mnist_test_maps(n: usize) -> Vec<(SensedMap, usize)> {
 /// 4 robots, δ = 4, sampled goals (as training rolls out), star communication, `horizon` steps.
 pub fn star_rollout(horizon: usize) -> MissionSettings {
     MissionSettings {
+        links: Default::default(),
         robots: 4,
         horizon,
         delta: 4,

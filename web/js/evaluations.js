@@ -9,7 +9,7 @@ const evaluation = { timer: null };
 
 $('#eval-form [name=experiment]').addEventListener('change', e => {
   const f = $('#eval-form');
-  f.robots.value = { accuracy: '1,5,10', scale: '5,10,20,40,80', removal: '20', horizon: '1,5,10' }[e.target.value];
+  f.robots.value = { accuracy: '1,5,10', scale: '5,10,20,40,80', removal: '20', horizon: '1,5,10', links: '5,20,80' }[e.target.value];
   f.horizon.value = e.target.value === 'horizon' ? 30 : (e.target.value === 'removal' ? 10 : '');
 });
 $('#eval-form').addEventListener('submit', async ev => {
@@ -19,6 +19,12 @@ $('#eval-form').addEventListener('submit', async ev => {
   const body = { model: f.model.value, experiment: f.experiment.value,
                  robots: f.robots.value.split(',').filter(x => x.trim()).map(Number),
                  horizon: num(f.horizon.value), seeds: num(f.seeds.value), samples: num(f.samples.value) };
+  const list = v => v.split(',').map(x => x.trim()).filter(x => x);
+  if (list(f.compare.value).length) body.compare = list(f.compare.value);
+  if (f.experiment.value === 'links') {
+    if (list(f.drop_rates.value).length) body.drop_rates = list(f.drop_rates.value).map(Number);
+    body.late = f.late.checked ? [false, true] : [false];
+  }
   for (const k of Object.keys(body)) if (body[k] === undefined) delete body[k];
   try {
     const res = await api('/api/evaluations', { method: 'POST', headers: { 'content-type': 'application/json' }, body: JSON.stringify(body) });
@@ -31,6 +37,35 @@ async function loadEvaluations() {
   const list = await api('/api/evaluations?limit=30');
   fill($('#evals-table tbody'), list.map(e => jobRow(e, [e.spec.request.experiment, e.spec.model], () => watchEvaluation(e.id))));
   loadTrainingTime();
+  loadBeyond();
+}
+
+// The committed comparisons beyond the paper: Table II with gnn-mean and attention, and
+// accuracy against the drop rate at 5, 20 and 80 robots.
+async function loadBeyond() {
+  let fusions, links;
+  try { [fusions, links] = await Promise.all([api('/api/reports/fusions'), api('/api/reports/links')]); } catch (_) { $('#beyond-panel').hidden = true; return; }
+  $('#beyond-panel').hidden = false;
+  plot($('#fusions-plot'), reportSeries(fusions), ['robots N (trained on 5)', 'accuracy %'], null, {});
+  plot($('#links-plot'), reportSeries(links), ['drop rate p', 'accuracy %'], null, {});
+  $('#beyond-note').textContent = `${fusions.samples} and ${links.samples} ${fusions.dataset} ${fusions.split} maps · seeds ${fusions.seeds.join(', ')} · T = ${fusions.request.horizon}`;
+}
+
+// A report's curves: x the team size (or the removed robots, or the drop rate), a curve per
+// model (and hearing, team size and lateness where the experiment varies them).
+function reportSeries(r) {
+  const exp = r.experiment, series = {};
+  const hearingLabel = { all_others: ' (hears all)', first_slots: ' (first N−1)' };
+  const yKey = exp === 'horizon' ? 'horizon_needed' : 'accuracy';
+  for (const row of r.rows) {
+    const links = row.links || { drop: 0, late: false };
+    const name = exp === 'links'
+      ? `${row.model} N=${row.robots}${links.late ? ' late' : ''}`
+      : row.model + (hearingLabel[row.hearing] || '');
+    const x = exp === 'links' ? links.drop : (exp === 'removal' ? row.removed : row.robots);
+    (series[name] = series[name] || []).push([x, row[yKey]]);
+  }
+  return series;
 }
 
 // Table III: each Complete-⟨N⟩ run's validation accuracy against its training minutes, and
@@ -72,20 +107,14 @@ export async function watchEvaluation(id) {
 function renderReport(e) {
   const r = e.report;
   const exp = r.experiment;
-  let series = {};
-  const xKey = exp === 'removal' ? 'removed' : 'robots';
-  const yKey = exp === 'horizon' ? 'horizon_needed' : 'accuracy';
-  const hearingLabel = { all_others: ' (hears all)', first_slots: ' (first N−1)' };
-  for (const row of r.rows) {
-    const name = row.model + (hearingLabel[row.hearing] || '');
-    (series[name] = series[name] || []).push([row[xKey], row[yKey]]);
-  }
-  const labels = { accuracy: ['robots N', 'accuracy %'], scale: ['robots N', 'accuracy %'], removal: ['robots removed', 'accuracy %'], horizon: ['robots N', 'horizon T needed'] }[exp];
+  const series = reportSeries(r);
+  const labels = { accuracy: ['robots N', 'accuracy %'], scale: ['robots N', 'accuracy %'], removal: ['robots removed', 'accuracy %'], horizon: ['robots N', 'horizon T needed'], links: ['drop rate p', 'accuracy %'] }[exp];
   const extra = exp === 'horizon' ? { 'N·T': r.rows.filter(x => x.robot_steps_needed).map(x => [x.robots, x.robot_steps_needed]) } : {};
   plot($('#plot'), series, labels, r.centralized ? { label: `${r.centralized.model} (full image)`, y: r.centralized.accuracy } : null, extra);
-  const cols = ['model', 'hearing', 'robots', 'horizon', 'removed', 'accuracy', 'std', 'team_accuracy', 'horizon_needed', 'robot_steps_needed'];
+  const cols = ['model', 'hearing', 'robots', 'horizon', 'removed', 'drop', 'late', 'accuracy', 'std', 'team_accuracy', 'horizon_needed', 'robot_steps_needed'];
   const fmt = v => typeof v === 'number' && !Number.isInteger(v) ? v.toFixed(2) : (v ?? '');
-  const rows = r.rows.map(row => h('tr', {}, cols.map(c => h('td', {}, fmt(row[c])))));
+  const cell = (row, c) => c === 'drop' || c === 'late' ? (row.links ? row.links[c] : '') : row[c];
+  const rows = r.rows.map(row => h('tr', {}, cols.map(c => h('td', {}, fmt(cell(row, c))))));
   if (r.centralized) {
     rows.push(h('tr', {}, [r.centralized.model, '', 'full image', '', '', r.centralized.accuracy.toFixed(2)].map(v => h('td', {}, v))));
   }

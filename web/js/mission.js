@@ -1,5 +1,6 @@
 // The Mission page: start a mission, watch it live or replay it on the map — views, trails,
-// links after the δ cap and goals, each a layer the user switches; zoom with the wheel, pan
+// links after the δ cap (lost ones faded and crossed) and goals, each a layer the user
+// switches; zoom with the wheel, pan
 // by dragging, double-click to see the whole map — and read the team's and a robot's belief.
 
 import { $, h, fill, num, colour, clearErrors, showError } from './dom.js';
@@ -34,6 +35,8 @@ function missionRequest(f) {
     });
   }
   for (const k of Object.keys(body)) if (body[k] === undefined || Number.isNaN(body[k])) delete body[k];
+  const links = { drop: num(f.drop.value) ?? 0, late: f.late.checked, jitter: num(f.jitter.value) ?? 0 };
+  if (links.drop || links.late || links.jitter) body.links = links;
   return body;
 }
 
@@ -64,6 +67,8 @@ function showSettings(spec) {
   f.robots.value = s.robots; f.delta.value = s.delta; f.horizon.value = s.horizon;
   f.range.value = s.range; f.speed.value = s.speed; f.seed.value = s.seed; f.policy.value = s.policy;
   f.removals.value = (s.removals || []).map(r => `${r.step}:${r.count}`).join(',');
+  const links = s.links || {};
+  f.drop.value = links.drop ?? 0; f.late.checked = !!links.late; f.jitter.value = links.jitter ?? 0;
 }
 
 // ------------------------------------------------------------------ mission view
@@ -219,16 +224,44 @@ function drawTrails(ctx, step, px, keep) {
   ctx.globalAlpha = 1;
 }
 
+// A lost message's link: faded red, dotted, crossed at its middle.
+function lostLink(ctx, a, b) {
+  segment(ctx, a, b);
+  const [mx, my] = [(a[0] + b[0]) / 2, (a[1] + b[1]) / 2], r = 4;
+  ctx.setLineDash([]);
+  segment(ctx, [mx - r, my - r], [mx + r, my + r]); segment(ctx, [mx - r, my + r], [mx + r, my - r]);
+  ctx.setLineDash([2, 3]);
+}
+
+// Delivered links dashed white, lost ones faded and crossed; thinner and fainter in a big
+// team, where hundreds of links would hide the map. Returns how many of each were drawn.
 function drawLinks(ctx, step, px, all) {
+  const dropped = step.dropped || [];
+  const big = step.positions.length > 20;
+  let drawn = 0, lost = 0;
   if (all) {
-    ctx.setLineDash([5, 4]); ctx.lineWidth = 1; ctx.strokeStyle = 'rgba(255,255,255,0.7)';
-    for (const [from, to] of step.links) segment(ctx, px(step.positions[from]), px(step.positions[to]));
+    ctx.setLineDash([5, 4]); ctx.lineWidth = big ? 0.7 : 1; ctx.strokeStyle = big ? 'rgba(255,255,255,0.4)' : 'rgba(255,255,255,0.7)';
+    for (const [from, to] of step.links) { segment(ctx, px(step.positions[from]), px(step.positions[to])); drawn++; }
+    ctx.setLineDash([2, 3]); ctx.lineWidth = 1; ctx.strokeStyle = big ? 'rgba(248,81,73,0.35)' : 'rgba(248,81,73,0.6)';
+    for (const [from, to] of dropped) { lostLink(ctx, px(step.positions[from]), px(step.positions[to])); lost++; }
   }
   if (state.selected !== null) { // the selected robot's star, on top, whatever the layers
-    ctx.setLineDash([]); ctx.lineWidth = 3; ctx.strokeStyle = colour(state.selected);
-    for (const j of step.stars[state.selected]) segment(ctx, px(step.positions[j]), px(step.positions[state.selected]));
+    const i = state.selected;
+    ctx.setLineDash([]); ctx.lineWidth = 3; ctx.strokeStyle = colour(i);
+    for (const j of step.stars[i]) segment(ctx, px(step.positions[j]), px(step.positions[i]));
+    ctx.setLineDash([2, 3]); ctx.lineWidth = 2; ctx.strokeStyle = 'rgba(248,81,73,0.8)';
+    for (const [from, to] of dropped) if (to === i) lostLink(ctx, px(step.positions[from]), px(step.positions[i]));
   }
   ctx.setLineDash([]);
+  return { drawn, lost };
+}
+
+// What a robot's star heard this step: the messages that arrived and those lost.
+function heardText(step, i) {
+  const names = js => js.map(j => 'r' + j).join(', ');
+  const heard = step.stars[i], lost = (step.dropped || []).filter(([, to]) => to === i).map(([from]) => from);
+  const text = `star S${heard.length}: hears ${heard.length ? names(heard) : 'nobody'}`;
+  return lost.length ? `${text}; lost ${names(lost)}` : text;
 }
 
 // Each active robot: its view (filled square) or a dot, and its goal (★); returns how many.
@@ -265,9 +298,10 @@ function draw() {
   const px = p => [p[0] * s, p[1] * s];
   const shown = layers();
   if (shown.trail > 0) drawTrails(ctx, step, px, shown.trail);
-  drawLinks(ctx, step, px, shown.links);
+  const links = drawLinks(ctx, step, px, shown.links);
   c.dataset.robotsDrawn = String(drawRobots(ctx, step, px, s, shown));
-  c.dataset.linksDrawn = String(shown.links ? step.links.length : 0);
+  c.dataset.linksDrawn = String(links.drawn);
+  c.dataset.droppedDrawn = String(links.lost);
   ctx.setTransform(1, 0, 0, 1, 0, 0);
   drawBeliefs(step);
 }
@@ -302,7 +336,7 @@ function drawBeliefs(step) {
   const i = state.selected;
   if (i !== null && step.beliefs[i] && step.beliefs[i].length) {
     $('#robot-title').textContent = `Robot ${i}`;
-    $('#robot-star').textContent = `star S${step.stars[i].length}: hears ${step.stars[i].length ? step.stars[i].map(j => 'r' + j).join(', ') : 'nobody'}`;
+    $('#robot-star').textContent = heardText(step, i);
     bars($('#robot-bars'), step.beliefs[i]);
   } else {
     $('#robot-title').textContent = 'Robot –'; $('#robot-star').textContent = 'click a robot'; fill($('#robot-bars'));

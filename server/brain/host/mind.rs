@@ -6,7 +6,7 @@
 use std::ops::Range;
 
 use super::{Crew, HostBrain, Scratch};
-use crate::brain::mind::{Hearing, Listen, Mind, Thoughts};
+use crate::brain::mind::{Heard, Hearing, Listen, Mind, Thoughts};
 
 /// The host networks, (m̂, w) after the last step, and where a step's parts of rows run.
 pub struct HostMind<'a> {
@@ -17,6 +17,8 @@ pub struct HostMind<'a> {
     crew: &'a Crew,
     /// (m̂, w) after the last step, `None` before the first (the zero memory).
     memory: Option<(Vec<f32>, Vec<f32>)>,
+    /// The messages m of the last step, kept when links deliver them late.
+    sent: Option<Vec<f32>>,
     /// The buffers of each part's steps (the part's thread takes and gives back).
     scratch: Vec<Scratch>,
 }
@@ -32,6 +34,7 @@ impl<'a> HostMind<'a> {
             parts,
             crew,
             memory: None,
+            sent: None,
         }
     }
 }
@@ -55,6 +58,7 @@ impl Mind for HostMind<'_> {
             parts,
             crew,
             memory,
+            sent,
             scratch,
         } = self;
         let brain: &HostBrain = brain;
@@ -72,7 +76,7 @@ impl Mind for HostMind<'_> {
         // that both end together (an 80-robot mission, three interleaved runs: 6.7–6.8 ms
         // against 7.2 with half here; building the graph first and then splitting observe
         // was slower still)
-        let ((m_obs, w_obs), (hearings, stars)) = if parts.len() > 1 {
+        let ((m_obs, w_obs), heard) = if parts.len() > 1 {
             let here = rows * 2 / 3;
             let [first, second, ..] = &mut scratch[..] else {
                 unreachable!("two scratches a split step")
@@ -85,12 +89,24 @@ impl Mind for HostMind<'_> {
         } else {
             (observe(0..rows, &mut scratch[0]), listen(parts))
         };
+        let Heard {
+            hearings,
+            stars,
+            dropped,
+            late,
+        } = heard;
+        // late messages: the rows the hearing names past the step's are the step before's
+        let m_heard = match late.then(|| sent.take()).flatten() {
+            Some(before) => {
+                let both = joined(&mut scratch[0], &m_obs, &before);
+                scratch[0].give(before);
+                Some(both)
+            }
+            None => None,
+        };
+        let m_all = m_heard.as_deref().unwrap_or(&m_obs);
         let think = |((part, hearing), scratch): ((Range<usize>, Hearing), &mut Scratch)| {
-            let m_hat = match hearing {
-                Hearing::Off => joined(scratch, &m_obs[part.start * hidden..part.end * hidden], &[]),
-                Hearing::Star(groups) => brain.fuse_star_rows(&m_obs, &w_obs, &groups, part.clone(), scratch),
-                Hearing::Complete(slots) => brain.fuse_complete_rows(&m_obs, &w_obs, &slots, part.clone(), scratch),
-            };
+            let m_hat = brain.fuse_rows(m_all, &w_obs, &hearing, part.clone(), scratch);
             let q = want_beliefs.then(|| brain.beliefs(&m_hat, part.len(), scratch));
             let p = want_goals.then(|| brain.goal_probs(&m_hat, part.len(), scratch));
             (m_hat, q, p)
@@ -102,8 +118,18 @@ impl Mind for HostMind<'_> {
         if let Some((m, w)) = memory.replace((m_hat, w_obs)) {
             main.give_all([m, w]);
         }
-        main.give(m_obs);
-        Thoughts { beliefs, probs, stars }
+        main.give_all(m_heard);
+        if late {
+            *sent = Some(m_obs);
+        } else {
+            main.give(m_obs);
+        }
+        Thoughts {
+            beliefs,
+            probs,
+            stars,
+            dropped,
+        }
     }
 
     fn recycle(&mut self, thoughts: Thoughts) {

@@ -1,5 +1,5 @@
 //! The [`Brain`] for inference, over plain host buffers: the same networks (eqs. 2–4, the
-//! star library of Algorithm 1 or the Complete-⟨N⟩ fusion, C and G2) with their weights
+//! star library of Algorithm 1, gnn-mean, attention or the Complete-⟨N⟩ fusion, C and G2) with their weights
 //! read out of the burn modules once, each product one call of gemm — the kernel burn-flex
 //! calls, with the same arguments — and every element-wise step written as burn-flex
 //! computes it (the same operations in the same order), so the results are the burn
@@ -26,6 +26,7 @@ pub use scratch::Scratch;
 
 use super::fusion::{complete_folds, distinct_rows};
 use super::kernels::fastmath::exp_in_place;
+use super::mind::Hearing;
 use super::{Brain, DegreeGroup};
 
 /// H_k and H̄_k of one star degree.
@@ -44,6 +45,15 @@ pub struct HostComplete {
     pub slots: usize,
 }
 
+/// The attention fusion's W_q, W_k, W_v, W_o.
+#[derive(Debug, Clone)]
+pub struct HostAttention {
+    query: HostLinear,
+    key: HostLinear,
+    value: HostLinear,
+    out: HostLinear,
+}
+
 /// A [`Brain`]'s weights on the host, for inference ([`super::Exec::Infer`]).
 #[derive(Debug, Clone)]
 pub struct HostBrain {
@@ -52,6 +62,7 @@ pub struct HostBrain {
     memory: HostLstm,
     stars: Vec<HostStar>,
     pub complete: Option<HostComplete>,
+    attention: Option<HostAttention>,
     g2: HostMlp,
     classifier: HostMlp,
     pub hidden: usize,
@@ -88,6 +99,12 @@ impl HostBrain {
                 fuse: HostLinear::new(&c.fuse),
                 slots: c.slots,
             }),
+            attention: brain.attention.as_ref().map(|a| HostAttention {
+                query: HostLinear::new(&a.query),
+                key: HostLinear::new(&a.key),
+                value: HostLinear::new(&a.value),
+                out: HostLinear::new(&a.out),
+            }),
             g2: HostMlp::new(&brain.g2),
             classifier: HostMlp::new(&brain.classifier),
             hidden: brain.hidden,
@@ -96,9 +113,25 @@ impl HostBrain {
         }
     }
 
-    /// δ of the star library (0 for a Complete-⟨N⟩ model).
+    /// δ of the star library (0 for a Complete-⟨N⟩ or attention model, 1 for gnn-mean).
     pub fn delta(&self) -> usize {
         self.stars.len()
+    }
+
+    /// m̂ of the rows `part` by the model's fusion ([`Brain::fuse`]): `m` holds every row the
+    /// hearing names, `w` the step's rows.
+    pub fn fuse_rows(&self, m: &[f32], w: &[f32], hearing: &Hearing, part: Range<usize>, scratch: &mut Scratch) -> Vec<f32> {
+        let hidden = self.hidden;
+        match (hearing, &self.attention) {
+            (Hearing::Off, _) => {
+                let mut own = scratch.empty(part.len() * hidden);
+                own.extend_from_slice(&m[part.start * hidden..part.end * hidden]);
+                own
+            }
+            (Hearing::Complete(slots), _) => self.fuse_complete_rows(m, w, slots, part, scratch),
+            (Hearing::Star(groups), Some(attention)) => attention.fuse_rows(m, groups, part, hidden, scratch),
+            (Hearing::Star(groups), None) => self.fuse_star_rows(m, w, groups, part, scratch),
+        }
     }
 
     /// Eqs. 2–4 ([`Brain::observe`]): `obs` holds `rows` rows of `[view pixels; position]`
@@ -151,7 +184,11 @@ impl HostBrain {
         let mut delta = scratch.zeros(part.len() * hidden);
         for g in groups {
             let (k, n) = (g.degree, g.rows.len());
-            let star = &self.stars[k - 1];
+            let star = if self.stars.len() == 1 {
+                &self.stars[0]
+            } else {
+                &self.stars[k - 1]
+            }; // gnn-mean shares one
             let rows = g.rows.iter().map(|&r| r as usize);
             let neighbours: Vec<usize> = g.neighbours.iter().map(|&r| r as usize).collect();
             // H_k's input projection depends on the neighbour only: once per distinct row
@@ -268,4 +305,59 @@ fn sum_of_folds(h: &[f32], rows: usize, folds: usize, width: usize, scratch: &mu
         }
     }
     out
+}
+
+impl HostAttention {
+    /// [`super::AttentionFusion::fuse_rows`] on host rows, each step as burn-flex computes
+    /// it: the products by gemm, the score of a neighbour burn-flex's SIMD row sum of
+    /// `key ⊙ query`, the softmax [`softmax_row`], the context summed over the neighbours in
+    /// order from 0.
+    fn fuse_rows(&self, m: &[f32], groups: &[DegreeGroup], part: Range<usize>, hidden: usize, scratch: &mut Scratch) -> Vec<f32> {
+        let mut m_hat = scratch.empty(part.len() * hidden);
+        m_hat.extend_from_slice(&m[part.start * hidden..part.end * hidden]);
+        if groups.is_empty() {
+            return m_hat;
+        }
+        let d = self.query.d_out;
+        let scale = 1.0 / (d as f32).sqrt();
+        let mut delta = scratch.zeros(part.len() * hidden);
+        for g in groups {
+            let (k, n) = (g.degree, g.rows.len());
+            let rows = g.rows.iter().map(|&r| r as usize);
+            let own_m = gather(m, hidden, rows.clone(), scratch);
+            let query = self.query.forward(&own_m, hidden, n, scratch); // [n, d]
+            let neighbours: Vec<usize> = g.neighbours.iter().map(|&r| r as usize).collect();
+            let (distinct, slot) = distinct_rows(&neighbours);
+            let heard = gather(m, hidden, distinct.iter().copied(), scratch);
+            let keys = self.key.forward(&heard, hidden, distinct.len(), scratch); // [distinct, d]
+            let values = self.value.forward(&heard, hidden, distinct.len(), scratch); // [distinct, hidden]
+            let mut products = scratch.empty(n * k * d);
+            for (pair, &j) in slot.iter().enumerate() {
+                let q = &query[(pair / k) * d..(pair / k + 1) * d];
+                products.extend(keys[j * d..(j + 1) * d].iter().zip(q).map(|(key, q)| key * q));
+            }
+            let mut scores = scratch.zeros(n * k);
+            burn_flex::simd::kernels::sum_rows_f32(&products, &mut scores, n * k, d);
+            scores.iter_mut().for_each(|x| *x *= scale);
+            for row in scores.chunks_exact_mut(k) {
+                softmax_row(row);
+            }
+            let mut context = scratch.zeros(n * hidden);
+            for (pair, &j) in slot.iter().enumerate() {
+                let (alpha, acc) = (scores[pair], &mut context[(pair / k) * hidden..(pair / k + 1) * hidden]);
+                acc.iter_mut()
+                    .zip(&values[j * hidden..(j + 1) * hidden])
+                    .for_each(|(a, v)| *a += v * alpha);
+            }
+            let fused = self.out.forward(&context, hidden, n, scratch);
+            for (r, d) in rows.zip(fused.chunks_exact(hidden)) {
+                let out = &mut delta[(r - part.start) * hidden..(r - part.start + 1) * hidden];
+                out.iter_mut().zip(d).for_each(|(o, d)| *o += *d);
+            }
+            scratch.give_all([own_m, query, heard, keys, values, products, scores, context, fused]);
+        }
+        m_hat.iter_mut().zip(&delta).for_each(|(m, d)| *m += *d);
+        scratch.give(delta);
+        m_hat
+    }
 }
