@@ -115,6 +115,20 @@ fn the_links_experiment_runs_end_to_end_over_the_new_fusions() {
     let (code, csv) = call(agent().get(&s.url(&format!("/api/evaluations/{id}/report.csv"))), None);
     assert_eq!(code, 200);
     assert!(csv.lines().next().unwrap().ends_with(",drop,late"), "{csv}");
+    // the links of every row combine with the other experiments: robots removed over lossy links
+    let (code, acc) = post_json(
+        &s,
+        "/api/evaluations",
+        &json!({"model": "mnist-star4", "experiment": "removal", "robots": [10], "removed": [0, 5],
+                "links": {"drop": 0.5}, "samples": 50, "seeds": 1}),
+    );
+    assert_eq!(code, 202, "{acc}");
+    let id = acc["id"].as_str().unwrap();
+    let job = wait_job(&s, &format!("/api/evaluations/{id}"), Duration::from_secs(120));
+    let rows = job["report"]["rows"].as_array().unwrap();
+    assert_eq!(rows.iter().map(|r| r["removed"].as_u64().unwrap()).collect::<Vec<_>>(), [0, 5]);
+    assert!(rows.iter().all(|r| r["links"]["drop"] == 0.5), "{rows:?}");
+    assert_eq!(job["report"]["request"]["links"]["drop"], 0.5);
     s.stop();
 }
 

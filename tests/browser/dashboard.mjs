@@ -104,8 +104,11 @@ await page.fill('#mission-form [name=drop]', '0.3');
 await page.click('#start-mission');
 await page.waitForFunction(() => document.querySelector('#mission-status').textContent === 'done', null, { timeout: 120_000 });
 await page.waitForFunction(() => document.querySelector('#map-canvas').dataset.robotsDrawn === '80');
+// pause the replay that follows the end, then pick step 7
+if ((await page.textContent('#play')) === 'Pause') await page.click('#play');
 await page.fill('#scrubber', '6');
 await page.dispatchEvent('#scrubber', 'input');
+await page.waitForFunction(() => document.querySelector('#step-counter').textContent === 'step 7 / 12');
 const drawn80 = await page.$eval('#map-canvas', c => ({ links: Number(c.dataset.linksDrawn), lost: Number(c.dataset.droppedDrawn) }));
 if (!(drawn80.links > 0 && drawn80.lost > 0)) fail(`80 robots at p = 0.3: ${JSON.stringify(drawn80)} links and lost links drawn`);
 const trails = await page.inputValue('#layer-trails');
@@ -121,10 +124,13 @@ const lossy = await page.evaluate(async () => {
   const robot = [...new Set(step.dropped.map(([, to]) => to))].sort((a, b) => room(b) - room(a))[0];
   return { robot, at: step.positions[robot] };
 });
-const box80 = await page.$eval('#map-canvas', c => { const r = c.getBoundingClientRect(); return { x: r.left, y: r.top, w: r.width }; });
+// filling the form's links scrolled the page: the map back into view before the click
+const box80 = await page.$eval('#map-canvas', c => { c.scrollIntoView(); const r = c.getBoundingClientRect(); return { x: r.left, y: r.top, w: r.width }; });
 await page.mouse.click(box80.x + lossy.at[0] * box80.w / 28, box80.y + lossy.at[1] * box80.w / 28);
-await page.waitForFunction(() => /lost r\d/.test(document.querySelector('#robot-star').textContent));
+const said = await page.waitForFunction(() => /lost r\d/.test(document.querySelector('#robot-star').textContent), null, { timeout: 10_000 })
+  .then(() => null, () => page.textContent('#robot-star'));
 await page.screenshot({ path: join(outDir, 'mission-80.png'), fullPage: true });
+if (said !== null) fail(`robot ${lossy.robot} lost a message at step 6, and its panel says '${said}' (${JSON.stringify(lossy)})`);
 
 // An evaluation, drawn as a plot.
 await page.click('nav button[data-tab=evaluations]');

@@ -265,20 +265,22 @@ function heardText(step, i) {
 }
 
 // Each active robot: its view (filled square) or a dot, and its goal (★); returns how many.
+// A big team's views are near-transparent outlines and its goals small, so that 80 robots
+// leave the map readable.
 function drawRobots(ctx, step, px, s, shown) {
   let drawn = 0;
-  const half = step.view * s / 2;
+  const half = step.view * s / 2, big = step.positions.length > 20;
   for (let i = 0; i < step.positions.length; i++) {
     if (!step.active[i]) continue;
     const [x, y] = px(step.positions[i]);
-    ctx.strokeStyle = colour(i); ctx.fillStyle = colour(i); ctx.lineWidth = i === state.selected ? 3 : 1.5;
+    ctx.strokeStyle = colour(i); ctx.fillStyle = colour(i); ctx.lineWidth = i === state.selected ? 3 : (big ? 0.8 : 1.5);
     if (shown.views) {
-      ctx.globalAlpha = 0.25; ctx.fillRect(x - half, y - half, 2 * half, 2 * half);
+      ctx.globalAlpha = big ? 0.07 : 0.25; ctx.fillRect(x - half, y - half, 2 * half, 2 * half);
       ctx.globalAlpha = 1; ctx.strokeRect(x - half, y - half, 2 * half, 2 * half);
     } else {
       ctx.beginPath(); ctx.arc(x, y, i === state.selected ? 5 : 3, 0, 7); ctx.fill();
     }
-    if (shown.goals) { const [gx, gy] = px(step.goals[i]); star(ctx, gx, gy, Math.max(4, half * 0.6)); ctx.fill(); }
+    if (shown.goals) { const [gx, gy] = px(step.goals[i]); star(ctx, gx, gy, big ? 3 : Math.max(4, half * 0.6)); ctx.fill(); }
     drawn++;
   }
   return drawn;
