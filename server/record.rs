@@ -178,6 +178,18 @@ fn blueprint_messages() -> anyhow::Result<&'static [re_log_types::LogMsg]> {
     Ok(MESSAGES.get_or_init(|| blueprint_only))
 }
 
+/// Robot `i`'s colour, at opacity `alpha` (of 255) in a big team.
+fn faint(i: usize, big: bool, alpha: u8) -> rerun::Color {
+    let [r, g, b] = robot_colour(i);
+    rerun::Color::from_unmultiplied_rgba(r, g, b, if big { alpha } else { 255 })
+}
+
+/// Each link `[from, to]` of a step as a segment between the two robots, in map pixels.
+fn segments(step: &Step, links: &[[usize; 2]]) -> Vec<Vec<(f32, f32)>> {
+    let at = |i: usize| (step.positions[i][0], step.positions[i][1]);
+    links.iter().map(|&[from, to]| vec![at(from), at(to)]).collect()
+}
+
 /// Writes one mission into an `.rrd` file — and, when given a proxy URL, streams it live
 /// to that Rerun gRPC proxy as the same recording — as its steps arrive.
 pub struct Recorder {
@@ -280,18 +292,11 @@ impl Recorder {
         )?;
         rec.log(
             entity::FOOTPRINTS,
-            &rerun::Boxes2D::from_centers_and_sizes(pts, std::iter::repeat_n((side, side), live.len())).with_colors(colours.clone()),
+            &rerun::Boxes2D::from_centers_and_sizes(pts, std::iter::repeat_n((side, side), live.len()))
+                .with_colors(live.iter().map(|&i| faint(i, big, 90)))
+                .with_radii([ui(if big { 0.5 } else { 1.0 })]),
         )?;
-        let segs: Vec<Vec<(f32, f32)>> = step
-            .links
-            .iter()
-            .map(|[from, to]| {
-                vec![
-                    (step.positions[*from][0], step.positions[*from][1]),
-                    (step.positions[*to][0], step.positions[*to][1]),
-                ]
-            })
-            .collect();
+        let segs = segments(step, &step.links);
         rec.log(
             entity::LINKS,
             &rerun::LineStrips2D::new(segs.clone())
@@ -301,27 +306,14 @@ impl Recorder {
         rec.log(
             entity::STARS,
             &rerun::LineStrips2D::new(segs)
-                .with_colors(step.links.iter().map(|[_, to]| {
-                    let [r, g, b] = robot_colour(*to);
-                    rerun::Color::from_unmultiplied_rgba(r, g, b, if big { 110 } else { 255 })
-                }))
+                .with_colors(step.links.iter().map(|[_, to]| faint(*to, big, 70)))
                 .with_radii([ui(if big { 0.6 } else { 1.5 })])
                 .with_labels(step.links.iter().map(|[_, to]| format!("S{} of r{to}", step.stars[*to].len()))),
         )?;
         if self.lossy {
-            let lost: Vec<Vec<(f32, f32)>> = step
-                .dropped
-                .iter()
-                .map(|[from, to]| {
-                    vec![
-                        (step.positions[*from][0], step.positions[*from][1]),
-                        (step.positions[*to][0], step.positions[*to][1]),
-                    ]
-                })
-                .collect();
             rec.log(
                 entity::DROPPED,
-                &rerun::LineStrips2D::new(lost)
+                &rerun::LineStrips2D::new(segments(step, &step.dropped))
                     .with_radii([rerun::components::Radius::new_ui_points(1.0)])
                     .with_colors([rerun::Color::from_unmultiplied_rgba(248, 81, 73, 90)])
                     .with_labels(step.dropped.iter().map(|[from, to]| format!("lost r{from}→r{to}"))),

@@ -111,7 +111,7 @@ fn bench_only_runs_the_named_sections_and_rejects_unknown_ones() {
     let err = mapswarm_fails(&["bench", "--only", "mission,everything"]);
     assert!(
         err.contains("invalid value 'everything'")
-            && err.contains("[possible values: matmul, eval, sweeps, full, mission, train, train-scale]"),
+            && err.contains("[possible values: matmul, eval, sweeps, full, mission, train, train-scale, fusions]"),
         "{err}"
     );
 

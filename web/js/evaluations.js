@@ -47,7 +47,9 @@ async function loadBeyond() {
   try { [fusions, links] = await Promise.all([api('/api/reports/fusions'), api('/api/reports/links')]); } catch (_) { $('#beyond-panel').hidden = true; return; }
   $('#beyond-panel').hidden = false;
   plot($('#fusions-plot'), reportSeries(fusions), ['robots N (trained on 5)', 'accuracy %'], null, {});
-  plot($('#links-plot'), reportSeries(links), ['drop rate p', 'accuracy %'], null, {});
+  // on-time rows only: twelve curves read; the late ones are in the report and RESULTS.md
+  const onTime = { ...links, rows: links.rows.filter(row => !(row.links && row.links.late)) };
+  plot($('#links-plot'), reportSeries(onTime), ['drop rate p (messages on time)', 'accuracy %'], null, {});
   $('#beyond-note').textContent = `${fusions.samples} and ${links.samples} ${fusions.dataset} ${fusions.split} maps · seeds ${fusions.seeds.join(', ')} · T = ${fusions.request.horizon}`;
 }
 
