@@ -25,7 +25,7 @@ pub fn router() -> OpenApiRouter<AppState> {
 }
 
 /// A committed evaluation report.
-#[derive(serde::Deserialize, utoipa::ToSchema, Clone, Copy)]
+#[derive(serde::Deserialize, Clone, Copy)]
 #[serde(rename_all = "lowercase")]
 pub enum Committed {
     /// Star-⟨5⟩, Complete-⟨5⟩, gnn-mean and attention, trained alike on 5, tested on 5…80.
@@ -45,7 +45,7 @@ impl Committed {
 
 /// A committed evaluation report (`fusions` or `links`), as `mapswarm eval` wrote it.
 #[utoipa::path(get, path = "/api/reports/{name}", tag = "service",
-    params(("name" = Committed, Path)),
+    params(("name" = String, Path, pattern = "^(fusions|links)$")),
     responses((status = 200, body = Object), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)))]
 pub async fn committed_report(State(s): State<AppState>, ApiPath(name): ApiPath<Committed>) -> ApiResult<Response> {
     s.blocking(move |_| {
