@@ -104,10 +104,16 @@ await page.fill('#mission-form [name=drop]', '0.3');
 await page.click('#start-mission');
 await page.waitForFunction(() => document.querySelector('#mission-status').textContent === 'done', null, { timeout: 120_000 });
 await page.waitForFunction(() => document.querySelector('#map-canvas').dataset.robotsDrawn === '80');
-// pause the replay that follows the end, then pick step 7
-if ((await page.textContent('#play')) === 'Pause') await page.click('#play');
-await page.fill('#scrubber', '6');
-await page.dispatchEvent('#scrubber', 'input');
+// pause the replay that follows the end and pick step 7, again until it holds: the end's
+// handler reads the mission back before it starts its replay
+await page.waitForFunction(() => {
+  if (document.querySelector('#step-counter').textContent === 'step 7 / 12' && document.querySelector('#play').textContent === 'Play') return true;
+  if (document.querySelector('#play').textContent === 'Pause') document.querySelector('#play').click();
+  const s = document.querySelector('#scrubber');
+  s.value = '6'; s.dispatchEvent(new Event('input'));
+  return false;
+}, null, { polling: 300 });
+await page.waitForTimeout(1_000);
 await page.waitForFunction(() => document.querySelector('#step-counter').textContent === 'step 7 / 12');
 const drawn80 = await page.$eval('#map-canvas', c => ({ links: Number(c.dataset.linksDrawn), lost: Number(c.dataset.droppedDrawn) }));
 if (!(drawn80.links > 0 && drawn80.lost > 0)) fail(`80 robots at p = 0.3: ${JSON.stringify(drawn80)} links and lost links drawn`);

@@ -62,6 +62,8 @@ await page.waitForFunction(() => /^done/.test(document.querySelector('#training-
 await page.waitForFunction(() => Number(document.querySelector('#training-accuracy').dataset.pointsDrawn) >= 10);
 const lossPoints = Number(await page.getAttribute('#training-loss', 'data-points-drawn'));
 if (lossPoints < 5) fail(`the loss curve has ${lossPoints} points`);
+// the summary is written once the finished training is read back: wait for it, not the status
+await page.waitForFunction(() => /validation accuracy/.test(document.querySelector('#training-summary').textContent));
 const summary = await page.textContent('#training-summary');
 const m = /validation accuracy ([0-9.]+)%/.exec(summary);
 if (!m || Number(m[1]) <= 40) fail(`training summary says '${summary}'`);
