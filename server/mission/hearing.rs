@@ -98,10 +98,7 @@ fn star_hearings(
             None => graph.neighbours,
         };
         for (center, leaves) in heard.into_iter().enumerate() {
-            let (leaves, lost) = match s.links.arrives_at(radio.t) {
-                true => s.links.deliver(leaves, &mut radio.link_rngs[bi]),
-                false => (Vec::new(), leaves),
-            };
+            let (leaves, lost) = s.links.deliver(radio.t, leaves, &mut radio.link_rngs[bi]);
             let k = leaves.len();
             if active[center] {
                 radio.hist[k.min(s.delta)] += 1;
@@ -163,10 +160,10 @@ fn complete_hearings(
     for (bi, active) in radio.active.iter().enumerate() {
         for (i, mut list) in complete_slots(active, slots_a_fold, per_row, hearing).into_iter().enumerate() {
             let mut lost = Vec::new();
-            for slot in list.iter_mut().filter(|_| !s.links.is_perfect()) {
-                let Some(j) = *slot else { continue };
-                let arrives = s.links.arrives_at(radio.t) && !s.links.deliver(vec![j], &mut radio.link_rngs[bi]).0.is_empty();
-                if !arrives {
+            for slot in list.iter_mut() {
+                if let Some(j) = *slot
+                    && !s.links.arrives(radio.t, &mut radio.link_rngs[bi])
+                {
                     lost.push(j);
                     *slot = None;
                 }

@@ -61,18 +61,16 @@ impl Links {
         })
     }
 
-    /// Splits `leaves` (whom a robot listens to) into the messages that arrive and those
-    /// lost, one draw a leaf when `drop` > 0.
-    pub fn deliver(&self, leaves: Vec<usize>, rng: &mut ChaCha8Rng) -> (Vec<usize>, Vec<usize>) {
-        if self.drop <= 0.0 {
-            return (leaves, Vec::new());
-        }
-        leaves.into_iter().partition(|_| rng.r#gen::<f64>() >= self.drop)
+    /// Whether one message arrives at step `t`: never at t = 0 when late (it needs a step
+    /// before), else unless lost, one draw when `drop` > 0.
+    pub fn arrives(&self, t: usize, rng: &mut ChaCha8Rng) -> bool {
+        !(self.late && t == 0) && (self.drop <= 0.0 || rng.r#gen::<f64>() >= self.drop)
     }
 
-    /// Whether any message can arrive at step `t` (a late message needs a step before).
-    pub fn arrives_at(&self, t: usize) -> bool {
-        !(self.late && t == 0)
+    /// Splits `leaves` (whom a robot listens to) into the messages that arrive at step `t`
+    /// and those lost ([`Links::arrives`], in leaf order).
+    pub fn deliver(&self, t: usize, leaves: Vec<usize>, rng: &mut ChaCha8Rng) -> (Vec<usize>, Vec<usize>) {
+        leaves.into_iter().partition(|_| self.arrives(t, rng))
     }
 
     /// Checks the numbers: the error says which is out of range.
