@@ -4,8 +4,8 @@
 
 The same layers, widths and per-step order as `server/brain` (encoders V and G1, the memory
 LSTM F, the star library {H_k, H̄_k} with each distinct neighbour projected once and the
-own-state projection once per robot, the heads C and G2), on random weights of those
-shapes. Only the network runs here: the views, positions and star graphs are drawn at
+own-state projection once per robot, or Complete-⟨N⟩'s cell H over every other robot and
+its W over the N − 1 slots, the heads C and G2), on random weights of those shapes. Only the network runs here: the views, positions and star graphs are drawn at
 random (positions uniform on a 28 × 28 map, range 10 px, degree capped at δ = 4, as the
 bench's MNIST world), so the robots' world — sensing, motion, who hears whom — that
 `mapswarm bench` times with the network costs PyTorch nothing. Every random choice takes
@@ -52,9 +52,35 @@ class Cell(nn.Module):
         return torch.sigmoid(o) * torch.tanh(c2), c2
 
 
-class Brain(nn.Module):
-    def __init__(self):
+class Complete(nn.Module):
+    """Complete-⟨N⟩ (`CompleteFusion`): m̂ = m + W·[H(m_j1; m_i, w_i); …; H(m_j(N−1); m_i, w_i)],
+    every other robot of the map in robot order, each robot's projection computed once."""
+
+    def __init__(self, robots):
         super().__init__()
+        self.cell, self.fuse = Cell(HIDDEN, HIDDEN), nn.Linear((robots - 1) * HIDDEN, HIDDEN)
+
+    def forward(self, m, w, others):
+        rows, slots = others.shape
+        proj = self.cell.input(m)[others]  # [rows, N − 1, 4·hidden]
+        gates = proj + self.cell.recurrent(m).unsqueeze(1)
+        h, _ = Cell.update(gates, w.unsqueeze(1))
+        return m + self.fuse(h.reshape(rows, slots * HIDDEN))
+
+
+def complete_others(maps, robots):
+    """Row i's N − 1 slots: the other robots of its map, in robot order."""
+    j = torch.arange(robots - 1)
+    i = torch.arange(robots).unsqueeze(1)
+    within = j + (j >= i).long()  # [robots, robots − 1]: skip i itself
+    base = (torch.arange(maps) * robots).view(maps, 1, 1)
+    return (within.unsqueeze(0) + base).view(maps * robots, robots - 1)
+
+
+class Brain(nn.Module):
+    def __init__(self, complete_robots=None):
+        super().__init__()
+        self.complete = Complete(complete_robots) if complete_robots else None
         self.v = Mlp(VIEW, 128, VISUAL, relu_out=True)
         self.g1 = Mlp(VIEW + 2, 128, GOAL, relu_out=True)
         self.memory = Cell(VISUAL + GOAL, HIDDEN)
@@ -123,6 +149,7 @@ class Net:
     """The brain's step functions, eager or each `torch.compile`d (dynamic shapes)."""
 
     def __init__(self, brain, compiled):
+        self.compiled = compiled
         # The star step specialises on its degree k (1..δ) and the warm-ups meet every shape
         # class; dynamo's default of 8 compilations a function fell back to eager in timing.
         torch._dynamo.config.recompile_limit = 64
@@ -132,9 +159,17 @@ class Net:
         self.star = wrap(brain.star)
         self.class_logits = wrap(brain.class_logits)
         self.goal_logits = wrap(brain.goal_logits)
+        self.complete = wrap(brain.complete) if brain.complete else None
 
     def fuse(self, m, w, groups):
         return self.brain.fuse(m, w, groups, self.star)
+
+    def hear(self, maps, robots, gen):
+        """What one step's fusion hears: Complete's slots, or star degree groups."""
+        return complete_others(maps, robots) if self.complete else star_groups(maps, robots, gen)
+
+    def fuse_heard(self, m, w, heard):
+        return self.complete(m, w, heard) if self.complete else self.fuse(m, w, heard)
 
 
 def mission(net, maps, robots, horizon, gen):
@@ -175,14 +210,14 @@ def mission_ms(net, runs, gen):
 
 
 def train_step(net, optim, maps, robots, horizon, gen):
-    """The bench's training step (N = 5, 64 maps, T = 12): beliefs every step, goals sampled,
-    loss = CE (mean over steps and the final, weighted) + REINFORCE − entropy bonus, Adam."""
+    """The bench's training step (N robots on `maps` maps, T = 12): beliefs every step, goals
+    sampled, loss = CE (mean over steps and the final, weighted) + REINFORCE − entropy bonus, Adam."""
     labels = torch.randint(0, CLASSES, (maps * robots,), generator=gen)
     memory, ces, logps, ents = None, [], [], []
     for t in range(horizon):
         views, positions = inputs(maps * robots, gen)
         m, w = net.observe(views, positions, memory)
-        m_hat = net.fuse(m, w, star_groups(maps, robots, gen))
+        m_hat = net.fuse_heard(m, w, net.hear(maps, robots, gen))
         ces.append(F.cross_entropy(net.class_logits(m_hat), labels, reduction="none"))
         if t + 1 < horizon:
             logp = F.log_softmax(net.goal_logits(m_hat), 1)
@@ -199,14 +234,29 @@ def train_step(net, optim, maps, robots, horizon, gen):
     optim.step()
 
 
-def train_rate(net, steps, gen):
+def train_rate(net, steps, gen, maps=64, robots=5):
+    """Training steps per second of `maps` maps of `robots` robots."""
     optim = torch.optim.Adam(net.brain.parameters(), lr=3e-3)
     for _ in range(3):  # warm-up (and compilation)
-        train_step(net, optim, 64, 5, 12, gen)
+        train_step(net, optim, maps, robots, 12, gen)
     started = time.perf_counter()
     for _ in range(steps):
-        train_step(net, optim, 64, 5, 12, gen)
+        train_step(net, optim, maps, robots, 12, gen)
     return steps / (time.perf_counter() - started)
+
+
+def train_scale(compiled, steps, gen):
+    """`mapswarm bench`'s train-scale: robot-steps per second of a training step at N = 5, 20
+    and 80, star and Complete-⟨N⟩ (a fresh network of N − 1 slots), 320 / N maps a step."""
+    rates = {"star": {}, "complete": {}}
+    for fusion in rates:
+        for robots in (5, 20, 80):
+            net = Net(Brain(robots if fusion == "complete" else None), compiled)
+            maps = max(1, 320 // robots)
+            rate = train_rate(net, steps, gen, maps, robots) * maps * robots * 12
+            rates[fusion][str(robots)] = rate
+            print(f"training {fusion} N={robots} ({maps} maps): {rate:.0f} robot-steps/s")
+    return rates
 
 
 def main():
@@ -217,6 +267,7 @@ def main():
     ap.add_argument("--compile", action="store_true", help="torch.compile the step functions (dynamic shapes)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="torch-reference.json")
+    ap.add_argument("--only-train-scale", action="store_true", help="time only the training step at N = 5, 20, 80")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
@@ -230,14 +281,16 @@ def main():
         "seed": a.seed,
         "eval_robot_steps_per_s": {},
     }
-    for robots, rows in [(1, 512), (10, 510), (80, 480)]:
-        rate = eval_rate(net, robots, rows, a.seconds, gen)
-        report["eval_robot_steps_per_s"][str(robots)] = rate
-        print(f"eval N={robots}: {rate:.0f} robot-steps/s")
-    report["mission_n80_t15_ms"] = mission_ms(net, 20, gen)
-    print(f"mission N=80 T=15 (median of 20): {report['mission_n80_t15_ms']:.1f} ms")
-    report["train_steps_per_s"] = train_rate(net, a.train_steps, gen)
-    print(f"training (N=5, B=64, T=12): {report['train_steps_per_s']:.2f} steps/s")
+    if not a.only_train_scale:
+        for robots, rows in [(1, 512), (10, 510), (80, 480)]:
+            rate = eval_rate(net, robots, rows, a.seconds, gen)
+            report["eval_robot_steps_per_s"][str(robots)] = rate
+            print(f"eval N={robots}: {rate:.0f} robot-steps/s")
+        report["mission_n80_t15_ms"] = mission_ms(net, 20, gen)
+        print(f"mission N=80 T=15 (median of 20): {report['mission_n80_t15_ms']:.1f} ms")
+        report["train_steps_per_s"] = train_rate(net, a.train_steps, gen)
+        print(f"training (N=5, B=64, T=12): {report['train_steps_per_s']:.2f} steps/s")
+    report["train_robot_steps_per_s"] = train_scale(a.compile, 3, gen)
     with open(a.out, "w") as f:
         json.dump(report, f, indent=2)
         f.write("\n")

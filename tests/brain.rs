@@ -440,6 +440,58 @@ fn the_training_gates_have_the_lane_values_and_burns_gradients_up_to_the_activat
     close(&run3(shared_gate_ops), &run3(burn_shared_cell), &["h'", "∂gates", "∂c"], 2e-6);
 }
 
+/// Complete-⟨N⟩'s pair op (`brain::kernels::pairs`: a tile of pairs gathered, activated
+/// and updated in cache, the backward recomputing them) gives the values of the op chain
+/// it replaced to the bit — the gathered projections plus the broadcast recurrent product,
+/// the gate ops, the mask — and that chain's gradients of the projections, the recurrent
+/// product and the state up to rounding; with empty slots and a row heard twice.
+#[test]
+fn the_complete_pair_op_has_the_op_chains_bits_and_its_gradients() {
+    use mapswarm::brain::kernels::activations::lstm_pair_cells;
+    use mapswarm::brain::kernels::pairs::Pairs;
+    let device = Device::flex().autodiff();
+    let (rows, per_row, distinct, hidden) = (37, 5, 11, 16);
+    let slot: Vec<usize> = (0..rows * per_row).map(|j| (j * 7 + j / 3) % distinct).collect();
+    let heard: Vec<bool> = (0..rows * per_row).map(|j| j % 4 != 3).collect();
+    let leaf = |v: Vec<f32>, shape: [usize; 2]| tensor(v, shape, &device).require_grad();
+    let run = |fused: bool| {
+        let proj = leaf(gate_inputs(distinct * 4 * hidden, 11), [distinct, 4 * hidden]);
+        let rec = leaf(gate_inputs(rows * 4 * hidden, 12), [rows, 4 * hidden]);
+        let c = leaf(gate_inputs(rows * hidden, 13), [rows, hidden]);
+        let h = if fused {
+            lstm_pair_cells(
+                proj.clone(),
+                rec.clone(),
+                c.clone(),
+                Pairs::new(slot.clone(), heard.clone(), per_row),
+            )
+        } else {
+            let index: Vec<i64> = slot.iter().map(|&s| s as i64).collect();
+            let index = Tensor::<1, Int>::from_data(TensorData::new(index, [rows * per_row]), &device);
+            let x = proj.clone().select(0, index).reshape([rows, per_row, 4 * hidden]);
+            let gates = x + rec.clone().unsqueeze_dim::<3>(1);
+            let mask: Vec<f32> = heard.iter().map(|&h| if h { 1.0 } else { 0.0 }).collect();
+            let mask = tensor(mask, [rows, per_row, 1], &device);
+            (shared_gate_ops(gates, c.clone()) * mask).reshape([rows, per_row * hidden])
+        };
+        let a = tensor(gate_inputs(rows * per_row * hidden, 14), [rows, per_row * hidden], &device);
+        let grads = (h.clone() * a).sum().backward();
+        [
+            values(h),
+            values(proj.grad(&grads).expect("proj grad")),
+            values(rec.grad(&grads).expect("rec grad")),
+            values(c.grad(&grads).expect("c grad")),
+        ]
+    };
+    let (fused, chain) = (run(true), run(false));
+    assert_eq!(bits_of(&fused[0]), bits_of(&chain[0]), "h'");
+    assert!(
+        fused[0].iter().filter(|&&x| x == 0.0).count() >= rows * per_row / 4 * hidden,
+        "empty slots are zero"
+    );
+    close(&fused[1..], &chain[1..], &["∂proj", "∂rec", "∂c"], 2e-6);
+}
+
 /// Training's linear layers (`brain::kernels::dense`: one gemm call into a buffer that becomes the
 /// tensor, the bias added in place) give burn's `Linear::forward` to the bit, and its
 /// gradients of x, W and b up to rounding: with and without bias, on a 3-D input, on a

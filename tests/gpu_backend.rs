@@ -11,7 +11,7 @@ mod common;
 use burn::prelude::*;
 use common::rollouts::{host, mnist_test_maps, small_options, star_rollout, tiny_brain};
 use mapswarm::brain::*;
-use mapswarm::mission::MissionMap;
+use mapswarm::mission::{Comm, MissionMap, MissionSettings};
 use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, TrainingDevice, TrainingSettings, batch_gradients, train_team};
 
 fn wgpu() -> Device {
@@ -71,6 +71,51 @@ fn a_batch_gradient_on_wgpu_equals_the_cpus_up_to_rounding() {
             &on_gpu.stars.processors[1].fuse.weight,
         ),
         ("G2", &on_cpu.g2.fc1.weight, &on_gpu.g2.fc1.weight),
+    ];
+    for (name, cpu, gpu) in params {
+        let x = host(a.grads.get::<2>(cpu.id).expect("a gradient on flex"));
+        let y = host(b.grads.get::<2>(gpu.id).expect("a gradient on wgpu"));
+        let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert!(scale > 0.0, "{name}: a gradient flows");
+        let worst = x.iter().zip(&y).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+        assert!(worst <= 1e-3 * scale, "{name}: flex and wgpu differ by {worst} (scale {scale})");
+    }
+}
+
+/// Complete-⟨N⟩'s pair op on wgpu (burn's ops: the trait's default bodies, forward and
+/// backward) gives flex's fused kernel's loss and gradients up to rounding. W starts at
+/// zero in a fresh model, which would stop every gradient at it: it is drawn here.
+#[test]
+fn a_complete_batch_gradient_on_wgpu_equals_the_cpus_up_to_rounding() {
+    use burn::module::Param;
+    let flex = Device::flex().autodiff();
+    let gpu = wgpu().autodiff();
+    let mut on_cpu = tiny_brain(&flex, FusionKind::Complete);
+    let fusion = on_cpu.complete.as_mut().expect("a Complete-⟨N⟩ brain");
+    let shape = fusion.fuse.weight.dims();
+    fusion.fuse.weight = Param::from_tensor(Tensor::random(shape, burn::tensor::Distribution::Normal(0.0, 0.1), &flex).require_grad());
+    let on_gpu = on_cpu.clone().fork(&gpu);
+    let samples = mnist_test_maps(8);
+    let maps = MissionMap::keyed_by_index(&samples);
+    let s = MissionSettings {
+        comm: Comm::fused(FusionKind::Complete),
+        ..star_rollout(4)
+    };
+    let opts = options(&std::env::temp_dir(), TrainingDevice::Flex);
+    let a = batch_gradients(&on_cpu, &opts, &maps, &s, &flex);
+    let b = batch_gradients(&on_gpu, &opts, &maps, &s, &gpu);
+    assert!(
+        (a.loss - b.loss).abs() < 1e-4 * a.loss.abs().max(1.0),
+        "loss {} on flex, {} on wgpu",
+        a.loss,
+        b.loss
+    );
+    let (cpu, gpu) = (on_cpu.complete.as_ref().unwrap(), on_gpu.complete.as_ref().unwrap());
+    let params = [
+        ("W", &cpu.fuse.weight, &gpu.fuse.weight),
+        ("H input", &cpu.cell.input.weight, &gpu.cell.input.weight),
+        ("H recurrent", &cpu.cell.recurrent.weight, &gpu.cell.recurrent.weight),
+        ("F", &on_cpu.memory.input.weight, &on_gpu.memory.input.weight),
     ];
     for (name, cpu, gpu) in params {
         let x = host(a.grads.get::<2>(cpu.id).expect("a gradient on flex"));

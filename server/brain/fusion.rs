@@ -24,7 +24,9 @@ use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::softmax;
 
+use super::kernels::activations::lstm_pair_cells;
 use super::kernels::dense::linear;
+use super::kernels::pairs::Pairs;
 use burn::tensor::IndexingUpdateOp;
 use std::ops::Range;
 
@@ -297,19 +299,17 @@ impl CompleteFusion {
         let folds = complete_folds(heard.len(), rows, s);
         let per_row = folds * s;
         let nb: Vec<i64> = heard.iter().map(|&j| j.max(0)).collect();
-        let mask: Vec<f32> = heard.iter().map(|&j| if j >= 0 { 1.0 } else { 0.0 }).collect();
-        let mask = Tensor::<3>::from_data(TensorData::new(mask, [rows, per_row, 1]), &device);
         // H's input projection depends on the neighbour only: project each distinct row heard
         // once and gather (at 80 robots every row is heard by 79), as the star library does.
         let (distinct, slot) = distinct_rows(&nb);
         let proj = linear(&self.cell.input, m.clone().select(0, index(&distinct, &device))); // [distinct, 4·hidden]
-        let slot: Vec<i64> = slot.into_iter().map(|s| s as i64).collect();
-        let x_proj = proj.select(0, index(&slot, &device)).reshape([rows, per_row, 4 * hidden]); // [rows, F·s, 4·hidden]
         let own = m.narrow(0, part.start, rows); // [rows, hidden]
         let w = w.narrow(0, part.start, rows);
-        let h = self.cell.step_shared_state_projected(x_proj, own.clone(), w) * mask; // [rows, F·s, hidden]
+        let rec = linear(&self.cell.recurrent, own.clone()); // [rows, 4·hidden]
+        let pairs = Pairs::new(slot, heard.iter().map(|&j| j >= 0).collect(), per_row);
+        let h = lstm_pair_cells(proj, rec, w, pairs); // [rows, F·s·hidden]
         let h = if folds == 1 {
-            h.reshape([rows, s * hidden])
+            h
         } else {
             h.reshape([rows, folds, s * hidden]).sum_dim(1).reshape([rows, s * hidden]) // [rows, s·hidden]
         };

@@ -28,7 +28,10 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_e
 use burn::prelude::*;
 use burn::tensor::Slice;
 
+use burn::tensor::{FloatDType, IndexingUpdateOp};
+
 use super::fastmath::{activate_lstm_gates, lstm_state_rows, lstm_state_rows_backward};
+use super::pairs::{Pairs, pair_cells, pair_cells_backward};
 
 #[backend_extension(
     Flex,
@@ -122,6 +125,51 @@ pub trait LstmActivations: Backend {
             Self::float_reshape(dc, [states, hidden].into()),
         )
     }
+
+    /// Complete-⟨N⟩'s cell over every pair ([`super::pairs`]): pair j of row r has the gates
+    /// `proj[slot j] + rec[r]` and the state `c[r]`; returns its h', zero where nobody fills
+    /// the slot, `[rows, per_row·hidden]`. (`proj`: `[distinct, 4·hidden]`, `rec`: `[rows,
+    /// 4·hidden]`, `c`: `[rows, hidden]`.) The default body is the op chain it replaces.
+    fn lstm_pair_cells(proj: FloatTensor<Self>, rec: FloatTensor<Self>, c: FloatTensor<Self>, pairs: Pairs) -> FloatTensor<Self> {
+        let (rows, hidden) = (c.shape()[0], c.shape()[1]);
+        let act = pair_gates_by_ops::<Self>(proj, rec, &pairs);
+        let h = Self::lstm_state_update(act, c, false); // [pairs, hidden]
+        let mask = Self::float_from_data(TensorData::new(pairs.mask(), [pairs.len(), 1]), &h.device());
+        Self::float_reshape(Self::float_mul(h, mask), [rows, pairs.per_row() * hidden].into())
+    }
+
+    /// The gradients of [`Self::lstm_pair_cells`]' `proj`, `rec` and `c` from its output's.
+    fn lstm_pair_cells_backward(
+        proj: FloatTensor<Self>,
+        rec: FloatTensor<Self>,
+        c: FloatTensor<Self>,
+        pairs: Pairs,
+        grad: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (rows, hidden) = (c.shape()[0], c.shape()[1]);
+        let (distinct, four) = (proj.shape()[0], proj.shape()[1]);
+        let device = proj.device();
+        let act = pair_gates_by_ops::<Self>(proj, rec, &pairs);
+        let mask = Self::float_from_data(TensorData::new(pairs.mask(), [pairs.len(), 1]), &device);
+        let g_h = Self::float_mul(Self::float_reshape(grad, [pairs.len(), hidden].into()), mask);
+        let (d_act, dc) = Self::lstm_state_update_backward(act.clone(), c, g_h, false);
+        let d_gates = Self::lstm_gate_activations_backward(act, d_act); // [pairs, 4·hidden]
+        let per_rows = Self::float_reshape(d_gates.clone(), [rows, pairs.per_row(), four].into());
+        let d_rec = Self::float_reshape(Self::float_sum_dim(per_rows, 1), [rows, four].into());
+        let slot = Self::int_from_data(TensorData::new(pairs.slot_indices(), [pairs.len()]), &device);
+        let zeros = Self::float_zeros([distinct, four].into(), &device, FloatDType::F32);
+        let d_proj = Self::float_select_assign(zeros, 0, slot, d_gates, IndexingUpdateOp::Add);
+        (d_proj, d_rec, dc)
+    }
+}
+
+/// The activated gates of every pair, `[pairs, 4·hidden]`, by burn's ops.
+fn pair_gates_by_ops<B: LstmActivations>(proj: FloatTensor<B>, rec: FloatTensor<B>, pairs: &Pairs) -> FloatTensor<B> {
+    let (rows, four) = (rec.shape()[0], rec.shape()[1]);
+    let slot = B::int_from_data(TensorData::new(pairs.slot_indices(), [pairs.len()]), &proj.device());
+    let x = B::float_reshape(B::float_select(proj, 0, slot), [rows, pairs.per_row(), four].into());
+    let gates = B::float_add(x, B::float_reshape(rec, [rows, 1, four].into()));
+    B::float_reshape(B::lstm_gate_activations(gates), [pairs.len(), four].into())
 }
 
 /// `grad·(−t²+1)`, burn's tanh backward, from the output `t`.
@@ -177,20 +225,9 @@ impl LstmActivations for Flex {
     }
 
     fn lstm_gate_activations_backward(activated: FlexTensor, grad: FlexTensor) -> FlexTensor {
-        let four = *activated.shape().last().expect("gates have a last axis");
-        let h = four / 4;
+        let h = *activated.shape().last().expect("gates have a last axis") / 4;
         let act = elements(&activated);
-        with_elements(grad, |g| {
-            for (grow, arow) in g.chunks_exact_mut(four).zip(act.chunks_exact(four)) {
-                let (g_if, g_rest) = grow.split_at_mut(2 * h);
-                let (g_g, g_o) = g_rest.split_at_mut(h);
-                let (a_if, a_rest) = arow.split_at(2 * h);
-                let (a_g, a_o) = a_rest.split_at(h);
-                sigmoid_backward(g_if, a_if);
-                tanh_backward(g_g, a_g);
-                sigmoid_backward(g_o, a_o);
-            }
-        })
+        with_elements(grad, |g| gate_activations_backward(g, &act, h))
     }
 
     fn lstm_state_update(act: FlexTensor, c: FlexTensor, with_c: bool) -> FlexTensor {
@@ -219,6 +256,40 @@ impl LstmActivations for Flex {
             FlexTensor::from_data(TensorData::new(d_act, [rows, 4 * hidden])),
             FlexTensor::from_data(TensorData::new(dc, [states, hidden])),
         )
+    }
+
+    fn lstm_pair_cells(proj: FlexTensor, rec: FlexTensor, c: FlexTensor, pairs: Pairs) -> FlexTensor {
+        let (rows, hidden) = (c.shape()[0], c.shape()[1]);
+        let h = pair_cells(&elements(&proj), &elements(&rec), &elements(&c), &pairs, hidden);
+        FlexTensor::from_data(TensorData::new(h, [rows, pairs.per_row() * hidden]))
+    }
+
+    fn lstm_pair_cells_backward(
+        proj: FlexTensor,
+        rec: FlexTensor,
+        c: FlexTensor,
+        pairs: Pairs,
+        grad: FlexTensor,
+    ) -> (FlexTensor, FlexTensor, FlexTensor) {
+        let (shape_proj, shape_rec, shape_c) = (proj.shape().to_vec(), rec.shape().to_vec(), c.shape().to_vec());
+        let hidden = shape_c[1];
+        let (d_proj, d_rec, dc) = pair_cells_backward(&elements(&proj), &elements(&rec), &elements(&c), &pairs, hidden, &elements(&grad));
+        let tensor = |v: Vec<f32>, shape: Vec<usize>| FlexTensor::from_data(TensorData::new(v, shape));
+        (tensor(d_proj, shape_proj), tensor(d_rec, shape_rec), tensor(dc, shape_c))
+    }
+}
+
+/// The gradient of the gate pre-activations, in place of the activated gates' gradient
+/// `g`, from the activated gates `act` (both `[rows, 4·hidden]`).
+pub(super) fn gate_activations_backward(g: &mut [f32], act: &[f32], hidden: usize) {
+    for (grow, arow) in g.chunks_exact_mut(4 * hidden).zip(act.chunks_exact(4 * hidden)) {
+        let (g_if, g_rest) = grow.split_at_mut(2 * hidden);
+        let (g_g, g_o) = g_rest.split_at_mut(hidden);
+        let (a_if, a_rest) = arow.split_at(2 * hidden);
+        let (a_g, a_o) = a_rest.split_at(hidden);
+        sigmoid_backward(g_if, a_if);
+        tanh_backward(g_g, a_g);
+        sigmoid_backward(g_o, a_o);
     }
 }
 
@@ -279,6 +350,28 @@ impl<B: Backend + LstmActivations> Backward<B, 2> for StateUpdate {
     }
 }
 
+/// The backward of [`LstmActivations::lstm_pair_cells`]: it keeps the op's inputs (a few
+/// rows each) and recomputes the pairs.
+#[derive(Debug)]
+struct PairCellsBackward {
+    pairs: Pairs,
+}
+
+impl<B: Backend + LstmActivations> Backward<B, 3> for PairCellsBackward {
+    type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let grad = grads.consume::<B>(&ops.node);
+        let (proj, rec, c) = ops.state;
+        let (d_proj, d_rec, dc) = B::lstm_pair_cells_backward(proj, rec, c, self.pairs, grad);
+        for (node, d) in ops.parents.into_iter().zip([d_proj, d_rec, dc]) {
+            if let Some(node) = node {
+                grads.register::<B>(node.id, d);
+            }
+        }
+    }
+}
+
 impl<B: Backend + LstmActivations, C: CheckpointStrategy> LstmActivations for Autodiff<B, C> {
     fn lstm_gate_activations(gates: FloatTensor<Self>) -> FloatTensor<Self> {
         let node = gates.node();
@@ -302,6 +395,22 @@ impl<B: Backend + LstmActivations, C: CheckpointStrategy> LstmActivations for Au
             OpsKind::UnTracked(prep) => prep.finish(B::lstm_state_update(act, c, with_c)),
         }
     }
+
+    fn lstm_pair_cells(proj: FloatTensor<Self>, rec: FloatTensor<Self>, c: FloatTensor<Self>, pairs: Pairs) -> FloatTensor<Self> {
+        let nodes = [proj.node(), rec.node(), c.node()];
+        let (proj, rec, c) = (proj.into_primitive(), rec.into_primitive(), c.into_primitive());
+        match (PairCellsBackward { pairs: pairs.clone() })
+            .prepare::<C>(nodes)
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                let state = (proj.clone(), rec.clone(), c.clone());
+                prep.finish(state, B::lstm_pair_cells(proj, rec, c, pairs))
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::lstm_pair_cells(proj, rec, c, pairs)),
+        }
+    }
 }
 
 /// σ on the i, f, o gates, tanh on g, along the last axis (`[…, 4·hidden]`).
@@ -316,5 +425,15 @@ pub fn lstm_state_update(act: Tensor<2>, c: Tensor<2>, with_c: bool) -> Tensor<2
         act.into_dispatch(),
         c.into_dispatch(),
         with_c,
+    ))
+}
+
+/// [`LstmActivations::lstm_pair_cells`]: h' of every (row, slot) pair `[rows, per_row·hidden]`.
+pub fn lstm_pair_cells(proj: Tensor<2>, rec: Tensor<2>, c: Tensor<2>, pairs: Pairs) -> Tensor<2> {
+    Tensor::from_dispatch(<Dispatch as LstmActivations>::lstm_pair_cells(
+        proj.into_dispatch(),
+        rec.into_dispatch(),
+        c.into_dispatch(),
+        pairs,
     ))
 }
