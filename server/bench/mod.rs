@@ -460,7 +460,10 @@ impl Bench<'_> {
                 ts.policy = Policy::Sample;
                 ts.comm = Comm::fused(fusion);
                 let batch = MissionMap::keyed_by_index(&sensed[..(320 / n).max(1)]);
-                train_step(&mut brain, &mut optim, &opts, &batch, &ts, &ad); // warm-up
+                // two warm-ups: the first training of a process also grows its heap
+                for _ in 0..2 {
+                    train_step(&mut brain, &mut optim, &opts, &batch, &ts, &ad);
+                }
                 let started = Instant::now();
                 for _ in 0..steps {
                     train_step(&mut brain, &mut optim, &opts, &batch, &ts, &ad);

@@ -24,7 +24,6 @@ use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::softmax;
 
-use super::kernels::activations::lstm_pair_cells;
 use super::kernels::dense::linear;
 use super::kernels::pairs::Pairs;
 use burn::tensor::IndexingUpdateOp;
@@ -154,10 +153,8 @@ impl StarLibrary {
             // heard by four: a quarter of the product, and of its backward)
             let (distinct, slot) = distinct_rows(&g.neighbours);
             let proj = linear(&proc.cell.input, m.clone().select(0, index(&distinct, &device))); // [distinct, 4·hidden]
-            let slot: Vec<i64> = slot.into_iter().map(|s| s as i64).collect();
-            let x_proj = proj.select(0, index(&slot, &device)).reshape([n, k, 4 * hidden]); // [rows_k, k, 4·hidden]
-            let h = proc.cell.step_shared_state_projected(x_proj, m_own, w_own); // [rows_k, k, hidden]
-            let mean: Tensor<2> = h.mean_dim(1).reshape([n, hidden]); // [rows_k, hidden]
+            let h = proc.cell.step_pairs(proj, m_own, w_own, Pairs::new(slot, vec![true; n * k], k)); // [rows_k, k·hidden]
+            let mean: Tensor<2> = h.reshape([n, k, hidden]).mean_dim(1).reshape([n, hidden]); // [rows_k, hidden]
             updates.push(linear(&proc.fuse, mean)); // [rows_k, hidden]
             updated_rows.extend(g.rows.iter().map(|r| r - part.start as i64));
         }
@@ -305,9 +302,8 @@ impl CompleteFusion {
         let proj = linear(&self.cell.input, m.clone().select(0, index(&distinct, &device))); // [distinct, 4·hidden]
         let own = m.narrow(0, part.start, rows); // [rows, hidden]
         let w = w.narrow(0, part.start, rows);
-        let rec = linear(&self.cell.recurrent, own.clone()); // [rows, 4·hidden]
         let pairs = Pairs::new(slot, heard.iter().map(|&j| j >= 0).collect(), per_row);
-        let h = lstm_pair_cells(proj, rec, w, pairs); // [rows, F·s·hidden]
+        let h = self.cell.step_pairs(proj, own.clone(), w, pairs); // [rows, F·s·hidden]
         let h = if folds == 1 {
             h
         } else {

@@ -5,8 +5,9 @@ use burn::module::Param;
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 
-use super::kernels::activations::{lstm_gate_activations, lstm_state_update};
+use super::kernels::activations::{lstm_gate_activations, lstm_pair_cells, lstm_state_update};
 use super::kernels::dense::linear;
+use super::kernels::pairs::Pairs;
 
 #[derive(Config, Debug)]
 pub struct LstmCellConfig {
@@ -62,17 +63,17 @@ impl LstmCell {
         gate_ops(gates, c)
     }
 
-    /// One step of `k` inputs that share one state (a star's neighbours), from the inputs'
-    /// projections `input(x)` (with its bias): the fusions project each distinct neighbour
-    /// once and gather, and the recurrent projection of the state is computed once per row
-    /// and broadcast over its `k` inputs.
+    /// One step of the pairs of [`Pairs`]: `P` inputs a row sharing the row's state (a
+    /// star's or Complete-⟨N⟩'s neighbours), from the projections `input(x)` (with its bias)
+    /// of the distinct inputs, which the fusions compute once each; the recurrent product of
+    /// a state is computed once and added to each of its pairs
+    /// ([`super::kernels::pairs`]).
     ///
     /// # Shapes
-    /// - x_proj: `[rows, k, 4·d_hidden]`, h and c: `[rows, d_hidden]`
-    /// - returns h': `[rows, k, d_hidden]`
-    pub fn step_shared_state_projected(&self, x_proj: Tensor<3>, h: Tensor<2>, c: Tensor<2>) -> Tensor<3> {
-        let gates = x_proj + linear(&self.recurrent, h).unsqueeze_dim::<3>(1); // [rows, k, 4·hidden]
-        shared_gate_ops(gates, c)
+    /// - proj: `[distinct, 4·d_hidden]`, h and c: `[rows, d_hidden]`
+    /// - returns h' of every pair, zero where nobody is heard: `[rows, P·d_hidden]`
+    pub fn step_pairs(&self, proj: Tensor<2>, h: Tensor<2>, c: Tensor<2>, pairs: Pairs) -> Tensor<2> {
+        lstm_pair_cells(proj, linear(&self.recurrent, h), c, pairs)
     }
 }
 
