@@ -85,9 +85,9 @@ pub fn pair_cells(proj: &[f32], rec: &[f32], c: &[f32], pairs: &Pairs, hidden: u
     h
 }
 
-/// The gradients of `proj`, `rec` and `c` from h''s (`grad`, `[pairs, hidden]`): one
-/// listener's pairs at a time, recomputed, then `∂rec[r] = Σ_p ∂gates` and
-/// `∂proj[slot] += ∂gates`.
+/// The gradients of `proj`, `rec` and `c` from h''s (`grad`, `[pairs, hidden]`): a block
+/// of listeners' pairs at a time (at least one listener, about a [`TILE`] of pairs),
+/// recomputed, then `∂rec[r] = Σ_p ∂gates` and `∂proj[slot] += ∂gates`.
 pub fn pair_cells_backward(
     proj: &[f32],
     rec: &[f32],
@@ -99,25 +99,30 @@ pub fn pair_cells_backward(
     let PairIndex { slot, heard, per_row } = &*pairs.0;
     let (p, four) = (*per_row, 4 * hidden);
     let rows = slot.len() / p;
+    let block = (TILE / p).max(1);
     let (mut d_proj, mut d_rec, mut dc) = (vec![0.0f32; proj.len()], vec![0.0f32; rows * four], vec![0.0f32; rows * hidden]);
-    let (mut act, mut d_act, mut g_h) = (vec![0.0f32; p * four], vec![0.0f32; p * four], vec![0.0f32; p * hidden]);
-    for r in 0..rows {
-        let pairs_r = r * p..(r + 1) * p;
-        activate_lstm_gates_of_sums(&mut act, proj, slot, rec, p, pairs_r.start, hidden);
-        for ((g, upstream), &on) in g_h
-            .chunks_exact_mut(hidden)
-            .zip(grad[pairs_r.start * hidden..].chunks_exact(hidden))
-            .zip(&heard[pairs_r.clone()])
-        {
+    let (mut act, mut d_act, mut g_h) = (
+        vec![0.0f32; block * p * four],
+        vec![0.0f32; block * p * four],
+        vec![0.0f32; block * p * hidden],
+    );
+    for first in (0..rows).step_by(block) {
+        let listeners = first..(first + block).min(rows);
+        let pairs_b = listeners.start * p..listeners.end * p;
+        let n = pairs_b.len();
+        let (act, d_act, g_h) = (&mut act[..n * four], &mut d_act[..n * four], &mut g_h[..n * hidden]);
+        activate_lstm_gates_of_sums(act, proj, slot, rec, p, pairs_b.start, hidden);
+        let upstream = grad[pairs_b.start * hidden..pairs_b.end * hidden].chunks_exact(hidden);
+        for ((g, upstream), &on) in g_h.chunks_exact_mut(hidden).zip(upstream).zip(&heard[pairs_b.clone()]) {
             let mask = if on { 1.0f32 } else { 0.0 };
             g.iter_mut().zip(upstream).for_each(|(g, u)| *g = u * mask);
         }
-        let state = r * hidden..(r + 1) * hidden;
-        lstm_state_rows_backward(&act, &c[state.clone()], p, hidden, &g_h, &[], &mut d_act, &mut dc[state]);
-        super::activations::gate_activations_backward(&mut d_act, &act, hidden);
-        let d_rec_r = &mut d_rec[r * four..][..four];
-        for (d_gates, &s) in d_act.chunks_exact(four).zip(&slot[pairs_r]) {
-            d_rec_r.iter_mut().zip(d_gates).for_each(|(a, d)| *a += d);
+        let states = listeners.start * hidden..listeners.end * hidden;
+        lstm_state_rows_backward(act, &c[states.clone()], p, hidden, g_h, &[], d_act, &mut dc[states]);
+        super::activations::gate_activations_backward(d_act, act, hidden);
+        for (j, (d_gates, &s)) in d_act.chunks_exact(four).zip(&slot[pairs_b.clone()]).enumerate() {
+            let r = pairs_b.start / p + j / p;
+            d_rec[r * four..][..four].iter_mut().zip(d_gates).for_each(|(a, d)| *a += d);
             d_proj[s * four..][..four].iter_mut().zip(d_gates).for_each(|(a, d)| *a += d);
         }
     }
