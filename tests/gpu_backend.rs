@@ -12,7 +12,7 @@ use burn::prelude::*;
 use common::rollouts::{host, mnist_test_maps, small_options, star_rollout, tiny_brain};
 use mapswarm::brain::*;
 use mapswarm::mission::{Comm, MissionMap, MissionSettings};
-use mapswarm::train::{Quiet, TrainOptions, TrainingConfig, TrainingDevice, TrainingSettings, batch_gradients, train_team};
+use mapswarm::train::{BatchGradients, Quiet, TrainOptions, TrainingConfig, TrainingDevice, TrainingSettings, batch_gradients, train_team};
 
 fn wgpu() -> Device {
     TrainingDevice::Wgpu.device().expect("a wgpu build")
@@ -41,6 +41,26 @@ fn options(out: &std::path::Path, device: TrainingDevice) -> TrainOptions {
     }
 }
 
+type Weight = burn::module::Param<Tensor<2>>;
+
+/// The two batches' losses, and each named weight's gradients, agree up to rounding.
+fn same_up_to_rounding(a: &BatchGradients, b: &BatchGradients, params: &[(&str, &Weight, &Weight)]) {
+    assert!(
+        (a.loss - b.loss).abs() < 1e-4 * a.loss.abs().max(1.0),
+        "loss {} on flex, {} on wgpu",
+        a.loss,
+        b.loss
+    );
+    for (name, cpu, gpu) in params {
+        let x = host(a.grads.get::<2>(cpu.id).expect("a gradient on flex"));
+        let y = host(b.grads.get::<2>(gpu.id).expect("a gradient on wgpu"));
+        let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert!(scale > 0.0, "{name}: a gradient flows");
+        let worst = x.iter().zip(&y).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+        assert!(worst <= 1e-3 * scale, "{name}: flex and wgpu differ by {worst} (scale {scale})");
+    }
+}
+
 /// One batch's loss and gradients on wgpu equal flex's up to rounding: burn's `sigmoid` and
 /// `tanh` there (the vectorized kernels are flex's), and the GPU's own summation orders.
 #[test]
@@ -55,13 +75,9 @@ fn a_batch_gradient_on_wgpu_equals_the_cpus_up_to_rounding() {
     let maps = MissionMap::keyed_by_index(&samples);
     let s = star_rollout(4);
     let opts = options(&std::env::temp_dir(), TrainingDevice::Flex);
-    let a = batch_gradients(&on_cpu, &opts, &maps, &s, &flex);
-    let b = batch_gradients(&on_gpu, &opts, &maps, &s, &gpu);
-    assert!(
-        (a.loss - b.loss).abs() < 1e-4 * a.loss.abs().max(1.0),
-        "loss {} on flex, {} on wgpu",
-        a.loss,
-        b.loss
+    let (a, b) = (
+        batch_gradients(&on_cpu, &opts, &maps, &s, &flex),
+        batch_gradients(&on_gpu, &opts, &maps, &s, &gpu),
     );
     let params = [
         ("F", &on_cpu.memory.input.weight, &on_gpu.memory.input.weight),
@@ -72,14 +88,7 @@ fn a_batch_gradient_on_wgpu_equals_the_cpus_up_to_rounding() {
         ),
         ("G2", &on_cpu.g2.fc1.weight, &on_gpu.g2.fc1.weight),
     ];
-    for (name, cpu, gpu) in params {
-        let x = host(a.grads.get::<2>(cpu.id).expect("a gradient on flex"));
-        let y = host(b.grads.get::<2>(gpu.id).expect("a gradient on wgpu"));
-        let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
-        assert!(scale > 0.0, "{name}: a gradient flows");
-        let worst = x.iter().zip(&y).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-        assert!(worst <= 1e-3 * scale, "{name}: flex and wgpu differ by {worst} (scale {scale})");
-    }
+    same_up_to_rounding(&a, &b, &params);
 }
 
 /// Complete-⟨N⟩'s pair op on wgpu (burn's ops: the trait's default bodies, forward and
@@ -102,13 +111,9 @@ fn a_complete_batch_gradient_on_wgpu_equals_the_cpus_up_to_rounding() {
         ..star_rollout(4)
     };
     let opts = options(&std::env::temp_dir(), TrainingDevice::Flex);
-    let a = batch_gradients(&on_cpu, &opts, &maps, &s, &flex);
-    let b = batch_gradients(&on_gpu, &opts, &maps, &s, &gpu);
-    assert!(
-        (a.loss - b.loss).abs() < 1e-4 * a.loss.abs().max(1.0),
-        "loss {} on flex, {} on wgpu",
-        a.loss,
-        b.loss
+    let (a, b) = (
+        batch_gradients(&on_cpu, &opts, &maps, &s, &flex),
+        batch_gradients(&on_gpu, &opts, &maps, &s, &gpu),
     );
     let (cpu, gpu) = (on_cpu.complete.as_ref().unwrap(), on_gpu.complete.as_ref().unwrap());
     let params = [
@@ -117,14 +122,7 @@ fn a_complete_batch_gradient_on_wgpu_equals_the_cpus_up_to_rounding() {
         ("H recurrent", &cpu.cell.recurrent.weight, &gpu.cell.recurrent.weight),
         ("F", &on_cpu.memory.input.weight, &on_gpu.memory.input.weight),
     ];
-    for (name, cpu, gpu) in params {
-        let x = host(a.grads.get::<2>(cpu.id).expect("a gradient on flex"));
-        let y = host(b.grads.get::<2>(gpu.id).expect("a gradient on wgpu"));
-        let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
-        assert!(scale > 0.0, "{name}: a gradient flows");
-        let worst = x.iter().zip(&y).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-        assert!(worst <= 1e-3 * scale, "{name}: flex and wgpu differ by {worst} (scale {scale})");
-    }
+    same_up_to_rounding(&a, &b, &params);
 }
 
 /// `train --device wgpu` end to end: its loss falls epoch after epoch on the same maps, it
