@@ -386,3 +386,31 @@ fn state_backward_body(act: &[f32], c: &[f32], k: usize, hidden: usize, g_h: &[f
         }
     }
 }
+
+/// The gradient of the gate pre-activations, in place of the activated gates' gradient
+/// `g`, from the activated gates `act` (both `[rows, 4·hidden]`).
+pub fn gate_activations_backward(g: &mut [f32], act: &[f32], hidden: usize) {
+    for (grow, arow) in g.chunks_exact_mut(4 * hidden).zip(act.chunks_exact(4 * hidden)) {
+        let (g_if, g_rest) = grow.split_at_mut(2 * hidden);
+        let (g_g, g_o) = g_rest.split_at_mut(hidden);
+        let (a_if, a_rest) = arow.split_at(2 * hidden);
+        let (a_g, a_o) = a_rest.split_at(hidden);
+        sigmoid_backward(g_if, a_if);
+        tanh_backward(g_g, a_g);
+        sigmoid_backward(g_o, a_o);
+    }
+}
+
+/// `g ← g·s·(1−s)`: burn-flex's `sigmoid_backward`, same order.
+fn sigmoid_backward(g: &mut [f32], s: &[f32]) {
+    for (g, s) in g.iter_mut().zip(s) {
+        *g = *g * s * (1.0 - s);
+    }
+}
+
+/// `g ← g·(−t²+1)`: burn's tanh backward on flex (`powi(2)` is `t·t` there), same order.
+fn tanh_backward(g: &mut [f32], t: &[f32]) {
+    for (g, t) in g.iter_mut().zip(t) {
+        *g *= -(t * t) + 1.0;
+    }
+}

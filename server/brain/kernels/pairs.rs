@@ -1,5 +1,6 @@
-//! Complete-⟨N⟩'s cell `H` over every (listener, heard neighbour) pair as one op each way
-//! ([`super::activations::LstmActivations::lstm_pair_cells`]). At 80 robots a step has
+//! An LSTM cell over every (listener, heard neighbour) pair as one op each way
+//! ([`super::activations::LstmActivations::lstm_pair_cells`]): Complete-⟨N⟩'s `H` and the
+//! star library's processors. At 80 robots a step has
 //! 80 · 79 pairs: as tensor ops they were a gathered `[pairs, 4·hidden]` projection, its
 //! sum with the broadcast recurrent product, the activations, the state update and the
 //! mask, each a fresh pairs-sized buffer kept for the backward (most of a training step's
@@ -15,7 +16,7 @@
 
 use std::sync::Arc;
 
-use super::fastmath::{activate_lstm_gates_of_sums, lstm_state_rows, lstm_state_rows_backward};
+use super::fastmath::{activate_lstm_gates_of_sums, gate_activations_backward, lstm_state_rows, lstm_state_rows_backward};
 
 /// Which projected row each pair reads and whether anyone fills it, `per_row` pairs a row.
 #[derive(Clone, Debug)]
@@ -119,7 +120,7 @@ pub fn pair_cells_backward(
         }
         let states = listeners.start * hidden..listeners.end * hidden;
         lstm_state_rows_backward(act, &c[states.clone()], p, hidden, g_h, &[], d_act, &mut dc[states]);
-        super::activations::gate_activations_backward(d_act, act, hidden);
+        gate_activations_backward(d_act, act, hidden);
         for (j, (d_gates, &s)) in d_act.chunks_exact(four).zip(&slot[pairs_b.clone()]).enumerate() {
             let r = pairs_b.start / p + j / p;
             d_rec[r * four..][..four].iter_mut().zip(d_gates).for_each(|(a, d)| *a += d);
