@@ -283,6 +283,45 @@ fn resume_continues_from_the_checkpoint() {
     assert_eq!(csv.lines().count(), 3, "one header and two epochs, the first not repeated:\n{csv}");
 }
 
+/// Validation accuracy of each epoch in a run folder's training.csv.
+fn validation_curve(dir: &std::path::Path) -> Vec<f64> {
+    let csv = std::fs::read_to_string(dir.join("training.csv")).unwrap();
+    csv.lines().skip(1).map(|l| l.split(',').nth(4).unwrap().parse().unwrap()).collect()
+}
+
+#[test]
+fn keep_best_leaves_the_best_epoch_in_the_folder_and_the_last_in_the_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |epochs: usize, lr: f64, resume: bool| {
+        let mut opts = small_options(dir.path(), epochs, resume);
+        opts.settings.training = opts.settings.training.clone().with_keep(KeptEpoch::Best).with_lr(lr);
+        train_team(&opts, &mut Quiet).unwrap()
+    };
+    // Epochs 1–2 are phase 1, scored with communication off: epoch 3 is kept whatever they scored.
+    let good = run(3, 3e-3, false);
+    assert_eq!(good.training.kept_epoch, Some(3));
+    let weights = std::fs::read(dir.path().join("model.bpk")).unwrap();
+    // A rate that wrecks the weights makes a worse epoch 4, which must not replace epoch 3.
+    let card = run(4, 0.5, true);
+    let curve = validation_curve(dir.path());
+    assert!(curve[3] < curve[2] || curve[3].is_nan(), "epoch 4 should have got worse: {curve:?}");
+    assert_eq!(card.training.epochs_done, 4);
+    assert_eq!(card.training.kept_epoch, Some(3), "{curve:?}");
+    assert_eq!(card.training.validation_accuracy, good.training.validation_accuracy);
+    assert_eq!(
+        read_card(dir.path()).unwrap().training.kept_epoch,
+        Some(3),
+        "config.json says which epoch it holds"
+    );
+    assert!(
+        std::fs::read(dir.path().join("model.bpk")).unwrap() == weights,
+        "model.bpk was replaced by a worse epoch"
+    );
+    let checkpoint = read_card(&dir.path().join("checkpoint")).unwrap().training;
+    assert_eq!(checkpoint.epochs_done, 4, "the checkpoint resumes from the last epoch");
+    assert!((checkpoint.validation_accuracy.unwrap() - curve[3]).abs() < 1e-3);
+}
+
 /// Gate pre-activations over the range the gates meet (and past it), with exact zeros.
 fn gate_inputs(len: usize, seed: u64) -> Vec<f32> {
     use rand::{Rng, SeedableRng};

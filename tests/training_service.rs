@@ -46,7 +46,7 @@ fn an_uploaded_dataset_trains_a_model_that_is_served_flown_and_evaluated() {
     assert_eq!(code, 200, "{preview}");
 
     let request = json!({"dataset": "patterns", "name": "patterns-star", "robots": 2, "delta": 1, "horizon": 4,
-        "epochs": 6, "phase1": 3, "batch": 16, "lr": 0.01, "seed": 3, "validation": 30});
+        "epochs": 6, "phase1": 3, "batch": 16, "lr": 0.01, "seed": 3, "validation": 30, "keep": "best"});
     let (code, accepted) = post_json(&s, "/api/trainings", &request);
     assert_eq!(code, 202, "{accepted}");
     let id = accepted["id"].as_str().unwrap().to_string();
@@ -55,12 +55,18 @@ fn an_uploaded_dataset_trains_a_model_that_is_served_flown_and_evaluated() {
     let val = done["result"]["validation_accuracy"].as_f64().unwrap();
     assert!(val > 60.0, "validation {val:.1}% is not clearly above the 33% of chance");
 
-    let epochs: Vec<u64> = progress_events(&s, &id)
-        .iter()
-        .filter(|e| e["kind"] == "epoch")
-        .map(|e| e["epoch"].as_u64().unwrap())
-        .collect();
+    let epoch_lines: Vec<serde_json::Value> = progress_events(&s, &id).into_iter().filter(|e| e["kind"] == "epoch").collect();
+    let epochs: Vec<u64> = epoch_lines.iter().map(|e| e["epoch"].as_u64().unwrap()).collect();
     assert_eq!(epochs, (1..=6).collect::<Vec<u64>>(), "one progress line per epoch");
+    // `keep: best`: the model holds the phase-2 epoch of the best validation, the first of a tie.
+    let phase2 = &epoch_lines[3..];
+    let best = phase2
+        .iter()
+        .map(|e| e["validation_accuracy"].as_f64().unwrap())
+        .fold(f64::MIN, f64::max);
+    let first_best = phase2.iter().find(|e| e["validation_accuracy"].as_f64() == Some(best)).unwrap();
+    assert_eq!(done["result"]["kept_epoch"], first_best["epoch"], "{done}");
+    assert_eq!(val, best, "the result reports the kept epoch's validation");
 
     let models = get_json(&s, "/api/models");
     let model = models

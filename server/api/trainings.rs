@@ -22,7 +22,7 @@ use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::feed::job_events;
 use super::state::AppState;
-use crate::brain::FusionKind;
+use crate::brain::{FusionKind, KeptEpoch};
 use crate::jobs::{JobKind, JobStatus, TrainingSpec};
 use crate::store::JobRow;
 use crate::train::{TrainingConfig, TrainingSettings};
@@ -52,6 +52,25 @@ impl From<FusionChoice> for FusionKind {
             FusionChoice::Complete => FusionKind::Complete,
             FusionChoice::GnnMean => FusionKind::GnnMean,
             FusionChoice::Attention => FusionKind::Attention,
+        }
+    }
+}
+
+/// Which epoch the trained model holds (`mapswarm train --keep`).
+#[derive(Deserialize, Serialize, ToSchema, Clone, Copy)]
+#[serde(rename_all = "kebab-case")]
+pub enum KeepChoice {
+    /// The last epoch run.
+    Last,
+    /// The epoch with the best accuracy on the validation maps.
+    Best,
+}
+
+impl From<KeepChoice> for KeptEpoch {
+    fn from(choice: KeepChoice) -> Self {
+        match choice {
+            KeepChoice::Last => KeptEpoch::Last,
+            KeepChoice::Best => KeptEpoch::Best,
         }
     }
 }
@@ -101,6 +120,8 @@ pub struct TrainingRequest {
     /// Maps held out at the end of the training split (default a tenth, at most 5000).
     #[schema(minimum = 1, maximum = 100000)]
     pub validation: Option<usize>,
+    /// Which epoch the model holds (default `last`).
+    pub keep: Option<KeepChoice>,
 }
 
 /// `lr`-like: in (0, 1].
@@ -156,7 +177,8 @@ pub fn validate_training(s: &AppState, r: &TrainingRequest, id: &str) -> ApiResu
         .with_lr_final(r.lr_final.map(|x| rate("lr_final", Some(x), x)).transpose()?)
         .with_seed(seed)
         .with_team_sizes(team_sizes.clone())
-        .with_augment_shift(if central { 2 } else { 0 });
+        .with_augment_shift(if central { 2 } else { 0 })
+        .with_keep(r.keep.map_or(KeptEpoch::Last, KeptEpoch::from));
     let widest = team_sizes.iter().copied().max().unwrap_or(robots).max(robots) as u64;
     let robot_steps = if central {
         (epochs * maps) as u64

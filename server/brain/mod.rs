@@ -32,9 +32,10 @@ pub use host::{HostBrain, HostLinear, Scratch};
 pub use lstm::{LstmCell, LstmCellConfig, gate_ops, shared_gate_ops};
 pub use mind::{Heard, Hearing, Listen, Mind, Thoughts, TrainTensors};
 pub use model_dir::{
-    LoadedModel, ModelCard, ModelError, ModelKind, Net, TeamSettings, TrainingRecord, load_model, read_card, save_card, save_model,
+    CONFIG_FILE, LoadedModel, ModelCard, ModelError, ModelKind, Net, TeamSettings, TrainingRecord, WEIGHTS_FILE, load_model, read_card,
+    save_card, save_model,
 };
-pub use training_config::{AdvantageScaling, TrainingConfig};
+pub use training_config::{AdvantageScaling, KeptEpoch, TrainingConfig};
 
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;

@@ -65,8 +65,12 @@ pub struct TrainingRecord {
     pub train_maps: usize,
     pub validation_maps: usize,
     pub wall_seconds: f64,
-    /// Accuracy (%) on the held-out validation maps of the training split after the last epoch.
+    /// Accuracy (%) on the held-out validation maps of the training split after the kept epoch.
     pub validation_accuracy: Option<f64>,
+    /// The epoch whose weights `model.bpk` holds (see [`super::KeptEpoch`]); absent in models
+    /// trained before it was recorded, which hold their last.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kept_epoch: Option<usize>,
     /// How often each star degree 0..=δ occurred in phase-2 training steps.
     pub degree_histogram: Vec<u64>,
     /// Parts each batch's gradient was computed in (`train --shards`); absent = 1, as every
@@ -83,7 +87,7 @@ pub struct TrainingRecord {
     /// their mean); empty: the card's `robots`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub validation_team_sizes: Vec<usize>,
-    /// The last epoch's validation accuracy (%) per team size, `(robots, accuracy)`.
+    /// The kept epoch's validation accuracy (%) per team size, `(robots, accuracy)`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub validation_by_robots: Vec<(usize, f64)>,
 }
@@ -143,7 +147,7 @@ pub fn read_card(dir: &Path) -> Result<ModelCard, ModelError> {
     let path = dir.join(CONFIG_FILE);
     let text = std::fs::read_to_string(&path).map_err(|e| invalid(&path, e))?;
     let mut value: serde_json::Value = serde_json::from_str(&text).map_err(|e| invalid(&path, format!("not JSON: {e}")))?;
-    fill_central_defaults(&mut value);
+    fill_defaults(&mut value);
     let card: ModelCard = serde_json::from_value(value).map_err(|e| invalid(&path, format!("not a model config: {e}")))?;
     match card.kind {
         ModelKind::Team if card.brain.is_none() => return Err(invalid(&path, "a team model needs a \"brain\" section")),
@@ -153,13 +157,17 @@ pub fn read_card(dir: &Path) -> Result<ModelCard, ModelError> {
     Ok(card)
 }
 
-/// A central model saved before its hidden width and dropout were settings was trained
-/// with the values that are their defaults now (128, none): its card says so on reading.
-/// (A burn `Config` read as a nested serde field takes no defaults of its own.)
-fn fill_central_defaults(card: &mut serde_json::Value) {
+/// A card saved before a setting existed was made with the value that is its default now:
+/// a central model's hidden width and dropout (128, none), a training's kept epoch (the
+/// last). Its card says so on reading. (A burn `Config` read as a nested serde field takes
+/// no defaults of its own.)
+fn fill_defaults(card: &mut serde_json::Value) {
     if let Some(central) = card.get_mut("central").and_then(|c| c.as_object_mut()) {
         central.entry("hidden").or_insert(serde_json::json!(128));
         central.entry("dropout").or_insert(serde_json::json!(0.0));
+    }
+    if let Some(settings) = card.pointer_mut("/training/settings").and_then(|t| t.as_object_mut()) {
+        settings.entry("keep").or_insert(serde_json::json!("Last"));
     }
 }
 

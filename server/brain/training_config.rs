@@ -18,6 +18,17 @@ pub enum AdvantageScaling {
     None,
 }
 
+/// Which epoch's weights a training leaves in its model folder. Its checkpoint always holds
+/// the last epoch, so a run resumes from where it stopped whichever is kept.
+#[derive(Config, Debug, PartialEq, Eq, Copy, clap::ValueEnum)]
+pub enum KeptEpoch {
+    /// The last epoch run.
+    Last,
+    /// The epoch with the best validation accuracy. Phase 1 scores its validation with
+    /// communication off, not as the team flies, so any phase-2 epoch comes before it.
+    Best,
+}
+
 #[derive(Config, Debug)]
 pub struct TrainingConfig {
     /// Adam; its gradient clipping is the clip of every step.
@@ -69,6 +80,10 @@ pub struct TrainingConfig {
     /// (seeded per map and epoch, zero fill); 0 turns augmentation off.
     #[config(default = 0)]
     pub augment_shift: usize,
+    /// Which epoch the model folder holds when the run ends (absent in the cards of models
+    /// trained before it was a setting, all of which kept their last).
+    #[config(default = "KeptEpoch::Last")]
+    pub keep: KeptEpoch,
 }
 
 impl TrainingConfig {

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use mapswarm::brain::FusionKind;
+use mapswarm::brain::{FusionKind, KeptEpoch};
 use mapswarm::train::{EpochStats, TrainOptions, TrainProgress, TrainingConfig, TrainingDevice, TrainingSettings, train};
 use mapswarm::world::DatasetSpec;
 
@@ -65,6 +65,10 @@ pub struct TrainArgs {
     /// Maps held out at the end of the training split for validation.
     #[arg(long, default_value_t = 5000)]
     pub validation: usize,
+    /// Which epoch's weights the model folder holds at the end: the last, or the best on the
+    /// validation maps (the checkpoint always holds the last, for --resume).
+    #[arg(long, value_enum, default_value_t = KeptEpoch::Last)]
+    pub keep: KeptEpoch,
     #[arg(long)]
     pub resume: bool,
     /// Stop after this epoch, keeping the schedule of --epochs (a later --resume goes on).
@@ -155,9 +159,10 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     };
     let card = train(&opts, &mut BarProgress { bar: None })?;
     eprintln!(
-        "trained {} in {:.0} s, validation accuracy {:.2}%",
+        "trained {} in {:.0} s; it holds epoch {}, validation accuracy {:.2}%",
         opts.out.display(),
         card.training.wall_seconds,
+        card.training.kept_epoch.unwrap_or(card.training.epochs_done),
         card.training.validation_accuracy.unwrap_or(0.0)
     );
     if !card.training.degree_histogram.is_empty() {
@@ -187,7 +192,8 @@ fn settings(a: &TrainArgs) -> TrainingSettings {
         .with_seed(a.seed)
         .with_team_sizes(a.team_sizes.clone().map(|t| t.0).unwrap_or_default())
         .with_augment_shift(a.augment_shift)
-        .with_epoch_maps(a.epoch_maps);
+        .with_epoch_maps(a.epoch_maps)
+        .with_keep(a.keep);
     s.validation_team_sizes = a.validation_robots.clone().map(|t| t.0).unwrap_or_default();
     s.limit = a.limit;
     s.validation = a.validation;

@@ -185,6 +185,7 @@ pub fn install_model(state: &EngineInner, id: &str, spec: &TrainingSpec, mut car
         "validation_accuracy": card.training.validation_accuracy,
         "validation_by_robots": card.training.validation_by_robots,
         "epochs": card.training.epochs_done,
+        "kept_epoch": card.training.kept_epoch,
         "seed": card.training.seed,
         "curve": csv.lines().skip(1).collect::<Vec<_>>(),
     });
@@ -206,6 +207,7 @@ pub fn install_model(state: &EngineInner, id: &str, spec: &TrainingSpec, mut car
         "model": spec.name,
         "validation_accuracy": card.training.validation_accuracy,
         "epochs": card.training.epochs_done,
+        "kept_epoch": card.training.kept_epoch,
         "wall_seconds": card.training.wall_seconds,
         "model_url": "/api/models",
     }))

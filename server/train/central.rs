@@ -11,10 +11,10 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::{EpochStats, TrainOptions, TrainProgress, TrainingStopped, append_csv, start_csv};
+use super::{EpochStats, Scored, TrainOptions, TrainProgress, TrainingStopped, append_csv, start_csv};
 use crate::brain::{
     CentralCnn, CentralCnnConfig, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, argmax, central_input, central_pixels,
-    central_predict, central_scale, save_model,
+    central_predict, central_scale,
 };
 use crate::world::{MapImage, SensedMap, Split, ViewSpec, load_maps_with, open_dataset};
 
@@ -141,6 +141,7 @@ pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> a
         ..Default::default()
     };
     let mut card = central_card(opts, &cfg, ds.class_names().to_vec(), [mw, mh], record);
+    let mut kept = None;
     for epoch in 0..t.epochs {
         let started = Instant::now();
         let (loss, train_accuracy) = central_epoch(&mut cnn, &mut optim, opts, &cfg, &train, epoch, &ad, progress)?;
@@ -160,9 +161,14 @@ pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> a
         r.epochs_done = epoch + 1;
         r.wall_seconds += stats.seconds;
         r.validation_accuracy = Some(accuracy);
-        save_model(&opts.out, &card, &Net::Central(cnn.clone()))?;
+        super::kept::keep_epoch(&opts.out, &card, Scored::of(&stats), &mut kept, t.keep, || {
+            Net::Central(cnn.clone())
+        })?;
     }
-    Ok(card)
+    Ok(match kept {
+        Some(k) => super::kept::kept_card(&card, &k),
+        None => card,
+    })
 }
 
 /// One epoch over the shuffled training maps; returns (loss, train accuracy %).

@@ -10,9 +10,15 @@
 //! Rollouts are the one mission loop ([`crate::mission::run_batch`]) in training mode.
 //! The last `validation` maps of the training split are held out and scored after every
 //! epoch; the test split is never touched here.
+//!
+//! A run's folder (`--out`) is a model folder — `model.bpk` and `config.json` of the kept
+//! epoch (the last or the best, [`crate::brain::KeptEpoch`]), `training.csv` of every epoch —
+//! with `checkpoint/` beside them: the last epoch's weights, Adam's state and card, which
+//! `--resume` goes on from.
 
 mod central;
 mod gradients;
+mod kept;
 mod settings;
 mod time_to_target;
 
@@ -20,6 +26,7 @@ pub use crate::brain::TrainingDevice;
 pub use crate::brain::{AdvantageScaling, TrainingConfig};
 pub use central::{CENTRAL_DROPOUT, CENTRAL_HIDDEN, train_central};
 pub use gradients::{BatchGradients, batch_gradients, train_step};
+pub use kept::Scored;
 pub use settings::TrainingSettings;
 pub use time_to_target::{TimeToTargetReport, TimeToTargetRow, time_to_target};
 
@@ -35,7 +42,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::brain::{Brain, BrainConfig, HostBrain, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_model};
+use crate::brain::{Brain, BrainConfig, CONFIG_FILE, HostBrain, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_card};
 use crate::mission::{Comm, MissionMap, MissionSettings, Policy};
 use crate::world::{DatasetSpec, MapImage, SensedMap, Split, ViewSpec, load_maps_with, open_dataset};
 
@@ -212,11 +219,13 @@ fn load_run_maps(opts: &TrainOptions, view: ViewSpec) -> anyhow::Result<RunMaps>
     })
 }
 
-/// A team run's state between epochs: what a checkpoint holds.
+/// A team run's state between epochs: what a checkpoint holds (`card` is the last epoch's),
+/// and the epoch the model folder keeps.
 struct TeamRun {
     brain: Brain,
     optim: ModuleOptimizer,
     card: ModelCard,
+    kept: Option<Scored>,
 }
 
 impl TeamRun {
@@ -252,10 +261,13 @@ impl TeamRun {
                 },
                 training: training_record(opts, maps),
             },
+            kept: None,
         };
         let ckpt = opts.out.join("checkpoint");
         if opts.resume && ckpt.join("model.bpk").is_file() {
-            let done = crate::brain::read_card(&opts.out)?.training;
+            // A checkpoint written before it kept its own card has it in the model folder.
+            let card_dir = if ckpt.join(CONFIG_FILE).is_file() { &ckpt } else { &opts.out };
+            let done = crate::brain::read_card(card_dir)?.training;
             run.brain = run.brain.load_file(ckpt.join("model.bpk"));
             // A model committed without its optimizer state still resumes: Adam's moments
             // start again from zero, and the log says so.
@@ -269,6 +281,8 @@ impl TeamRun {
             r.wall_seconds = done.wall_seconds;
             r.degree_histogram = done.degree_histogram;
             r.validation_accuracy = done.validation_accuracy;
+            r.validation_by_robots = done.validation_by_robots;
+            run.kept = Scored::kept_in(&opts.out);
             eprintln!("resuming after epoch {}", r.epochs_done);
         } else {
             start_csv(&opts.out)?;
@@ -276,9 +290,9 @@ impl TeamRun {
         Ok(run)
     }
 
-    /// Writes the model and the checkpoint (weights and optimizer) after an epoch.
-    fn save(&self, opts: &TrainOptions) -> anyhow::Result<()> {
-        save_model(&opts.out, &self.card, &Net::Team(self.brain.clone()))?;
+    /// After an epoch: the checkpoint (weights, optimizer, card) of this epoch, then the
+    /// model folder, which takes this epoch's weights if it replaces the kept one.
+    fn save(&mut self, opts: &TrainOptions, scored: Scored) -> anyhow::Result<()> {
         let ckpt = opts.out.join("checkpoint");
         std::fs::create_dir_all(&ckpt)?;
         self.brain
@@ -288,7 +302,20 @@ impl TeamRun {
         self.optim
             .save(ckpt.join("optim.bpk"))
             .map_err(|e| anyhow::anyhow!("saving optimizer: {e}"))?;
+        save_card(&ckpt, &self.card)?;
+        let keep = opts.settings.training.keep;
+        kept::keep_epoch(&opts.out, &self.card, scored, &mut self.kept, keep, || {
+            Net::Team(self.brain.clone())
+        })?;
         Ok(())
+    }
+
+    /// The model folder's card.
+    fn kept_card(&self) -> ModelCard {
+        match &self.kept {
+            Some(k) => kept::kept_card(&self.card, k),
+            None => self.card.clone(),
+        }
     }
 }
 
@@ -329,7 +356,7 @@ fn base_settings(opts: &TrainOptions, view: ViewSpec) -> MissionSettings {
     }
 }
 
-/// Trains a team model into `opts.out`. Returns the final card.
+/// Trains a team model into `opts.out`. Returns the model folder's card.
 pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyhow::Result<ModelCard> {
     check_options(opts)?;
     let view = ViewSpec {
@@ -365,14 +392,14 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
         r.wall_seconds += stats.seconds;
         r.validation_accuracy = Some(stats.validation_accuracy);
         r.validation_by_robots = stats.validation_by_robots.clone();
-        run.save(opts)?;
+        run.save(opts, Scored::of(&stats))?;
         progress.checkpointed(epoch + 1);
         if let Some(reason) = early_stop(opts, &run.card.training) {
             eprintln!("stopping after epoch {}: {reason}", epoch + 1);
             break;
         }
     }
-    Ok(run.card)
+    Ok(run.kept_card())
 }
 
 /// Why a run stops before its last epoch: `--stop-at-validation` reached, or

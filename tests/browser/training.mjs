@@ -57,6 +57,7 @@ if (!/out of range/.test(await note.textContent())) fail(`field error says '${aw
 await page.fill('#train-form [name=robots]', '2');
 await page.fill('#train-form [name=epochs]', '5');
 await page.fill('#train-form [name=phase1]', '2');
+await page.selectOption('#train-form [name=keep]', 'best');
 await page.click('#start-training');
 await page.waitForFunction(() => /^done/.test(document.querySelector('#training-status').textContent));
 await page.waitForFunction(() => Number(document.querySelector('#training-accuracy').dataset.pointsDrawn) >= 10);
@@ -67,6 +68,9 @@ await page.waitForFunction(() => /validation accuracy/.test(document.querySelect
 const summary = await page.textContent('#training-summary');
 const m = /validation accuracy ([0-9.]+)%/.exec(summary);
 if (!m || Number(m[1]) <= 40) fail(`training summary says '${summary}'`);
+// keep: best holds a phase-2 epoch (3 to 5 of 5), and the summary says which
+const kept = /\(epoch ([0-9]+) of 5\)/.exec(summary);
+if (!kept || Number(kept[1]) < 3) fail(`training summary does not name a phase-2 kept epoch: '${summary}'`);
 await page.screenshot({ path: join(outDir, 'training.png'), fullPage: true });
 
 // The new model flies a mission from here.

@@ -70,7 +70,7 @@ $('#train-form').addEventListener('submit', async ev => {
   const body = { dataset: f.dataset.value, name: f.name.value.trim() || undefined, central: f.central.checked,
                  fusion: f.fusion.value, robots: num(f.robots.value), delta: num(f.delta.value), horizon: num(f.horizon.value),
                  obs: num(f.obs.value), epochs: num(f.epochs.value), phase1: num(f.phase1.value), batch: num(f.batch.value),
-                 lr: num(f.lr.value), seed: num(f.seed.value) };
+                 lr: num(f.lr.value), seed: num(f.seed.value), keep: f.keep.value };
   for (const k of Object.keys(body)) if (body[k] === undefined || Number.isNaN(body[k])) delete body[k];
   try {
     const res = await api('/api/trainings', { method: 'POST', headers: { 'content-type': 'application/json' }, body: JSON.stringify(body) });
@@ -138,7 +138,7 @@ async function showTrainingEnd(end, t) {
   $('#training-status').textContent = end.status;
   const done = end.status === 'done' && end.result;
   $('#training-summary').textContent = done
-    ? `Model ${end.result.model}: validation accuracy ${end.result.validation_accuracy.toFixed(2)}% after ${end.result.epochs} epochs, ${end.result.wall_seconds.toFixed(1)} s.`
+    ? `Model ${end.result.model}: validation accuracy ${end.result.validation_accuracy.toFixed(2)}% (epoch ${end.result.kept_epoch ?? end.result.epochs} of ${end.result.epochs}), ${end.result.wall_seconds.toFixed(1)} s.`
     : `Ended ${end.status}${end.error ? ': ' + end.error : ''}.`;
   $('#training-actions').hidden = !done;
   $('#training-mission').hidden = !done || t.spec.central;
