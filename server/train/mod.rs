@@ -26,7 +26,6 @@ pub use crate::brain::TrainingDevice;
 pub use crate::brain::{AdvantageScaling, TrainingConfig};
 pub use central::{CENTRAL_DROPOUT, CENTRAL_HIDDEN, train_central};
 pub use gradients::{BatchGradients, batch_gradients, train_step};
-pub use kept::Scored;
 pub use settings::TrainingSettings;
 pub use time_to_target::{TimeToTargetReport, TimeToTargetRow, time_to_target};
 
@@ -45,6 +44,7 @@ use serde::Serialize;
 use crate::brain::{Brain, BrainConfig, CONFIG_FILE, HostBrain, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_card};
 use crate::mission::{Comm, MissionMap, MissionSettings, Policy};
 use crate::world::{DatasetSpec, MapImage, SensedMap, Split, ViewSpec, load_maps_with, open_dataset};
+use kept::Scored;
 
 /// One run of a training: what it trains ([`TrainingSettings`]), on which maps, where it
 /// writes, and how this run is carried out.
