@@ -75,12 +75,12 @@ pub fn keep_epoch(
     keep: KeptEpoch,
     net: impl FnOnce() -> Net,
 ) -> Result<(), ModelError> {
-    if scored.replaces(kept.as_ref(), keep) {
+    let replaces = scored.replaces(kept.as_ref(), keep);
+    if replaces {
         *kept = Some(scored);
     }
-    let kept = kept.as_ref().expect("set above when none was kept");
-    let card = kept_card(run, kept);
-    if kept.epoch == run.training.epochs_done {
+    let card = kept_card(run, kept.as_ref().expect("set above when none was kept"));
+    if replaces {
         save_model(out, &card, &net())
     } else {
         save_card(out, &card)
