@@ -165,10 +165,7 @@ pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> a
             Net::Central(cnn.clone())
         })?;
     }
-    Ok(match kept {
-        Some(k) => super::kept::kept_card(&card, &k),
-        None => card,
-    })
+    Ok(super::kept::kept_card(&card, kept.as_ref()))
 }
 
 /// One epoch over the shuffled training maps; returns (loss, train accuracy %).

@@ -55,9 +55,10 @@ impl Scored {
 }
 
 /// The model folder's card: the run so far (`run`: its epochs, seconds and settings) with
-/// the validation of the epoch whose weights the folder holds.
-pub fn kept_card(run: &ModelCard, kept: &Scored) -> ModelCard {
+/// the validation of the epoch whose weights the folder holds (`run`'s own before any epoch).
+pub fn kept_card(run: &ModelCard, kept: Option<&Scored>) -> ModelCard {
     let mut card = run.clone();
+    let Some(kept) = kept else { return card };
     let r: &mut TrainingRecord = &mut card.training;
     r.kept_epoch = Some(kept.epoch);
     r.validation_accuracy = Some(kept.accuracy);
@@ -79,7 +80,7 @@ pub fn keep_epoch(
     if replaces {
         *kept = Some(scored);
     }
-    let card = kept_card(run, kept.as_ref().expect("set above when none was kept"));
+    let card = kept_card(run, kept.as_ref());
     if replaces {
         save_model(out, &card, &net())
     } else {

@@ -309,14 +309,6 @@ impl TeamRun {
         })?;
         Ok(())
     }
-
-    /// The model folder's card.
-    fn kept_card(&self) -> ModelCard {
-        match &self.kept {
-            Some(k) => kept::kept_card(&self.card, k),
-            None => self.card.clone(),
-        }
-    }
 }
 
 fn training_record(opts: &TrainOptions, maps: &RunMaps) -> TrainingRecord {
@@ -399,7 +391,7 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
             break;
         }
     }
-    Ok(run.kept_card())
+    Ok(kept::kept_card(&run.card, run.kept.as_ref()))
 }
 
 /// Why a run stops before its last epoch: `--stop-at-validation` reached, or
