@@ -13,6 +13,7 @@ pub mod bench;
 pub mod brain;
 pub mod eval;
 pub mod jobs;
+pub mod machine;
 pub mod mission;
 pub mod record;
 pub mod store;

@@ -276,9 +276,12 @@ fn a_short_training_run_clearly_beats_chance_and_evaluation_is_deterministic() {
 #[test]
 fn resume_continues_from_the_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
-    small_training(dir.path(), 1);
+    let first = small_training(dir.path(), 1);
     let card = small_training_opts(dir.path(), 2, true);
     assert_eq!(card.training.epochs_done, 2);
+    let here = vec![mapswarm::machine::describe()];
+    assert_eq!(first.training.machines, here, "the card names the machine it trained on");
+    assert_eq!(card.training.machines, here, "a run resumed on the same machine names it once");
     let csv = std::fs::read_to_string(dir.path().join("training.csv")).unwrap();
     assert_eq!(csv.lines().count(), 3, "one header and two epochs, the first not repeated:\n{csv}");
 }

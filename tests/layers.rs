@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 /// The library's top-level modules, lowest floor first; a module may import from its own
 /// floor's index or below. `cli` is the binary's.
 const FLOORS: [&[&str]; 10] = [
-    &["assets", "world"],
+    &["assets", "machine", "world"],
     &["brain"],
     &["mission"],
     &["eval", "record"],

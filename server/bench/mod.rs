@@ -158,14 +158,10 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
         backend,
     };
     let mut r = BenchReport {
-        machine: format!(
-            "{} ({} threads)",
-            cpu_name(),
-            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
-        ),
+        machine: crate::machine::describe(),
         model: model.name.clone(),
         backend: backend.to_string(),
-        threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        threads: crate::machine::threads(),
         // the names `--only` takes (clap's, so they cannot drift)
         only: only
             .iter()
@@ -555,15 +551,4 @@ impl Bench<'_> {
         r.peak_rss_mb.insert("train".into(), peak_rss_mb());
         Ok(())
     }
-}
-
-fn cpu_name() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into())
 }

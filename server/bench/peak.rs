@@ -6,37 +6,9 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-/// The widest FMA the CPU has, as `bench.json` names it.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum FmaKernel {
-    Avx512,
-    Avx2,
-    /// No vector FMA detected: `f32::mul_add` chains.
-    Scalar,
-}
+pub use crate::machine::FmaKernel;
 
 impl FmaKernel {
-    pub fn detect() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return FmaKernel::Avx512;
-            }
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                return FmaKernel::Avx2;
-            }
-        }
-        FmaKernel::Scalar
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            FmaKernel::Avx512 => "avx512",
-            FmaKernel::Avx2 => "avx2",
-            FmaKernel::Scalar => "scalar",
-        }
-    }
-
     /// Runs `iters` rounds on this thread; returns the FLOPs executed (and a value the
     /// optimiser must keep).
     fn run(self, iters: u64) -> (f64, f32) {

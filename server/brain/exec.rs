@@ -33,7 +33,7 @@ impl<'a> Exec<'a> {
     pub fn all_cores(brain: &'a HostBrain) -> Exec<'a> {
         Exec::Infer {
             brain,
-            threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            threads: crate::machine::threads(),
         }
     }
 

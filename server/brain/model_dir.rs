@@ -80,6 +80,12 @@ pub struct TrainingRecord {
     /// The burn backend it trained on (`train --device`); absent = flex, the CPU.
     #[serde(default)]
     pub device: super::TrainingDevice,
+    /// The machines it trained on ([`crate::machine::describe`]), each once, in the order
+    /// they first ran it: a resumed run adds its own. Absent in models trained before it was
+    /// recorded; a run resumed from such a card names those legs
+    /// [`crate::machine::UNRECORDED_LEGS`].
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub machines: Vec<String>,
     /// Every setting of the run (absent in models trained before it was recorded).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub settings: Option<TrainingConfig>,

@@ -214,7 +214,7 @@ impl Default for Parallelism {
     fn default() -> Self {
         Self {
             rows_per_batch: 512,
-            threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            threads: crate::machine::threads(),
         }
     }
 }

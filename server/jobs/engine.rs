@@ -89,7 +89,7 @@ impl EngineOptions {
             workers: 2,
             eval_workers: 1,
             training_workers: 1,
-            shard_threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            shard_threads: crate::machine::threads(),
             limits: Limits::default(),
             database: None,
             cache_bytes: 2 << 30,

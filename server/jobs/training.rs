@@ -209,6 +209,7 @@ pub fn install_model(state: &EngineInner, id: &str, spec: &TrainingSpec, mut car
         "epochs": card.training.epochs_done,
         "kept_epoch": card.training.kept_epoch,
         "wall_seconds": card.training.wall_seconds,
+        "machines": card.training.machines,
         "model_url": "/api/models",
     }))
 }

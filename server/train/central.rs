@@ -137,6 +137,7 @@ pub fn train_central(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> a
         train_maps: train.len(),
         validation_maps: val.len(),
         device: opts.device,
+        machines: vec![crate::machine::describe()],
         settings: Some(t.clone()),
         ..Default::default()
     };

@@ -282,6 +282,7 @@ impl TeamRun {
             r.degree_histogram = done.degree_histogram;
             r.validation_accuracy = done.validation_accuracy;
             r.validation_by_robots = done.validation_by_robots;
+            r.machines = crate::machine::resumed_here(done.machines);
             run.kept = Scored::kept_in(&opts.out);
             eprintln!("resuming after epoch {}", r.epochs_done);
         } else {
@@ -325,6 +326,7 @@ fn training_record(opts: &TrainOptions, maps: &RunMaps) -> TrainingRecord {
         degree_histogram: vec![0; opts.settings.delta + 1],
         shards: opts.shards.max(1),
         device: opts.device,
+        machines: vec![crate::machine::describe()],
         settings: Some(t.clone()),
         validation_team_sizes: opts.settings.validation_sizes(),
         ..Default::default()

@@ -33,6 +33,9 @@ pub struct TimeToTargetRow {
     #[schema(value_type = Vec<Vec<f64>>)]
     pub curve: Vec<(f64, f64)>,
     pub command: String,
+    /// The machines the run trained on, from its card (empty: not recorded).
+    #[serde(default)]
+    pub machines: Vec<String>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
@@ -84,6 +87,7 @@ fn run_row(run: &Path, targets: &Report) -> anyhow::Result<TimeToTargetRow> {
         best_validation: curve.iter().map(|c| c.1).fold(0.0, f64::max),
         curve,
         command,
+        machines: card.training.machines,
     })
 }
 

@@ -32,11 +32,7 @@ pub fn load_maps_with<T: Send>(
     keep: &(dyn Fn(MapImage) -> T + Sync),
 ) -> Result<Vec<(T, usize)>, WorldError> {
     let indices: Vec<usize> = range.collect();
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
-        .min(indices.len())
-        .max(1);
+    let threads = crate::machine::threads().min(indices.len()).max(1);
     let per = indices.len().div_ceil(threads).max(1);
     let parts: Vec<Result<Vec<(T, usize)>, WorldError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = indices

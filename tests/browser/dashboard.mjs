@@ -162,6 +162,9 @@ const curvePoints = tableIII.rows.reduce((n, r) => n + r.curve.length, 0);
 await page.waitForFunction(n => Number(document.querySelector('#training-time-plot').dataset.pointsDrawn) >= n, curvePoints);
 const timeRows = await page.$$eval('#training-time-table tbody tr', r => r.map(x => x.dataset.robots));
 if (timeRows.join(',') !== tableIII.rows.map(r => r.robots).join(',')) fail(`Table III rows ${timeRows} on the page`);
+const machineCells = await page.$$eval('#training-time-table tbody tr', r => r.map(x => x.lastElementChild.textContent));
+const machinesServed = tableIII.rows.map(r => (r.machines || []).join(' + ') || 'not recorded');
+if (machineCells.join('|') !== machinesServed.join('|')) fail(`Table III machines ${machineCells} on the page, ${machinesServed} served`);
 await page.screenshot({ path: join(outDir, 'evaluation.png'), fullPage: true });
 
 // The links experiment from the form: accuracy against the drop rate, a curve per model and

@@ -84,9 +84,10 @@ async function loadTrainingTime() {
   const time = x => x.seconds_to_target !== null && x.seconds_to_target !== undefined
     ? `${min(x.seconds_to_target)} min` : `> ${min(x.cap_seconds || x.seconds_trained)} min (cap)`;
   fill($('#training-time-table'),
-    table(['robots N', 'Star-⟨5⟩ target', 'best reached', 'training time to target'],
+    table(['robots N', 'Star-⟨5⟩ target', 'best reached', 'training time to target', 'epochs', 'machine'],
       r.rows.map(x => h('tr', { dataset: { robots: x.robots } }, h('td', {}, x.robots), h('td', {}, `${x.target.toFixed(2)}%`),
-        h('td', {}, `${x.best_validation.toFixed(2)}%`), h('td', {}, time(x))))),
+        h('td', {}, `${x.best_validation.toFixed(2)}%`), h('td', {}, time(x)), h('td', {}, x.epochs_trained),
+        h('td', {}, (x.machines || []).join(' + ') || 'not recorded')))),
     h('p', { className: 'muted' }, `${r.validation} · ${r.star_model} itself trained ${min(r.star_training_seconds)} min`));
 }
 
