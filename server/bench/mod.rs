@@ -170,7 +170,7 @@ pub fn run_bench(model_dir: Option<&Path>, quick: bool, backend: TrainingDevice,
             .collect(),
         ..Default::default()
     };
-    let kernel = peak::FmaKernel::detect();
+    let kernel = crate::machine::FmaKernel::detect();
     let iters = if quick { 5_000_000 } else { 50_000_000 };
     r.fma_kernel = kernel.name().into();
     r.fma_peak_gflops = peak::fma_peak_gflops(kernel, r.threads, iters);

@@ -6,7 +6,7 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-pub use crate::machine::FmaKernel;
+use crate::machine::FmaKernel;
 
 impl FmaKernel {
     /// Runs `iters` rounds on this thread; returns the FLOPs executed (and a value the
