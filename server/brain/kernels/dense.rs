@@ -12,6 +12,10 @@
 //! element. The backward is
 //! `dx = dy·Wᵀ`, `dW = xᵀ·dy` and `db = Σ_rows dy` (burn's formulas, the sums in gemm's
 //! order, so the gradients equal burn's up to rounding; `tests/brain.rs` compares them).
+//! For `dx` the backward keeps Wᵀ, made once a rollout for each weight ([`kept_weight`])
+//! and read by gemm in place, where gemm packed a copy of W for every step's product —
+//! a cost of a training step that does not shrink with its batch; the sums are the same,
+//! so the gradients keep their bits.
 //! Other backends (ndarray; cubecl in a `wgpu` build) take the trait's default bodies,
 //! burn's own `linear` and its backward.
 
@@ -27,6 +31,12 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_e
 use burn::nn::Linear;
 use burn::nn::conv::Conv2d;
 use burn::prelude::*;
+
+use std::any::Any;
+use std::cell::RefCell;
+use std::collections::VecDeque;
+
+use burn::backend::autodiff::NodeId;
 
 use super::activations::elements;
 
@@ -47,9 +57,16 @@ pub trait Dense: Backend {
         Self::linear(x, weight, None)
     }
 
-    /// `dy·Wᵀ`: the input's gradient, shaped as the input.
-    fn dense_x_backward(weight: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::linear_x_backward(weight, grad)
+    /// What the backward keeps of W for the input's gradient, made once for every use of
+    /// one weight tensor in a rollout ([`kept_weight`]): W itself unless a backend's
+    /// [`Self::dense_x_backward`] wants another layout.
+    fn kept_weight(weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        weight
+    }
+
+    /// `dy·Wᵀ`, W as [`Self::kept_weight`] made it: the input's gradient, shaped as the input.
+    fn dense_x_backward(kept: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
+        Self::linear_x_backward(kept, grad)
     }
 
     /// `xᵀ·dy` over every leading axis: the weight's gradient `[d_in, d_out]`.
@@ -127,6 +144,27 @@ fn product(m: usize, k: usize, n: usize, lhs: Operand, rhs: Operand) -> Vec<f32>
     out
 }
 
+/// The most output elements for which gemm runs its small-matrix kernel (`m·n ≤ 16·16`);
+/// that kernel's order of sums, and its matrix-vector one's, depend on the operands' strides.
+const SMALL_PRODUCT: usize = 16 * 16;
+
+/// The transpose of a row-major `rows × cols` matrix, row-major `cols × rows`, in tiles that
+/// stay in L1 both ways.
+fn transposed_copy(a: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    const TILE: usize = 16;
+    let mut t = vec![0.0f32; rows * cols];
+    for r0 in (0..rows).step_by(TILE) {
+        for c0 in (0..cols).step_by(TILE) {
+            for r in r0..(r0 + TILE).min(rows) {
+                for c in c0..(c0 + TILE).min(cols) {
+                    t[c * rows + r] = a[r * cols + c];
+                }
+            }
+        }
+    }
+    t
+}
+
 fn tensor(values: Vec<f32>, dims: Vec<usize>) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, dims))
 }
@@ -163,11 +201,27 @@ impl Dense for Flex {
         flex_dense(&x, &weight, None)
     }
 
-    fn dense_x_backward(weight: FlexTensor, grad: FlexTensor) -> FlexTensor {
+    /// Wᵀ, row-major `[d_out, d_in]`: gemm reads it in place, where it packed a copy of W
+    /// for each of a rollout's products (a copy of every weight at every step, the cost of
+    /// a step that does not shrink with the batch: docs/PERFORMANCE.md).
+    fn kept_weight(weight: FlexTensor) -> FlexTensor {
+        let (d_in, d_out) = (weight.shape()[0], weight.shape()[1]);
+        let ws = elements(&weight);
+        tensor(transposed_copy(&ws, d_in, d_out), vec![d_out, d_in])
+    }
+
+    fn dense_x_backward(kept: FlexTensor, grad: FlexTensor) -> FlexTensor {
         let (rows, d_out) = rows_and_width(&grad.shape());
-        let d_in = weight.shape()[0];
-        let (gs, ws) = (elements(&grad), elements(&weight));
-        let dx = product(rows, d_out, d_in, Operand::rows(&gs, d_out), Operand::transposed(&ws, d_out));
+        let d_in = kept.shape()[1];
+        let (gs, wts) = (elements(&grad), elements(&kept));
+        let dx = if rows <= 1 || rows * d_in <= SMALL_PRODUCT {
+            // gemm sums a single row or a product this small in another order when W is read
+            // in place; W's own layout keeps these gradients the bits of the packed path too
+            let ws = transposed_copy(&wts, d_out, d_in);
+            product(rows, d_out, d_in, Operand::rows(&gs, d_out), Operand::transposed(&ws, d_out))
+        } else {
+            product(rows, d_out, d_in, Operand::rows(&gs, d_out), Operand::rows(&wts, d_in))
+        };
         let mut dims = grad.shape().to_vec();
         *dims.last_mut().expect("an axis") = d_in;
         tensor(dx, dims)
@@ -212,7 +266,7 @@ fn register_grads<B: Backend + Dense, const N: usize>(ops: Ops<Kept<B>, N>, grad
     let (rows, d_out) = rows_and_width(&grad.shape());
     if let Some(node) = node_x {
         let weight = weight.expect("kept for x");
-        super::flops::add_product(rows, d_out, weight.shape()[0]);
+        super::flops::add_product(rows, d_out, weight.shape().num_elements() / d_out);
         grads.register::<B>(node.id, B::dense_x_backward(weight, grad.clone()));
     }
     if let Some(node) = node_w {
@@ -245,13 +299,14 @@ impl<B: Backend + Dense, C: CheckpointStrategy> Dense for Autodiff<B, C> {
     fn dense(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>) -> FloatTensor<Self> {
         let nodes = [x.node(), weight.node(), bias.node()];
         let keep = KeptFor::new::<B, C>(&x, &weight);
+        let weight_id = weight.id();
         let (x, weight, bias) = (x.into_primitive(), weight.into_primitive(), bias.into_primitive());
         match <DenseBackward as Backward<B, 3>>::prepare::<C>(DenseBackward, nodes)
             .compute_bound()
             .stateful()
         {
             OpsKind::Tracked(prep) => {
-                let state = keep.state::<B>(&x, &weight);
+                let state = keep.state::<B>(&x, &weight, weight_id);
                 prep.finish(state, B::dense(x, weight, bias))
             }
             OpsKind::UnTracked(prep) => prep.finish(B::dense(x, weight, bias)),
@@ -261,13 +316,14 @@ impl<B: Backend + Dense, C: CheckpointStrategy> Dense for Autodiff<B, C> {
     fn dense_unbiased(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
         let nodes = [x.node(), weight.node()];
         let keep = KeptFor::new::<B, C>(&x, &weight);
+        let weight_id = weight.id();
         let (x, weight) = (x.into_primitive(), weight.into_primitive());
         match <DenseBackward as Backward<B, 2>>::prepare::<C>(DenseBackward, nodes)
             .compute_bound()
             .stateful()
         {
             OpsKind::Tracked(prep) => {
-                let state = keep.state::<B>(&x, &weight);
+                let state = keep.state::<B>(&x, &weight, weight_id);
                 prep.finish(state, B::dense_unbiased(x, weight))
             }
             OpsKind::UnTracked(prep) => prep.finish(B::dense_unbiased(x, weight)),
@@ -289,9 +345,39 @@ impl KeptFor {
         }
     }
 
-    fn state<B: Backend>(&self, x: &FloatTensor<B>, weight: &FloatTensor<B>) -> Kept<B> {
-        (self.x.then(|| x.clone()), self.weight.then(|| weight.clone()))
+    fn state<B: Backend + Dense>(&self, x: &FloatTensor<B>, weight: &FloatTensor<B>, weight_id: NodeId) -> Kept<B> {
+        (self.x.then(|| x.clone()), self.weight.then(|| kept_weight::<B>(weight_id, weight)))
     }
+}
+
+/// How many weights' [`Dense::kept_weight`] a thread remembers: more than a brain has
+/// layers, so each is made once a rollout.
+const KEPT_WEIGHTS: usize = 32;
+
+thread_local! {
+    /// The latest weights' [`Dense::kept_weight`], by the weight's autodiff node. A node's
+    /// id is never reused and its tensor never changes, so an entry cannot go stale; the
+    /// oldest is dropped when the list is full.
+    static KEPT: RefCell<VecDeque<(NodeId, Box<dyn Any>)>> = const { RefCell::new(VecDeque::new()) };
+}
+
+/// [`Dense::kept_weight`] of the weight of node `id`, made on its first use on this thread.
+fn kept_weight<B: Backend + Dense>(id: NodeId, weight: &FloatTensor<B>) -> FloatTensor<B> {
+    KEPT.with_borrow_mut(|kept| {
+        if let Some(t) = kept
+            .iter()
+            .find(|(k, _)| *k == id)
+            .and_then(|(_, t)| t.downcast_ref::<FloatTensor<B>>())
+        {
+            return t.clone();
+        }
+        let t = B::kept_weight(weight.clone());
+        if kept.len() == KEPT_WEIGHTS {
+            kept.pop_front();
+        }
+        kept.push_back((id, Box::new(t.clone())));
+        t
+    })
 }
 
 /// `layer.forward(x)` through [`Dense`], its products counted from the shapes
@@ -319,4 +405,47 @@ pub fn dense<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
         Some(bias) => <Dispatch as Dense>::dense(x, weight, bias.val().into_dispatch()),
         None => <Dispatch as Dense>::dense_unbiased(x, weight),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn matrix(rows: usize, cols: usize, seed: f32) -> Vec<f32> {
+        (0..rows * cols).map(|i| (i as f32 * 0.37 + seed).sin() * 3.0).collect()
+    }
+
+    #[test]
+    fn transposed_moves_every_element_across_partial_tiles() {
+        let (rows, cols) = (19, 37);
+        let a = matrix(rows, cols, 0.5);
+        let t = transposed_copy(&a, rows, cols);
+        for r in 0..rows {
+            for c in 0..cols {
+                assert_eq!(t[c * rows + r], a[r * cols + c], "({r}, {c})");
+            }
+        }
+    }
+
+    #[test]
+    fn input_gradient_from_the_kept_transpose_is_the_packed_products_to_the_bit() {
+        // shapes of a training shard: rows not a multiple of the vector width, d_in either way
+        for (rows, d_in, d_out) in [
+            (160, 96, 512),
+            (37, 128, 40),
+            (3, 17, 5),
+            (16, 16, 9),
+            (16, 17, 9),
+            (1, 300, 40),
+            (2, 300, 40),
+        ] {
+            let (w, dy) = (matrix(d_in, d_out, 1.0), matrix(rows, d_out, 2.0));
+            let packed = product(rows, d_out, d_in, Operand::rows(&dy, d_out), Operand::transposed(&w, d_out));
+            let kept = Flex::kept_weight(tensor(w.clone(), vec![d_in, d_out]));
+            let dx = Flex::dense_x_backward(kept, tensor(dy.clone(), vec![rows, d_out]));
+            assert_eq!(dx.shape().to_vec(), vec![rows, d_in]);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&elements(&dx)), bits(&packed), "{rows} × {d_out} by {d_out} × {d_in}");
+        }
+    }
 }
