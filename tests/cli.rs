@@ -150,3 +150,36 @@ fn a_device_missing_from_the_build_is_refused_with_the_feature_that_brings_it() 
         "{err}"
     );
 }
+
+/// `train --final-belief-weight` reaches the loss through the card's settings (a resumed leg
+/// may change it, and its card says so), and a weight outside [0, 1] is refused before any
+/// work.
+#[test]
+fn the_final_belief_weight_is_recorded_and_refused_outside_the_unit_interval() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("model").display().to_string();
+    let err = mapswarm_fails(&["train", "--final-belief-weight", "1.5", "--out", &out_dir]);
+    assert!(err.contains("'1.5' is not a weight between 0 and 1"), "{err}");
+    assert!(!dir.path().join("model").exists(), "nothing was trained");
+    let tiny = [
+        "train",
+        "--dataset",
+        "mnist",
+        "--robots",
+        "2",
+        "--horizon",
+        "3",
+        "--epochs",
+        "1",
+        "--phase1",
+        "0",
+    ];
+    let rest = ["--limit", "64", "--validation", "16", "--batch", "16", "--out", &out_dir];
+    let settings = |extra: &[&str]| {
+        mapswarm(&[&tiny[..], extra, &rest[..]].concat());
+        let card: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("model/config.json")).unwrap()).unwrap();
+        card["training"]["settings"]["final_belief_weight"].as_f64().unwrap()
+    };
+    assert_eq!(settings(&[]), 0.5, "the default");
+    assert_eq!(settings(&["--final-belief-weight", "0.75"]), 0.75);
+}

@@ -56,6 +56,10 @@ pub struct TrainArgs {
     /// validation accuracy (default: --robots).
     #[arg(long, value_parser = team_sizes)]
     pub validation_robots: Option<TeamSizes>,
+    /// Weight w of the final step's cross-entropy in the classification loss,
+    /// `(1 − w)·mean_t CE + w·CE_T` (default 0.5).
+    #[arg(long, value_parser = unit_weight)]
+    pub final_belief_weight: Option<f32>,
     /// Central CNN: shift each training map by up to this many pixels (seeded), 0 = off.
     #[arg(long, default_value_t = 0)]
     pub augment_shift: usize,
@@ -97,6 +101,14 @@ pub struct TrainArgs {
 /// A list of team sizes from the command line.
 #[derive(Clone, Debug)]
 pub struct TeamSizes(Vec<usize>);
+
+/// A weight in [0, 1].
+fn unit_weight(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(w) if (0.0..=1.0).contains(&w) => Ok(w),
+        _ => Err(format!("'{s}' is not a weight between 0 and 1")),
+    }
+}
 
 /// `1-10` (a range) or `1,5,10` (a list).
 fn team_sizes(s: &str) -> Result<TeamSizes, String> {
@@ -194,6 +206,9 @@ fn settings(a: &TrainArgs) -> TrainingSettings {
         .with_augment_shift(a.augment_shift)
         .with_epoch_maps(a.epoch_maps)
         .with_keep(a.keep);
+    if let Some(w) = a.final_belief_weight {
+        s.training.final_belief_weight = w;
+    }
     s.validation_team_sizes = a.validation_robots.clone().map(|t| t.0).unwrap_or_default();
     s.limit = a.limit;
     s.validation = a.validation;
