@@ -42,6 +42,14 @@ impl<'a> LearningMind<'a> {
     }
 }
 
+/// A rollout's weight nodes never recur after it, so its kept transposes go with it (the
+/// backward still holds the ones it needs).
+impl Drop for LearningMind<'_> {
+    fn drop(&mut self) {
+        super::kernels::dense::forget_kept_weights();
+    }
+}
+
 impl Mind for LearningMind<'_> {
     fn learning(&self) -> bool {
         true

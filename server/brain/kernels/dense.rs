@@ -266,7 +266,7 @@ fn register_grads<B: Backend + Dense, const N: usize>(ops: Ops<Kept<B>, N>, grad
     let (rows, d_out) = rows_and_width(&grad.shape());
     if let Some(node) = node_x {
         let weight = weight.expect("kept for x");
-        super::flops::add_product(rows, d_out, weight.shape().num_elements() / d_out);
+        super::flops::add_product(rows, d_out, weight.shape().num_elements().checked_div(d_out).unwrap_or(0));
         grads.register::<B>(node.id, B::dense_x_backward(weight, grad.clone()));
     }
     if let Some(node) = node_w {
@@ -351,7 +351,7 @@ impl KeptFor {
 }
 
 /// How many weights' [`Dense::kept_weight`] a thread remembers: more than a brain has
-/// layers, so each is made once a rollout.
+/// layers, so each is made once a rollout (a rollout's end forgets them all).
 const KEPT_WEIGHTS: usize = 32;
 
 thread_local! {
@@ -359,6 +359,12 @@ thread_local! {
     /// id is never reused and its tensor never changes, so an entry cannot go stale; the
     /// oldest is dropped when the list is full.
     static KEPT: RefCell<VecDeque<(NodeId, Box<dyn Any>)>> = const { RefCell::new(VecDeque::new()) };
+}
+
+/// Drops this thread's [`Dense::kept_weight`]s (a training rollout's end: its weights'
+/// nodes are its own). The ops that use one keep their own reference.
+pub fn forget_kept_weights() {
+    KEPT.with_borrow_mut(VecDeque::clear);
 }
 
 /// [`Dense::kept_weight`] of the weight of node `id`, made on its first use on this thread.
@@ -425,6 +431,25 @@ mod tests {
                 assert_eq!(t[c * rows + r], a[r * cols + c], "({r}, {c})");
             }
         }
+    }
+
+    #[test]
+    fn a_weight_is_transposed_once_until_the_rollout_forgets_it() {
+        let w = tensor(matrix(8, 24, 0.1), vec![8, 24]);
+        let (id, other) = (NodeId::new(), NodeId::new());
+        let address = |t: &FlexTensor| elements(t).as_ptr();
+        let first = kept_weight::<Flex>(id, &w);
+        assert_eq!(first.shape().to_vec(), vec![24, 8]);
+        assert_eq!(address(&kept_weight::<Flex>(id, &w)), address(&first), "the same node reuses it");
+        assert_ne!(
+            address(&kept_weight::<Flex>(other, &w)),
+            address(&first),
+            "another node has its own"
+        );
+        forget_kept_weights();
+        let again = kept_weight::<Flex>(id, &w);
+        assert_ne!(address(&again), address(&first), "made anew after the rollout forgot it");
+        assert_eq!(elements(&again), elements(&first));
     }
 
     #[test]
