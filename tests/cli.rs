@@ -161,19 +161,9 @@ fn the_final_belief_weight_is_recorded_and_refused_outside_the_unit_interval() {
     let err = mapswarm_fails(&["train", "--final-belief-weight", "1.5", "--out", &out_dir]);
     assert!(err.contains("'1.5' is not a weight between 0 and 1"), "{err}");
     assert!(!dir.path().join("model").exists(), "nothing was trained");
-    let tiny = [
-        "train",
-        "--dataset",
-        "mnist",
-        "--robots",
-        "2",
-        "--horizon",
-        "3",
-        "--epochs",
-        "1",
-        "--phase1",
-        "0",
-    ];
+    let tiny: Vec<&str> = "train --dataset mnist --robots 2 --horizon 3 --epochs 1 --phase1 0"
+        .split(' ')
+        .collect();
     let rest = ["--limit", "64", "--validation", "16", "--batch", "16", "--out", &out_dir];
     let settings = |extra: &[&str]| {
         mapswarm(&[&tiny[..], extra, &rest[..]].concat());

@@ -57,16 +57,17 @@ pub trait Dense: Backend {
         Self::linear(x, weight, None)
     }
 
-    /// What the backward keeps of W for the input's gradient, made once for every use of
-    /// one weight tensor in a rollout ([`kept_weight`]): W itself unless a backend's
-    /// [`Self::dense_x_backward`] wants another layout.
+    /// What the backward keeps beside W for the input's gradient, made once for every use
+    /// of one weight tensor in a rollout ([`kept_weight`]): W itself unless a backend's
+    /// [`Self::dense_x_backward`] reads another layout.
     fn kept_weight(weight: FloatTensor<Self>) -> FloatTensor<Self> {
         weight
     }
 
-    /// `dy·Wᵀ`, W as [`Self::kept_weight`] made it: the input's gradient, shaped as the input.
-    fn dense_x_backward(kept: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::linear_x_backward(kept, grad)
+    /// `dy·Wᵀ` from W or what [`Self::kept_weight`] made of it: the input's gradient, shaped
+    /// as the input.
+    fn dense_x_backward(weight: FloatTensor<Self>, _kept: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
+        Self::linear_x_backward(weight, grad)
     }
 
     /// `xᵀ·dy` over every leading axis: the weight's gradient `[d_in, d_out]`.
@@ -210,17 +211,22 @@ impl Dense for Flex {
         tensor(transposed_copy(&ws, d_in, d_out), vec![d_out, d_in])
     }
 
-    fn dense_x_backward(kept: FlexTensor, grad: FlexTensor) -> FlexTensor {
+    fn dense_x_backward(weight: FlexTensor, kept: FlexTensor, grad: FlexTensor) -> FlexTensor {
         let (rows, d_out) = rows_and_width(&grad.shape());
-        let d_in = kept.shape()[1];
-        let (gs, wts) = (elements(&grad), elements(&kept));
+        let d_in = weight.shape()[0];
+        let gs = elements(&grad);
+        // gemm sums a single row or a product this small in another order when Wᵀ is read in
+        // place, so those read W, as the packed path did: the gradients keep its bits
         let dx = if rows <= 1 || rows * d_in <= SMALL_PRODUCT {
-            // gemm sums a single row or a product this small in another order when W is read
-            // in place; W's own layout keeps these gradients the bits of the packed path too
-            let ws = transposed_copy(&wts, d_out, d_in);
-            product(rows, d_out, d_in, Operand::rows(&gs, d_out), Operand::transposed(&ws, d_out))
+            product(
+                rows,
+                d_out,
+                d_in,
+                Operand::rows(&gs, d_out),
+                Operand::transposed(&elements(&weight), d_out),
+            )
         } else {
-            product(rows, d_out, d_in, Operand::rows(&gs, d_out), Operand::rows(&wts, d_in))
+            product(rows, d_out, d_in, Operand::rows(&gs, d_out), Operand::rows(&elements(&kept), d_in))
         };
         let mut dims = grad.shape().to_vec();
         *dims.last_mut().expect("an axis") = d_in;
@@ -256,7 +262,8 @@ impl Dense for burn::backend::Cube {}
 #[derive(Debug)]
 struct DenseBackward;
 
-type Kept<B> = (Option<FloatTensor<B>>, Option<FloatTensor<B>>);
+/// x for W's gradient; W and its [`Dense::kept_weight`] for x's.
+type Kept<B> = (Option<FloatTensor<B>>, Option<(FloatTensor<B>, FloatTensor<B>)>);
 
 fn register_grads<B: Backend + Dense, const N: usize>(ops: Ops<Kept<B>, N>, grads: &mut Gradients) {
     let grad = grads.consume::<B>(&ops.node);
@@ -265,9 +272,9 @@ fn register_grads<B: Backend + Dense, const N: usize>(ops: Ops<Kept<B>, N>, grad
     // dy is [rows, d_out], W [d_in, d_out]: the products below, counted as they run.
     let (rows, d_out) = rows_and_width(&grad.shape());
     if let Some(node) = node_x {
-        let weight = weight.expect("kept for x");
-        super::flops::add_product(rows, d_out, weight.shape().num_elements().checked_div(d_out).unwrap_or(0));
-        grads.register::<B>(node.id, B::dense_x_backward(weight, grad.clone()));
+        let (weight, kept) = weight.expect("kept for x");
+        super::flops::add_product(rows, d_out, weight.shape()[0]);
+        grads.register::<B>(node.id, B::dense_x_backward(weight, kept, grad.clone()));
     }
     if let Some(node) = node_w {
         let x = x.expect("kept for W");
@@ -346,7 +353,8 @@ impl KeptFor {
     }
 
     fn state<B: Backend + Dense>(&self, x: &FloatTensor<B>, weight: &FloatTensor<B>, weight_id: NodeId) -> Kept<B> {
-        (self.x.then(|| x.clone()), self.weight.then(|| kept_weight::<B>(weight_id, weight)))
+        let weight = self.weight.then(|| (weight.clone(), kept_weight::<B>(weight_id, weight)));
+        (self.x.then(|| x.clone()), weight)
     }
 }
 
@@ -466,8 +474,9 @@ mod tests {
         ] {
             let (w, dy) = (matrix(d_in, d_out, 1.0), matrix(rows, d_out, 2.0));
             let packed = product(rows, d_out, d_in, Operand::rows(&dy, d_out), Operand::transposed(&w, d_out));
-            let kept = Flex::kept_weight(tensor(w.clone(), vec![d_in, d_out]));
-            let dx = Flex::dense_x_backward(kept, tensor(dy.clone(), vec![rows, d_out]));
+            let weight = tensor(w.clone(), vec![d_in, d_out]);
+            let kept = Flex::kept_weight(weight.clone());
+            let dx = Flex::dense_x_backward(weight, kept, tensor(dy.clone(), vec![rows, d_out]));
             assert_eq!(dx.shape().to_vec(), vec![rows, d_in]);
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&elements(&dx)), bits(&packed), "{rows} × {d_out} by {d_out} × {d_in}");
