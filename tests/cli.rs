@@ -173,3 +173,48 @@ fn the_final_belief_weight_is_recorded_and_refused_outside_the_unit_interval() {
     assert_eq!(settings(&[]), 0.5, "the default");
     assert_eq!(settings(&["--final-belief-weight", "0.75"]), 0.75);
 }
+
+/// `train --weight-average d` keeps the moving average of the weights in the model folder
+/// (the checkpoint's `model.bpk` stays the live weights, which Adam goes on from), carries the
+/// average in the checkpoint so a resumed leg goes on with it, and refuses a decay outside
+/// (0, 1) before any work.
+#[test]
+fn the_weight_average_is_what_the_folder_keeps_and_a_resume_goes_on_with() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("model");
+    let out_dir = out.display().to_string();
+    let err = mapswarm_fails(&["train", "--weight-average", "1", "--out", &out_dir]);
+    assert!(err.contains("'1' is not a decay between 0 and 1"), "{err}");
+    assert!(!out.exists(), "nothing was trained");
+    let tiny: Vec<&str> = "train --dataset mnist --robots 2 --horizon 3 --phase1 0 --limit 64 --validation 16 --batch 16"
+        .split(' ')
+        .collect();
+    let train = |extra: &[&str]| mapswarm(&[&tiny[..], extra, &["--out", &out_dir][..]].concat());
+    let bytes = |file: &str| std::fs::read(out.join(file)).unwrap();
+
+    train(&["--epochs", "1"]);
+    assert_eq!(
+        bytes("model.bpk"),
+        bytes("checkpoint/model.bpk"),
+        "without an average the folder keeps the weights"
+    );
+    assert!(!out.join("checkpoint/average.bpk").exists());
+
+    let started = train(&["--epochs", "1", "--weight-average", "0.5"]);
+    assert!(String::from_utf8_lossy(&started.stderr).contains("the weight average starts at the weights of epoch 0"));
+    assert_eq!(bytes("model.bpk"), bytes("checkpoint/average.bpk"), "the folder keeps the average");
+    assert_ne!(
+        bytes("model.bpk"),
+        bytes("checkpoint/model.bpk"),
+        "the average is not the live weights"
+    );
+    let card: serde_json::Value = serde_json::from_slice(&bytes("config.json")).unwrap();
+    assert_eq!(card["training"]["settings"]["weight_average"], 0.5);
+
+    let resumed = train(&["--epochs", "2", "--weight-average", "0.5", "--resume"]);
+    assert!(
+        !String::from_utf8_lossy(&resumed.stderr).contains("the weight average starts"),
+        "it went on with the checkpoint's"
+    );
+    assert_eq!(bytes("model.bpk"), bytes("checkpoint/average.bpk"));
+}

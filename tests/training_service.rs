@@ -46,7 +46,8 @@ fn an_uploaded_dataset_trains_a_model_that_is_served_flown_and_evaluated() {
     assert_eq!(code, 200, "{preview}");
 
     let request = json!({"dataset": "patterns", "name": "patterns-star", "robots": 2, "delta": 1, "horizon": 4,
-        "epochs": 6, "phase1": 3, "batch": 16, "lr": 0.01, "seed": 3, "validation": 30, "keep": "best"});
+        "epochs": 6, "phase1": 3, "batch": 16, "lr": 0.01, "seed": 3, "validation": 30, "keep": "best",
+        "final_belief_weight": 0.75, "weight_average": 0.9});
     let (code, accepted) = post_json(&s, "/api/trainings", &request);
     assert_eq!(code, 202, "{accepted}");
     let id = accepted["id"].as_str().unwrap().to_string();
@@ -80,6 +81,14 @@ fn an_uploaded_dataset_trains_a_model_that_is_served_flown_and_evaluated() {
     for file in ["config.json", "model.bpk", "training.csv", "validation.json"] {
         assert!(data.path().join("models/patterns-star").join(file).is_file(), "{file}");
     }
+    let card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.path().join("models/patterns-star/config.json")).unwrap()).unwrap();
+    let settings = &card["training"]["settings"];
+    assert_eq!(
+        (settings["final_belief_weight"].as_f64(), settings["weight_average"].as_f64()),
+        (Some(0.75), Some(0.9)),
+        "{settings}"
+    );
     assert!(
         !data.path().join("models/patterns-star/checkpoint").exists(),
         "no checkpoint is kept"
@@ -232,6 +241,12 @@ fn bad_uploads_and_trainings_are_refused_and_nothing_is_stored() {
         (json!({"dataset": "mnist", "epochs": 1000, "robots": 10}), "epochs"),
         (json!({"dataset": "mnist", "robots": 0}), "robots"),
         (json!({"dataset": "mnist", "lr": 5.0}), "lr"),
+        (json!({"dataset": "mnist", "weight_average": 1.0}), "weight_average"),
+        (
+            json!({"dataset": "mnist", "central": true, "weight_average": 0.99}),
+            "weight_average",
+        ),
+        (json!({"dataset": "mnist", "final_belief_weight": 1.5}), "final_belief_weight"),
         (json!({"dataset": "nowhere"}), "dataset"),
         (json!({"dataset": "mnist", "name": "Bad/Name"}), "name"),
     ] {

@@ -122,6 +122,12 @@ pub struct TrainingRequest {
     pub validation: Option<usize>,
     /// Which epoch the model holds (default `last`).
     pub keep: Option<KeepChoice>,
+    /// Share of the final step's cross-entropy in the classification loss, in [0, 1]
+    /// (default 0.5; `mapswarm train --final-belief-weight`).
+    pub final_belief_weight: Option<f32>,
+    /// Decay of a moving average of the weights over steps, in (0, 1): validation scores the
+    /// average and the model holds it (default off; team models; `mapswarm train --weight-average`).
+    pub weight_average: Option<f64>,
 }
 
 /// `lr`-like: in (0, 1].
@@ -130,6 +136,23 @@ fn rate(field: &str, v: Option<f64>, default: f64) -> ApiResult<f64> {
         None => Ok(default),
         Some(x) if x.is_finite() && x > 0.0 && x <= 1.0 => Ok(x),
         Some(x) => Err(ApiError::field(field, format!("{x} must be above 0 and at most 1"))),
+    }
+}
+
+/// `final_belief_weight`: in [0, 1].
+fn final_belief_weight(v: Option<f32>) -> ApiResult<Option<f32>> {
+    match v {
+        Some(w) if !(0.0..=1.0).contains(&w) => Err(ApiError::field("final_belief_weight", format!("{w} must lie in [0, 1]"))),
+        v => Ok(v),
+    }
+}
+
+/// `weight_average`: a decay in (0, 1), for team models only.
+fn weight_average(v: Option<f64>, central: bool) -> ApiResult<Option<f64>> {
+    match v {
+        Some(_) if central => Err(ApiError::field("weight_average", "the central CNN keeps its own weights")),
+        Some(d) if !(d > 0.0 && d < 1.0) => Err(ApiError::field("weight_average", format!("{d} must lie strictly between 0 and 1"))),
+        v => Ok(v),
     }
 }
 
@@ -169,7 +192,7 @@ pub fn validate_training(s: &AppState, r: &TrainingRequest, id: &str) -> ApiResu
     if r.team_sizes.as_ref().is_some_and(|t| t.is_empty()) || team_sizes.len() > 20 || team_sizes.iter().any(|&n| n == 0 || n > 100) {
         return Err(ApiError::field("team_sizes", "1 to 20 sizes, each 1..=100"));
     }
-    let training = TrainingConfig::new()
+    let mut training = TrainingConfig::new()
         .with_epochs(epochs)
         .with_phase1_epochs(phase1)
         .with_batch(batch)
@@ -178,7 +201,11 @@ pub fn validate_training(s: &AppState, r: &TrainingRequest, id: &str) -> ApiResu
         .with_seed(seed)
         .with_team_sizes(team_sizes.clone())
         .with_augment_shift(if central { 2 } else { 0 })
-        .with_keep(r.keep.map_or(KeptEpoch::Last, KeptEpoch::from));
+        .with_keep(r.keep.map_or(KeptEpoch::Last, KeptEpoch::from))
+        .with_weight_average(weight_average(r.weight_average, central)?);
+    if let Some(w) = final_belief_weight(r.final_belief_weight)? {
+        training.final_belief_weight = w;
+    }
     let widest = team_sizes.iter().copied().max().unwrap_or(robots).max(robots) as u64;
     let robot_steps = if central {
         (epochs * maps) as u64

@@ -84,6 +84,10 @@ pub struct TrainingConfig {
     /// trained before it was a setting, all of which kept their last).
     #[config(default = "KeptEpoch::Last")]
     pub keep: KeptEpoch,
+    /// Decay `d` of a moving average of the weights over optimizer steps,
+    /// `ā ← d·ā + (1 − d)·w`: validation scores the average and the model folder keeps it.
+    /// `None` scores and keeps the weights themselves.
+    pub weight_average: Option<f64>,
 }
 
 impl TrainingConfig {

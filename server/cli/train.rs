@@ -60,6 +60,10 @@ pub struct TrainArgs {
     /// `(1 − w)·mean_t CE + w·CE_T` (default 0.5).
     #[arg(long, value_parser = unit_weight)]
     pub final_belief_weight: Option<f32>,
+    /// Decay d of a moving average of the weights over steps (ā ← d·ā + (1 − d)·w, e.g.
+    /// 0.998): validation scores the average and the model folder keeps it (default: off).
+    #[arg(long, value_parser = decay)]
+    pub weight_average: Option<f64>,
     /// Central CNN: shift each training map by up to this many pixels (seeded), 0 = off.
     #[arg(long, default_value_t = 0)]
     pub augment_shift: usize,
@@ -107,6 +111,14 @@ fn unit_weight(s: &str) -> Result<f32, String> {
     match s.trim().parse::<f32>() {
         Ok(w) if (0.0..=1.0).contains(&w) => Ok(w),
         _ => Err(format!("'{s}' is not a weight between 0 and 1")),
+    }
+}
+
+/// A decay in (0, 1).
+fn decay(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(d) if d > 0.0 && d < 1.0 => Ok(d),
+        _ => Err(format!("'{s}' is not a decay between 0 and 1 (exclusive)")),
     }
 }
 
@@ -205,7 +217,8 @@ fn settings(a: &TrainArgs) -> TrainingSettings {
         .with_team_sizes(a.team_sizes.clone().map(|t| t.0).unwrap_or_default())
         .with_augment_shift(a.augment_shift)
         .with_epoch_maps(a.epoch_maps)
-        .with_keep(a.keep);
+        .with_keep(a.keep)
+        .with_weight_average(a.weight_average);
     if let Some(w) = a.final_belief_weight {
         s.training.final_belief_weight = w;
     }

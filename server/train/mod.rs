@@ -5,7 +5,8 @@
 //! the cross-entropy of the beliefs (the mean over steps and the final one, weighted) plus
 //! REINFORCE for G2's goals: reward `J = −CE(q(i,T))` averaged over the map's robots (the
 //! paper's J), baseline the batch mean, an entropy bonus. Adam throughout, its rate on a
-//! cosine. Every one of these constants is a field of [`TrainingConfig`].
+//! cosine; optionally a moving average of the weights is what validation scores and the
+//! run keeps (`average`). Every one of these constants is a field of [`TrainingConfig`].
 //!
 //! Rollouts are the one mission loop ([`crate::mission::run_batch`]) in training mode.
 //! The last `validation` maps of the training split are held out and scored after every
@@ -16,6 +17,7 @@
 //! with `checkpoint/` beside them: the last epoch's weights, Adam's state and card, which
 //! `--resume` goes on from.
 
+mod average;
 mod central;
 mod gradients;
 mod kept;
@@ -44,6 +46,7 @@ use serde::Serialize;
 use crate::brain::{Brain, BrainConfig, CONFIG_FILE, HostBrain, ModelCard, ModelKind, Net, TeamSettings, TrainingRecord, save_card};
 use crate::mission::{Comm, MissionMap, MissionSettings, Policy};
 use crate::world::{DatasetSpec, MapImage, SensedMap, Split, ViewSpec, load_maps_with, open_dataset};
+use average::WeightAverage;
 use kept::Scored;
 
 /// One run of a training: what it trains ([`TrainingSettings`]), on which maps, where it
@@ -72,6 +75,9 @@ pub struct TrainOptions {
 /// Trains what the settings say: the centralized CNN or a team.
 pub fn train(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyhow::Result<ModelCard> {
     if opts.settings.central {
+        if opts.settings.training.weight_average.is_some() {
+            bail!("--weight-average is for team models; the central CNN keeps its own weights");
+        }
         train_central(opts, progress)
     } else {
         train_team(opts, progress)
@@ -179,6 +185,9 @@ fn check_options(opts: &TrainOptions) -> anyhow::Result<()> {
     if t.epoch_maps == Some(0) {
         bail!("an epoch needs at least one map");
     }
+    if t.weight_average.is_some_and(|d| !(d > 0.0 && d < 1.0)) {
+        bail!("the weight average's decay must lie between 0 and 1 (exclusive)");
+    }
     Ok(())
 }
 
@@ -219,11 +228,16 @@ fn load_run_maps(opts: &TrainOptions, view: ViewSpec) -> anyhow::Result<RunMaps>
     })
 }
 
+/// The file of a checkpoint's weight average, beside its live weights.
+const AVERAGE_FILE: &str = "average.bpk";
+
 /// A team run's state between epochs: what a checkpoint holds (`card` is the last epoch's),
 /// and the epoch the model folder keeps.
 struct TeamRun {
     brain: Brain,
     optim: ModuleOptimizer,
+    /// The weights' moving average, when the run keeps one (`--weight-average`).
+    average: Option<WeightAverage>,
     card: ModelCard,
     kept: Option<Scored>,
 }
@@ -244,6 +258,7 @@ impl TeamRun {
         let mut run = TeamRun {
             brain: brain_cfg.init(ad),
             optim: t.optimizer.init(),
+            average: None,
             card: ModelCard {
                 kind: ModelKind::Team,
                 dataset: opts.dataset.to_string(),
@@ -288,7 +303,26 @@ impl TeamRun {
         } else {
             start_csv(&opts.out)?;
         }
+        run.average = t.weight_average.map(|decay| run.start_average(decay, &ckpt));
         Ok(run)
+    }
+
+    /// The checkpoint's average when it has one, else an average starting at the weights.
+    fn start_average(&self, decay: f64, ckpt: &Path) -> WeightAverage {
+        let file = ckpt.join(AVERAGE_FILE);
+        if file.is_file() {
+            return WeightAverage::new(decay, &self.brain.clone().load_file(file));
+        }
+        eprintln!(
+            "the weight average starts at the weights of epoch {}",
+            self.card.training.epochs_done
+        );
+        WeightAverage::new(decay, &self.brain)
+    }
+
+    /// The weights validation scores and the model folder keeps.
+    fn scored_brain(&self) -> Brain {
+        scored_brain(self.average.as_ref(), &self.brain)
     }
 
     /// After an epoch: the checkpoint (weights, optimizer, card) of this epoch, then the
@@ -303,12 +337,28 @@ impl TeamRun {
         self.optim
             .save(ckpt.join("optim.bpk"))
             .map_err(|e| anyhow::anyhow!("saving optimizer: {e}"))?;
+        if let Some(average) = &self.average {
+            average
+                .brain()
+                .clone()
+                .save_file(ckpt.join(AVERAGE_FILE))
+                .map_err(|e| anyhow::anyhow!("saving the weight average: {e}"))?;
+        }
         save_card(&ckpt, &self.card)?;
         let keep = opts.settings.training.keep;
+        let (average, brain) = (&self.average, &self.brain);
         kept::keep_epoch(&opts.out, &self.card, scored, &mut self.kept, keep, || {
-            Net::Team(self.brain.clone())
+            Net::Team(scored_brain(average.as_ref(), brain))
         })?;
         Ok(())
+    }
+}
+
+/// The weights' average when the run keeps one, else the live weights (without autodiff).
+fn scored_brain(average: Option<&WeightAverage>, live: &Brain) -> Brain {
+    match average {
+        Some(average) => average.brain().clone(),
+        None => live.valid(),
     }
 }
 
@@ -369,7 +419,7 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
         let phase = if epoch < opts.settings.training.phase1_epochs { 1 } else { 2 };
         let comm = if phase == 1 { Comm::Off } else { Comm::fused(opts.settings.fusion) };
         let (loss, train_accuracy) = train_epoch(&mut run, opts, &maps, view, epoch, comm, &ad, progress)?;
-        let by_robots = validate(&run.brain.valid(), opts, &maps, view, comm, &device);
+        let by_robots = validate(&run.scored_brain(), opts, &maps, view, comm, &device);
         let stats = EpochStats {
             epoch: epoch + 1,
             phase,
@@ -453,6 +503,9 @@ fn train_epoch(
         let lr = t.lr_at(step, batches * t.epochs);
         let g = batch_gradients(&run.brain, opts, &batch, &s, ad);
         run.brain = run.optim.step(lr, run.brain.clone(), g.grads);
+        if let Some(average) = &mut run.average {
+            average.update(&run.brain);
+        }
         if comm != Comm::Off {
             for (h, v) in run.card.training.degree_histogram.iter_mut().zip(g.degree_histogram) {
                 *h += v;
