@@ -177,7 +177,7 @@ fn the_final_belief_weight_is_recorded_and_refused_outside_the_unit_interval() {
 /// `train --weight-average d` keeps the moving average of the weights in the model folder
 /// (the checkpoint's `model.bpk` stays the live weights, which Adam goes on from), carries the
 /// average in the checkpoint so a resumed leg goes on with it, and refuses a decay outside
-/// (0, 1) before any work.
+/// (0, 1) before any work; a leg without it drops the checkpoint's average, now stale.
 #[test]
 fn the_weight_average_is_what_the_folder_keeps_and_a_resume_goes_on_with() {
     let dir = tempfile::tempdir().unwrap();
@@ -217,4 +217,10 @@ fn the_weight_average_is_what_the_folder_keeps_and_a_resume_goes_on_with() {
         "it went on with the checkpoint's"
     );
     assert_eq!(bytes("model.bpk"), bytes("checkpoint/average.bpk"));
+
+    train(&["--epochs", "3", "--resume"]);
+    assert!(
+        !out.join("checkpoint/average.bpk").exists(),
+        "a leg without an average leaves no stale one to resume from"
+    );
 }

@@ -303,21 +303,22 @@ impl TeamRun {
         } else {
             start_csv(&opts.out)?;
         }
-        run.average = t.weight_average.map(|decay| run.start_average(decay, &ckpt));
+        run.average = t.weight_average.map(|decay| run.start_average(decay, &ckpt)).transpose()?;
         Ok(run)
     }
 
     /// The checkpoint's average when it has one, else an average starting at the weights.
-    fn start_average(&self, decay: f64, ckpt: &Path) -> WeightAverage {
+    fn start_average(&self, decay: f64, ckpt: &Path) -> anyhow::Result<WeightAverage> {
         let file = ckpt.join(AVERAGE_FILE);
         if file.is_file() {
-            return WeightAverage::new(decay, &self.brain.clone().load_file(file));
+            let average = self.brain.clone().try_load_file(&file).context("loading the weight average")?;
+            return Ok(WeightAverage::new(decay, &average));
         }
         eprintln!(
             "the weight average starts at the weights of epoch {}",
             self.card.training.epochs_done
         );
-        WeightAverage::new(decay, &self.brain)
+        Ok(WeightAverage::new(decay, &self.brain))
     }
 
     /// The weights validation scores and the model folder keeps.
@@ -337,12 +338,17 @@ impl TeamRun {
         self.optim
             .save(ckpt.join("optim.bpk"))
             .map_err(|e| anyhow::anyhow!("saving optimizer: {e}"))?;
-        if let Some(average) = &self.average {
-            average
+        match &self.average {
+            Some(average) => average
                 .brain()
                 .clone()
                 .save_file(ckpt.join(AVERAGE_FILE))
-                .map_err(|e| anyhow::anyhow!("saving the weight average: {e}"))?;
+                .map_err(|e| anyhow::anyhow!("saving the weight average: {e}"))?,
+            // An average of an earlier leg is stale once a leg has trained without one.
+            None => match std::fs::remove_file(ckpt.join(AVERAGE_FILE)) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(e.into()),
+                _ => {}
+            },
         }
         save_card(&ckpt, &self.card)?;
         let keep = opts.settings.training.keep;
