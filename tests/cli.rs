@@ -151,6 +151,14 @@ fn a_device_missing_from_the_build_is_refused_with_the_feature_that_brings_it() 
     );
 }
 
+/// A training of a few seconds into `out`: 2 robots, 3 steps, 48 MNIST maps; `extra` says
+/// the epochs and what else the test is about.
+fn train_tiny(out: &str, extra: &[&str]) -> std::process::Output {
+    let tiny = "train --dataset mnist --robots 2 --horizon 3 --phase1 0 --limit 64 --validation 16 --batch 16";
+    let args: Vec<&str> = tiny.split(' ').chain(extra.iter().copied()).chain(["--out", out]).collect();
+    mapswarm(&args)
+}
+
 /// `train --final-belief-weight` reaches the loss through the card's settings (a resumed leg
 /// may change it, and its card says so), and a weight outside [0, 1] is refused before any
 /// work.
@@ -161,12 +169,8 @@ fn the_final_belief_weight_is_recorded_and_refused_outside_the_unit_interval() {
     let err = mapswarm_fails(&["train", "--final-belief-weight", "1.5", "--out", &out_dir]);
     assert!(err.contains("'1.5' is not a weight between 0 and 1"), "{err}");
     assert!(!dir.path().join("model").exists(), "nothing was trained");
-    let tiny: Vec<&str> = "train --dataset mnist --robots 2 --horizon 3 --epochs 1 --phase1 0"
-        .split(' ')
-        .collect();
-    let rest = ["--limit", "64", "--validation", "16", "--batch", "16", "--out", &out_dir];
     let settings = |extra: &[&str]| {
-        mapswarm(&[&tiny[..], extra, &rest[..]].concat());
+        train_tiny(&out_dir, &[&["--epochs", "1"][..], extra].concat());
         let card: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("model/config.json")).unwrap()).unwrap();
         card["training"]["settings"]["final_belief_weight"].as_f64().unwrap()
     };
@@ -186,10 +190,7 @@ fn the_weight_average_is_what_the_folder_keeps_and_a_resume_goes_on_with() {
     let err = mapswarm_fails(&["train", "--weight-average", "1", "--out", &out_dir]);
     assert!(err.contains("'1' is not a decay between 0 and 1"), "{err}");
     assert!(!out.exists(), "nothing was trained");
-    let tiny: Vec<&str> = "train --dataset mnist --robots 2 --horizon 3 --phase1 0 --limit 64 --validation 16 --batch 16"
-        .split(' ')
-        .collect();
-    let train = |extra: &[&str]| mapswarm(&[&tiny[..], extra, &["--out", &out_dir][..]].concat());
+    let train = |extra: &[&str]| train_tiny(&out_dir, extra);
     let bytes = |file: &str| std::fs::read(out.join(file)).unwrap();
 
     train(&["--epochs", "1"]);

@@ -142,7 +142,9 @@ fn rate(field: &str, v: Option<f64>, default: f64) -> ApiResult<f64> {
 /// `final_belief_weight`: in [0, 1].
 fn final_belief_weight(v: Option<f32>) -> ApiResult<Option<f32>> {
     match v {
-        Some(w) if !(0.0..=1.0).contains(&w) => Err(ApiError::field("final_belief_weight", format!("{w} must lie in [0, 1]"))),
+        Some(w) if !TrainingConfig::is_final_belief_weight(w) => {
+            Err(ApiError::field("final_belief_weight", format!("{w} must lie in [0, 1]")))
+        }
         v => Ok(v),
     }
 }
@@ -151,7 +153,9 @@ fn final_belief_weight(v: Option<f32>) -> ApiResult<Option<f32>> {
 fn weight_average(v: Option<f64>, central: bool) -> ApiResult<Option<f64>> {
     match v {
         Some(_) if central => Err(ApiError::field("weight_average", "the central CNN keeps its own weights")),
-        Some(d) if !(d > 0.0 && d < 1.0) => Err(ApiError::field("weight_average", format!("{d} must lie strictly between 0 and 1"))),
+        Some(d) if !TrainingConfig::is_weight_average_decay(d) => {
+            Err(ApiError::field("weight_average", format!("{d} must lie strictly between 0 and 1")))
+        }
         v => Ok(v),
     }
 }

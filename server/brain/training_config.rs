@@ -91,6 +91,17 @@ pub struct TrainingConfig {
 }
 
 impl TrainingConfig {
+    /// Whether `w` can be [`Self::final_belief_weight`]: a share of the loss, in [0, 1].
+    pub fn is_final_belief_weight(w: f32) -> bool {
+        (0.0..=1.0).contains(&w)
+    }
+
+    /// Whether `d` can be [`Self::weight_average`]'s decay: in (0, 1), so that the average
+    /// moves and is not the weights themselves.
+    pub fn is_weight_average_decay(d: f64) -> bool {
+        d > 0.0 && d < 1.0
+    }
+
     /// Adam as every model so far trained with it: norm clip 5.
     pub fn default_optimizer() -> AdamConfig {
         AdamConfig::new().with_grad_clipping(Some(GradientClippingConfig::Norm(5.0)))

@@ -109,7 +109,7 @@ pub struct TeamSizes(Vec<usize>);
 /// A weight in [0, 1].
 fn unit_weight(s: &str) -> Result<f32, String> {
     match s.trim().parse::<f32>() {
-        Ok(w) if (0.0..=1.0).contains(&w) => Ok(w),
+        Ok(w) if TrainingConfig::is_final_belief_weight(w) => Ok(w),
         _ => Err(format!("'{s}' is not a weight between 0 and 1")),
     }
 }
@@ -117,7 +117,7 @@ fn unit_weight(s: &str) -> Result<f32, String> {
 /// A decay in (0, 1).
 fn decay(s: &str) -> Result<f64, String> {
     match s.trim().parse::<f64>() {
-        Ok(d) if d > 0.0 && d < 1.0 => Ok(d),
+        Ok(d) if TrainingConfig::is_weight_average_decay(d) => Ok(d),
         _ => Err(format!("'{s}' is not a decay between 0 and 1 (exclusive)")),
     }
 }

@@ -185,7 +185,7 @@ fn check_options(opts: &TrainOptions) -> anyhow::Result<()> {
     if t.epoch_maps == Some(0) {
         bail!("an epoch needs at least one map");
     }
-    if t.weight_average.is_some_and(|d| !(d > 0.0 && d < 1.0)) {
+    if t.weight_average.is_some_and(|d| !TrainingConfig::is_weight_average_decay(d)) {
         bail!("the weight average's decay must lie between 0 and 1 (exclusive)");
     }
     Ok(())
