@@ -58,6 +58,12 @@ await page.fill('#train-form [name=robots]', '2');
 await page.fill('#train-form [name=epochs]', '5');
 await page.fill('#train-form [name=phase1]', '2');
 await page.selectOption('#train-form [name=keep]', 'best');
+await page.fill('#train-form [name=weight_average]', '1.5');
+await page.click('#start-training');
+const decayNote = await page.waitForSelector('#train-form label:has([name=weight_average]) .field-error');
+if (!/strictly between 0 and 1/.test(await decayNote.textContent())) fail(`weight_average error says '${await decayNote.textContent()}'`);
+await page.fill('#train-form [name=weight_average]', '0.9');
+await page.fill('#train-form [name=final_belief_weight]', '0.75');
 await page.click('#start-training');
 await page.waitForFunction(() => /^done/.test(document.querySelector('#training-status').textContent));
 await page.waitForFunction(() => Number(document.querySelector('#training-accuracy').dataset.pointsDrawn) >= 10);
@@ -71,6 +77,13 @@ if (!m || Number(m[1]) <= 40) fail(`training summary says '${summary}'`);
 // keep: best holds a phase-2 epoch (3 to 5 of 5), and the summary says which
 const kept = /\(epoch ([0-9]+) of 5\)/.exec(summary);
 if (!kept || Number(kept[1]) < 3) fail(`training summary does not name a phase-2 kept epoch: '${summary}'`);
+// the card of the model it made records the two settings the form sent
+const settings = await page.evaluate(async () => {
+  const { api } = await import('/js/api.js');
+  return (await api('/api/models')).find(m => m.name === 'patterns-ui').training.settings;
+});
+if (settings.weight_average !== 0.9 || settings.final_belief_weight !== 0.75)
+  fail(`the card's settings: weight_average ${settings.weight_average}, final_belief_weight ${settings.final_belief_weight}`);
 await page.screenshot({ path: join(outDir, 'training.png'), fullPage: true });
 
 // The new model flies a mission from here.

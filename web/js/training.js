@@ -70,7 +70,8 @@ $('#train-form').addEventListener('submit', async ev => {
   const body = { dataset: f.dataset.value, name: f.name.value.trim() || undefined, central: f.central.checked,
                  fusion: f.fusion.value, robots: num(f.robots.value), delta: num(f.delta.value), horizon: num(f.horizon.value),
                  obs: num(f.obs.value), epochs: num(f.epochs.value), phase1: num(f.phase1.value), batch: num(f.batch.value),
-                 lr: num(f.lr.value), seed: num(f.seed.value), keep: f.keep.value };
+                 lr: num(f.lr.value), final_belief_weight: num(f.final_belief_weight.value),
+                 weight_average: num(f.weight_average.value), seed: num(f.seed.value), keep: f.keep.value };
   for (const k of Object.keys(body)) if (body[k] === undefined || Number.isNaN(body[k])) delete body[k];
   try {
     const res = await api('/api/trainings', { method: 'POST', headers: { 'content-type': 'application/json' }, body: JSON.stringify(body) });
