@@ -321,11 +321,6 @@ impl TeamRun {
         Ok(WeightAverage::new(decay, &self.brain))
     }
 
-    /// The weights validation scores and the model folder keeps.
-    fn scored_brain(&self) -> Brain {
-        scored_brain(self.average.as_ref(), &self.brain)
-    }
-
     /// After an epoch: the checkpoint (weights, optimizer, card) of this epoch, then the
     /// model folder, which takes this epoch's weights if it replaces the kept one.
     fn save(&mut self, opts: &TrainOptions, scored: Scored) -> anyhow::Result<()> {
@@ -345,10 +340,13 @@ impl TeamRun {
                 .save_file(ckpt.join(AVERAGE_FILE))
                 .map_err(|e| anyhow::anyhow!("saving the weight average: {e}"))?,
             // An average of an earlier leg is stale once a leg has trained without one.
-            None => match std::fs::remove_file(ckpt.join(AVERAGE_FILE)) {
-                Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(e.into()),
-                _ => {}
-            },
+            None => {
+                if let Err(e) = std::fs::remove_file(ckpt.join(AVERAGE_FILE))
+                    && e.kind() != std::io::ErrorKind::NotFound
+                {
+                    return Err(e.into());
+                }
+            }
         }
         save_card(&ckpt, &self.card)?;
         let keep = opts.settings.training.keep;
@@ -360,7 +358,8 @@ impl TeamRun {
     }
 }
 
-/// The weights' average when the run keeps one, else the live weights (without autodiff).
+/// The weights validation scores and the model folder keeps: the weights' average when the
+/// run keeps one, else the live weights (without autodiff).
 fn scored_brain(average: Option<&WeightAverage>, live: &Brain) -> Brain {
     match average {
         Some(average) => average.brain().clone(),
@@ -425,7 +424,7 @@ pub fn train_team(opts: &TrainOptions, progress: &mut dyn TrainProgress) -> anyh
         let phase = if epoch < opts.settings.training.phase1_epochs { 1 } else { 2 };
         let comm = if phase == 1 { Comm::Off } else { Comm::fused(opts.settings.fusion) };
         let (loss, train_accuracy) = train_epoch(&mut run, opts, &maps, view, epoch, comm, &ad, progress)?;
-        let by_robots = validate(&run.scored_brain(), opts, &maps, view, comm, &device);
+        let by_robots = validate(&scored_brain(run.average.as_ref(), &run.brain), opts, &maps, view, comm, &device);
         let stats = EpochStats {
             epoch: epoch + 1,
             phase,
