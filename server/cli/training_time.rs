@@ -26,8 +26,8 @@ pub fn run(a: TrainingTimeArgs) -> anyhow::Result<()> {
     for r in &report.rows {
         let reached = match (r.seconds_to_target, r.cap_seconds) {
             (Some(s), _) => format!("{s:.0} s"),
-            (None, Some(cap)) => format!("> {cap:.0} s (cap)"),
-            (None, None) => "not reached".into(),
+            (None, Some(cap)) => format!("> {:.0} s, not reached (cap {cap:.0} s)", r.seconds_trained),
+            (None, None) => format!("> {:.0} s, not reached", r.seconds_trained),
         };
         println!(
             "{} robots: target {:.2}%, best {:.2}%, {reached}",

@@ -71,18 +71,19 @@ function reportSeries(r) {
 }
 
 // Table III: each Complete-⟨N⟩ run's validation accuracy against its training minutes, and
-// when (if ever, within its cap) it reached Star-⟨5⟩'s accuracy at N.
+// when (if ever, within its cap) it reached Star-⟨5⟩'s accuracy at N. The minutes run from
+// under one (N = 10's first epochs) to hundreds (N = 80), so they are drawn on a log axis.
 async function loadTrainingTime() {
   let r;
   try { r = await api('/api/reports/training-time'); } catch (_) { $('#training-time-panel').hidden = true; return; }
   $('#training-time-panel').hidden = false;
   const series = {};
-  for (const row of r.rows) series[`Complete-⟨${row.robots}⟩`] = row.curve.map(([s, a]) => [Math.round(s / 6) / 10, a]);
+  for (const row of r.rows) series[`Complete-⟨${row.robots}⟩`] = row.curve.map(([s, a]) => [s / 60, a]);
   const lowest = Math.min(...r.rows.map(x => x.target));
-  plot($('#training-time-plot'), series, ['training minutes', 'validation accuracy % at N'], { label: `Star-⟨5⟩ target ≥ ${lowest.toFixed(2)}%`, y: lowest }, {});
+  plot($('#training-time-plot'), series, ['training minutes (log scale)', 'validation accuracy % at N'], { label: `Star-⟨5⟩ target ≥ ${lowest.toFixed(2)}%`, y: lowest }, {}, { logX: true });
   const min = s => (s / 60).toFixed(1);
   const time = x => x.seconds_to_target !== null && x.seconds_to_target !== undefined
-    ? `${min(x.seconds_to_target)} min` : `> ${min(x.cap_seconds || x.seconds_trained)} min (cap)`;
+    ? `${min(x.seconds_to_target)} min` : `> ${min(x.seconds_trained)} min (not reached)`;
   fill($('#training-time-table'),
     table(['robots N', 'Star-⟨5⟩ target', 'best reached', 'training time to target', 'epochs', 'machine'],
       r.rows.map(x => h('tr', { dataset: { robots: x.robots } }, h('td', {}, x.robots), h('td', {}, `${x.target.toFixed(2)}%`),
