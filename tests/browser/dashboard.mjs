@@ -160,6 +160,10 @@ const tableIII = await page.evaluate(async t => {
 if (!tableIII || tableIII.rows.length < 5) fail('no Table III report with five team sizes is served');
 const curvePoints = tableIII.rows.reduce((n, r) => n + r.curve.length, 0);
 await page.waitForFunction(n => Number(document.querySelector('#training-time-plot').dataset.pointsDrawn) >= n, curvePoints);
+// The runs last from seconds (N = 10's first epochs) to hundreds of minutes (N = 80): on a
+// linear axis the small teams' curves would sit in the plot's first pixels.
+const timeScale = await page.$eval('#training-time-plot', c => c.dataset.xScale);
+if (timeScale !== 'log') fail(`Table III's minutes are drawn on a ${timeScale} axis, not a log one`);
 const timeRows = await page.$$eval('#training-time-table tbody tr', r => r.map(x => x.dataset.robots));
 if (timeRows.join(',') !== tableIII.rows.map(r => r.robots).join(',')) fail(`Table III rows ${timeRows} on the page`);
 const machineCells = await page.$$eval('#training-time-table tbody tr', r => r.map(x => x.lastElementChild.textContent));

@@ -63,4 +63,5 @@ export function plot(canvas, series, [xl, yl], hline, extra, { logX = false } = 
     ctx.setLineDash([]); ctx.fillStyle = '#3fb950'; ctx.fillText(hline.label, W - R + 10, T + 16 * (++k));
   }
   canvas.dataset.pointsDrawn = String(points);
+  canvas.dataset.xScale = logX ? 'log' : 'linear';
 }
