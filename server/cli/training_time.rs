@@ -24,10 +24,10 @@ pub fn run(a: TrainingTimeArgs) -> anyhow::Result<()> {
     let report = mapswarm::train::time_to_target(&a.star, &a.targets, &a.runs)?;
     std::fs::write(&a.out, serde_json::to_string(&report)? + "\n")?;
     for r in &report.rows {
-        let reached = match (r.seconds_to_target, r.cap_seconds) {
-            (Some(s), _) => format!("{s:.0} s"),
-            (None, Some(cap)) => format!("> {:.0} s, not reached (cap {cap:.0} s)", r.seconds_trained),
-            (None, None) => format!("> {:.0} s, not reached", r.seconds_trained),
+        let cap = r.cap_seconds.map(|c| format!(" (cap {c:.0} s)")).unwrap_or_default();
+        let reached = match r.seconds_to_target {
+            Some(s) => format!("{s:.0} s"),
+            None => format!("> {:.0} s, not reached{cap}", r.seconds_trained),
         };
         println!(
             "{} robots: target {:.2}%, best {:.2}%, {reached}",

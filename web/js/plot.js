@@ -31,7 +31,7 @@ export function plot(canvas, series, [xl, yl], hline, extra, { logX = false } = 
   if (!all.length) { canvas.dataset.pointsDrawn = '0'; return; }
   const xs = all.map(p => p[0]), ys = all.map(p => p[1]);
   let x0 = Math.min(...xs), x1 = Math.max(...xs), y0 = Math.min(...ys), y1 = Math.max(...ys);
-  if (x0 === x1) { x0 = logX ? x0 / 2 : x0 - 1; x1 = logX ? x1 * 2 : x1 + 1; }
+  if (x0 === x1) [x0, x1] = logX ? [x0 / 2, x1 * 2] : [x0 - 1, x1 + 1];
   const pad = (y1 - y0) * 0.1 || 1; y0 -= pad; y1 += pad;
   const fx = logX ? Math.log10 : x => x;
   const X = x => L + (fx(x) - fx(x0)) / (fx(x1) - fx(x0)) * (W - L - R), Y = y => H - B - (y - y0) / (y1 - y0) * (H - T - B);
@@ -48,12 +48,12 @@ export function plot(canvas, series, [xl, yl], hline, extra, { logX = false } = 
   ctx.save(); ctx.translate(14, H / 2 + 30); ctx.rotate(-Math.PI / 2); ctx.fillText(yl, 0, 0); ctx.restore();
   let points = 0, k = 0;
   const draw = (name, pts, dashed) => {
-    const c = colour(k++);
+    const c = colour(k++), drawn = pts.filter(shown);
     ctx.strokeStyle = c; ctx.fillStyle = c; ctx.lineWidth = 2; ctx.setLineDash(dashed ? [6, 4] : []);
     ctx.beginPath();
-    pts.filter(shown).forEach((p, i) => i ? ctx.lineTo(X(p[0]), Y(p[1])) : ctx.moveTo(X(p[0]), Y(p[1])));
+    drawn.forEach((p, i) => i ? ctx.lineTo(X(p[0]), Y(p[1])) : ctx.moveTo(X(p[0]), Y(p[1])));
     ctx.stroke(); ctx.setLineDash([]);
-    for (const p of pts.filter(shown)) { ctx.beginPath(); ctx.arc(X(p[0]), Y(p[1]), 4, 0, 7); ctx.fill(); points++; }
+    for (const p of drawn) { ctx.beginPath(); ctx.arc(X(p[0]), Y(p[1]), 4, 0, 7); ctx.fill(); points++; }
     ctx.fillText(name, W - R + 10, T + 16 * k);
   };
   for (const [name, pts] of Object.entries(series)) draw(name, pts, false);
