@@ -2,8 +2,9 @@
 //! before its validation accuracy at N reaches Star-⟨5⟩'s on the same maps. Read from each
 //! run's `config.json` and `training.csv` (seconds per epoch, validation included, summed
 //! from the first epoch: the runs start from scratch); the targets from an
-//! `eval --experiment scale` report of the star model on those validation maps. A run that
-//! stopped at its `--time-limit-min` without reaching the target reports `None`: "> cap".
+//! `eval --experiment scale` report of the star model on those validation maps. A run
+//! that stopped (at its `--time-limit-min`, its `--epochs` or by hand) without reaching the
+//! target reports `None`, read as "> the minutes it trained, not reached".
 
 use std::path::{Path, PathBuf};
 

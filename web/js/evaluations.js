@@ -71,7 +71,7 @@ function reportSeries(r) {
 }
 
 // Table III: each Complete-⟨N⟩ run's validation accuracy against its training minutes, and
-// when (if ever, within its cap) it reached Star-⟨5⟩'s accuracy at N. The minutes run from
+// when (if ever) it reached Star-⟨5⟩'s accuracy at N. The minutes run from
 // under one (N = 10's first epochs) to hundreds (N = 80), so they are drawn on a log axis.
 async function loadTrainingTime() {
   let r;
